@@ -1,0 +1,87 @@
+//! Which compute device runs each stage: the network on burn-wgpu or burn-ndarray, the refiner
+//! on our WGSL kernels or their CPU twins.
+//!
+//! `auto` takes a hardware GPU when there is one. On a CPU-only machine it picks burn's ndarray
+//! backend and the CPU twins: there, ndarray runs the network several times faster than
+//! burn-wgpu on the lavapipe software adapter (measured: 512² matmul 54 vs 7 GFLOP/s), while the
+//! tests still run every WGSL kernel on lavapipe.
+
+use std::fmt;
+use std::str::FromStr;
+
+use crate::gpu::{GpuContext, GpuError, GpuOptions};
+
+/// What the user asked for (`--device`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// A hardware GPU if present, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU: burn ndarray and the CPU twins.
+    Cpu,
+    /// wgpu on any adapter, the software one included (for testing the GPU path on a CPU).
+    Gpu,
+}
+
+impl FromStr for DeviceChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "cpu" => Ok(Self::Cpu),
+            "gpu" | "wgpu" => Ok(Self::Gpu),
+            other => Err(format!("unknown device {other:?}: expected auto, cpu or gpu")),
+        }
+    }
+}
+
+impl fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Auto => "auto",
+            Self::Cpu => "cpu",
+            Self::Gpu => "gpu",
+        })
+    }
+}
+
+/// The resolved device: a wgpu context, or the CPU.
+#[derive(Clone, Debug)]
+pub enum Compute {
+    /// Our kernels (and burn-wgpu) on this device.
+    Gpu(GpuContext),
+    /// CPU twins and burn-ndarray.
+    Cpu,
+}
+
+impl Compute {
+    /// Resolves a choice. `auto` falls back to the CPU where only a software adapter (or none)
+    /// exists; `gpu` accepts a software adapter and fails where there is none.
+    pub fn resolve(choice: DeviceChoice) -> Result<Self, GpuError> {
+        match choice {
+            DeviceChoice::Cpu => Ok(Self::Cpu),
+            DeviceChoice::Gpu => GpuContext::new(&GpuOptions::from_env()).map(Self::Gpu),
+            DeviceChoice::Auto => {
+                let opts = GpuOptions { allow_software: false, ..GpuOptions::from_env() };
+                Ok(GpuContext::new(&opts).map(Self::Gpu).unwrap_or(Self::Cpu))
+            }
+        }
+    }
+
+    /// The wgpu context, if any.
+    pub fn gpu(&self) -> Option<&GpuContext> {
+        match self {
+            Self::Gpu(g) => Some(g),
+            Self::Cpu => None,
+        }
+    }
+
+    /// One line for logs and reports: which backend runs the network and the refiner.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Gpu(g) => format!("network: burn-wgpu, refiner: WGSL kernels, on {}", g.summary()),
+            Self::Cpu => "network: burn-ndarray (CPU), refiner: CPU twins (rayon)".to_string(),
+        }
+    }
+}

@@ -1,0 +1,38 @@
+//! The `opgp` command line: parse, load config, call the library.
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+/// OPGP: occupancy prediction-guided neural planning on the Waymo Open Motion Dataset.
+#[derive(Parser, Debug)]
+#[command(name = "opgp", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Summarise the scenarios in WOMD TFRecord files.
+    Inspect(cli::inspect::InspectArgs),
+    /// Show GPU adapters, the chosen device and backends.
+    Info(cli::info::InfoArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Inspect(a) => cli::inspect::run(a),
+        Command::Info(a) => cli::info::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // One line with the whole cause chain: "what failed: why: deeper why".
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
