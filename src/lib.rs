@@ -6,9 +6,17 @@
 //! - [`womd`]: WOMD `Scenario` protobufs, CRC-checked streaming TFRecord I/O.
 //! - [`gpu`]: the one wgpu device of the process, shared with burn.
 //! - [`compute`]: which device runs the network and the refiner.
+//! - [`features`]: ego frame, Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
+//! - [`metrics`]: Waymo's occupancy metrics (mergeable across shards) and planning metrics.
+//! - [`cache`]: compact sample shards on disk (`opgp preprocess`), read back with mmap.
+//! - [`render`]: PNG pictures of scenes.
 //!
 //! See `DESIGN.md` in the repository for the data flow and the stage-2 math.
 
+pub mod cache;
 pub mod compute;
+pub mod features;
 pub mod gpu;
+pub mod metrics;
+pub mod render;
 pub mod womd;

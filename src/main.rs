@@ -18,6 +18,14 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Show GPU adapters, the chosen device and backends.
     Info(cli::info::InfoArgs),
+    /// Rasterise one scenario and dump its grids (Waymo-exact occupancy, flow, road graph).
+    Features(cli::features::FeaturesArgs),
+    /// Score raw occupancy grids with Waymo's PR-AUC and soft-IoU.
+    ScoreOccupancy(cli::score_occupancy::ScoreOccupancyArgs),
+    /// Turn scenarios into compact sample cache shards for training and evaluation.
+    Preprocess(cli::preprocess::PreprocessArgs),
+    /// Draw one scenario (map, agents, history, future occupancy, route) as a PNG.
+    Render(cli::render::RenderArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -26,6 +34,10 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Inspect(a) => cli::inspect::run(a),
         Command::Info(a) => cli::info::run(a),
+        Command::Features(a) => cli::features::run(a),
+        Command::ScoreOccupancy(a) => cli::score_occupancy::run(a),
+        Command::Preprocess(a) => cli::preprocess::run(a),
+        Command::Render(a) => cli::render::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

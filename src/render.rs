@@ -1,0 +1,271 @@
+//! PNG pictures of a scene: road graph, agents (current boxes and history trails), future
+//! occupancy per class in colour (faded with time), and the reference route.
+//!
+//! The picture is the sample's BEV grid upscaled by an integer factor, SDC facing up. Colours
+//! (also drawn as a legend in the top-left corner): vehicles blue, pedestrians magenta,
+//! cyclists green, occluded orange; the SDC is white with a red outline; the route is cyan
+//! with the red-light stop as a red bar; history trails are yellow.
+
+use std::io::BufWriter;
+use std::path::Path;
+
+use crate::features::frame::EgoFrame;
+use crate::features::{FeatureConfig, Sample};
+use crate::womd::proto::Scenario;
+
+/// An RGB image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    /// Width, px.
+    pub width: usize,
+    /// Height, px.
+    pub height: usize,
+    /// Row-major RGB bytes.
+    pub rgb: Vec<u8>,
+}
+
+type Rgb = [u8; 3];
+const VEHICLE: Rgb = [60, 120, 255];
+const PEDESTRIAN: Rgb = [230, 60, 220];
+const CYCLIST: Rgb = [60, 220, 90];
+const OCCLUDED: Rgb = [255, 150, 30];
+const ROUTE: Rgb = [0, 230, 230];
+const TRAIL: Rgb = [250, 220, 60];
+
+impl Image {
+    fn new(width: usize, height: usize, bg: Rgb) -> Self {
+        Self { width, height, rgb: bg.iter().copied().cycle().take(width * height * 3).collect() }
+    }
+
+    fn blend(&mut self, x: i64, y: i64, c: Rgb, alpha: f32) {
+        if x < 0 || y < 0 || x as usize >= self.width || y as usize >= self.height {
+            return;
+        }
+        let i = (y as usize * self.width + x as usize) * 3;
+        for (dst, &src) in self.rgb[i..i + 3].iter_mut().zip(&c) {
+            let v = f32::from(*dst) * (1.0 - alpha) + f32::from(src) * alpha;
+            *dst = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+
+    fn line(&mut self, a: (f32, f32), b: (f32, f32), c: Rgb, width: f32) {
+        let n = ((a.0 - b.0).abs().max((a.1 - b.1).abs()).ceil() as usize).clamp(1, 100_000);
+        let r = (width / 2.0).max(0.5);
+        for i in 0..=n {
+            let t = i as f32 / n as f32;
+            let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+            let ri = r.ceil() as i64;
+            for dy in -ri..=ri {
+                for dx in -ri..=ri {
+                    if ((dx * dx + dy * dy) as f32) <= r * r {
+                        self.blend(x.round() as i64 + dx, y.round() as i64 + dy, c, 1.0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Fills a convex polygon (scanline over its bounding box).
+    fn fill_convex(&mut self, pts: &[(f32, f32)], c: Rgb, alpha: f32) {
+        let (x0, x1) = pts.iter().fold((f32::MAX, f32::MIN), |m, p| (m.0.min(p.0), m.1.max(p.0)));
+        let (y0, y1) = pts.iter().fold((f32::MAX, f32::MIN), |m, p| (m.0.min(p.1), m.1.max(p.1)));
+        let inside = |x: f32, y: f32| {
+            let n = pts.len();
+            let mut sign = 0.0f32;
+            for i in 0..n {
+                let (a, b) = (pts[i], pts[(i + 1) % n]);
+                let cr = (b.0 - a.0) * (y - a.1) - (b.1 - a.1) * (x - a.0);
+                if cr != 0.0 {
+                    if sign == 0.0 {
+                        sign = cr.signum();
+                    } else if cr.signum() != sign {
+                        return false;
+                    }
+                }
+            }
+            true
+        };
+        for y in (y0.floor() as i64).max(0)..=(y1.ceil() as i64).min(self.height as i64) {
+            for x in (x0.floor() as i64).max(0)..=(x1.ceil() as i64).min(self.width as i64) {
+                if inside(x as f32 + 0.5, y as f32 + 0.5) {
+                    self.blend(x, y, c, alpha);
+                }
+            }
+        }
+    }
+
+    /// Writes the image as an 8-bit RGB PNG.
+    pub fn write_png(&self, path: &Path) -> std::io::Result<()> {
+        let file = std::fs::File::create(path)?;
+        let mut enc = png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().map_err(std::io::Error::other)?;
+        w.write_image_data(&self.rgb).map_err(std::io::Error::other)?;
+        w.finish().map_err(std::io::Error::other)
+    }
+}
+
+/// 3 × 5 glyphs for the legend (bits row by row, MSB = left).
+fn glyph(c: char) -> [u8; 5] {
+    match c {
+        'A' => [2, 5, 7, 5, 5],
+        'C' => [3, 4, 4, 4, 3],
+        'D' => [6, 5, 5, 5, 6],
+        'E' => [7, 4, 6, 4, 7],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'L' => [4, 4, 4, 4, 7],
+        'O' => [2, 5, 5, 5, 2],
+        'P' => [6, 5, 6, 4, 4],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [3, 4, 2, 1, 6],
+        'T' => [7, 2, 2, 2, 2],
+        'U' => [5, 5, 5, 5, 7],
+        'V' => [5, 5, 5, 5, 2],
+        'Y' => [5, 5, 2, 2, 2],
+        _ => [0; 5],
+    }
+}
+
+fn text(img: &mut Image, x: i64, y: i64, s: &str, c: Rgb, px: i64) {
+    for (i, ch) in s.chars().enumerate() {
+        let g = glyph(ch);
+        for (r, bits) in g.iter().enumerate() {
+            for col in 0..3 {
+                if bits >> (2 - col) & 1 == 1 {
+                    for dy in 0..px {
+                        for dx in 0..px {
+                            img.blend(x + (i as i64 * 4 + col) * px + dx, y + r as i64 * px + dy, c, 1.0);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Renders `sample` (built from `scenario` with `cfg`) at `scale` pixels per grid cell.
+pub fn render_scene(scenario: &Scenario, sample: &Sample, cfg: &FeatureConfig, scale: usize) -> Image {
+    let g = &cfg.grid;
+    let s = scale.max(1);
+    let (w, h) = (g.width * s, g.height * s);
+    let mut img = Image::new(w, h, [24, 24, 28]);
+    let ppm = g.pixels_per_meter;
+    // Ego metric (x forward, y left) → image pixel.
+    let px = |x: f32, y: f32| ((g.sdc_col as f32 - y * ppm + 0.5) * s as f32, (g.sdc_row as f32 - x * ppm + 0.5) * s as f32);
+    let cell = |img: &mut Image, r: usize, c: usize, col: Rgb, a: f32| {
+        for dy in 0..s {
+            for dx in 0..s {
+                img.blend((c * s + dx) as i64, (r * s + dy) as i64, col, a);
+            }
+        }
+    };
+    // Road graph: lanes grey, white / yellow lines, edges light, crosswalks pale, signals.
+    let rg_colors: [(Rgb, f32); 9] = [
+        ([90, 90, 100], 1.0),
+        ([70, 110, 70], 1.0),
+        ([200, 200, 200], 1.0),
+        ([220, 190, 40], 1.0),
+        ([150, 150, 160], 1.0),
+        ([170, 170, 120], 0.8),
+        ([230, 40, 40], 1.0),
+        ([240, 200, 0], 1.0),
+        ([40, 200, 60], 1.0),
+    ];
+    for (p, &(col, a)) in rg_colors.iter().enumerate() {
+        for r in 0..g.height {
+            for c in 0..g.width {
+                if sample.roadgraph.get(p, r, c) {
+                    cell(&mut img, r, c, col, a);
+                }
+            }
+        }
+    }
+    // Future occupancy, later waypoints fainter; occluded on top.
+    let k_n = sample.observed.planes / 3;
+    for k in (0..k_n).rev() {
+        let a = 0.75 - 0.5 * k as f32 / k_n.max(1) as f32;
+        for (c, col) in [VEHICLE, PEDESTRIAN, CYCLIST].iter().enumerate() {
+            for r in 0..g.height {
+                for cc in 0..g.width {
+                    if sample.observed.get(k * 3 + c, r, cc) && !sample.ego_future_mask.get(k, r, cc) {
+                        cell(&mut img, r, cc, *col, a);
+                    }
+                    if sample.occluded.get(k * 3 + c, r, cc) {
+                        cell(&mut img, r, cc, OCCLUDED, a);
+                    }
+                }
+            }
+        }
+    }
+    // Reference route and red-light stop.
+    let rt = &sample.route;
+    for i in 1..rt.len() {
+        img.line(px(rt.x[i - 1], rt.y[i - 1]), px(rt.x[i], rt.y[i]), ROUTE, (s as f32 * 0.6).max(2.0));
+    }
+    if let Some(i) = rt.red_light_station.map(|i| i as usize).filter(|&i| i < rt.len()) {
+        let (x, y, yaw) = (rt.x[i], rt.y[i], rt.yaw[i]);
+        let (nx, ny) = (-yaw.sin() * 2.0, yaw.cos() * 2.0);
+        img.line(px(x - nx, y - ny), px(x + nx, y + ny), [255, 0, 0], s as f32);
+    }
+    // History trails.
+    let a = &sample.agents;
+    let t_n = cfg.history_steps;
+    for ag in 0..a.track.len() {
+        for t in 1..t_n {
+            if a.valid[ag * t_n + t - 1] == 1 && a.valid[ag * t_n + t] == 1 {
+                let p0 = (ag * t_n + t - 1) * 5;
+                let p1 = (ag * t_n + t) * 5;
+                img.line(px(a.states[p0], a.states[p0 + 1]), px(a.states[p1], a.states[p1 + 1]), TRAIL, (s as f32 * 0.3).max(1.0));
+            }
+        }
+    }
+    // Current boxes of every valid agent (outline), SDC filled white.
+    let anchor = sample.anchor_step as usize;
+    if let Ok(frame) = EgoFrame::of_scenario(scenario, anchor) {
+        let sdc = scenario.sdc_track_index() as usize;
+        for (ti, tr) in scenario.tracks.iter().enumerate() {
+            let Some(st) = tr.states.get(anchor).filter(|s| s.valid()) else { continue };
+            let (x, y) = frame.to_ego(st.center_x(), st.center_y());
+            let yaw = frame.heading_to_ego(f64::from(st.heading()));
+            let (hl, hw) = (f64::from(st.length()) / 2.0, f64::from(st.width()) / 2.0);
+            let (sn, cs) = yaw.sin_cos();
+            let corners: Vec<(f32, f32)> = [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)]
+                .iter()
+                .map(|&(u, v)| px((x + cs * u - sn * v) as f32, (y + sn * u + cs * v) as f32))
+                .collect();
+            let col = match crate::features::raster::class_of(tr.object_type()) {
+                Some(0) => VEHICLE,
+                Some(1) => PEDESTRIAN,
+                Some(2) => CYCLIST,
+                _ => [160, 160, 160],
+            };
+            if ti == sdc {
+                img.fill_convex(&corners, [255, 255, 255], 1.0);
+                for i in 0..4 {
+                    img.line(corners[i], corners[(i + 1) % 4], [255, 40, 40], 1.0);
+                }
+            } else {
+                img.fill_convex(&corners, col, 0.35);
+                for i in 0..4 {
+                    img.line(corners[i], corners[(i + 1) % 4], col, 1.0);
+                }
+            }
+        }
+    }
+    // Legend.
+    let u = (s as i64).clamp(1, 3);
+    let items = [("VEH", VEHICLE), ("PED", PEDESTRIAN), ("CYC", CYCLIST), ("OCC", OCCLUDED), ("ROUTE", ROUTE), ("HIST", TRAIL)];
+    img.fill_convex(&[(0.0, 0.0), ((30 * u) as f32, 0.0), ((30 * u) as f32, (8 * u * 6 + 4) as f32), (0.0, (8 * u * 6 + 4) as f32)], [0, 0, 0], 0.6);
+    for (i, (name, col)) in items.iter().enumerate() {
+        let y = 3 + i as i64 * 8 * u;
+        for dy in 0..5 * u {
+            for dx in 0..5 * u {
+                img.blend(3 + dx, y + dy, *col, 1.0);
+            }
+        }
+        text(&mut img, 3 + 7 * u, y, name, [235, 235, 235], u);
+    }
+    img
+}
