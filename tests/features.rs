@@ -11,13 +11,14 @@ use support::*;
 
 fn reference_json() -> Option<serde_json::Value> {
     let dir = womd_dir()?;
-    let text = std::fs::read_to_string(dir.join("reference/reference_values.json")).ok()?;
-    serde_json::from_str(&text).ok()
+    let text = std::fs::read_to_string(dir.join("reference/reference_values.json")).expect("read reference_values.json");
+    Some(serde_json::from_str(&text).expect("parse reference_values.json"))
 }
 
 fn ref_grid(tag: &str, class: &str) -> Option<Vec<u8>> {
     let dir = womd_dir()?;
-    std::fs::read(dir.join(format!("reference/scenario_637f20cafde22ff8__{tag}_{class}_occupancy_u8.bin"))).ok()
+    let path = dir.join(format!("reference/scenario_637f20cafde22ff8__{tag}_{class}_occupancy_u8.bin"));
+    Some(std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
 }
 
 const CLASSES: [&str; 3] = ["vehicles", "pedestrians", "cyclists"];

@@ -3,22 +3,17 @@
 //! predictions on the real scenario (truth from the official grids), all within 1e-5; and
 //! accumulators that merge exactly across shards.
 
+mod common_womd;
+
 use std::path::PathBuf;
 
 use opgp::metrics::occupancy::{OccupancyAccumulator, PrAuc, SoftIou, WaypointGrids, bucket};
 
-fn womd_dir() -> Option<PathBuf> {
-    let local = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/womd");
-    [local, PathBuf::from("/work/shared/womd")].into_iter().find(|p| p.join("reference/reference_values.json").exists())
-}
-
 fn reference() -> Option<(PathBuf, serde_json::Value)> {
-    let Some(dir) = womd_dir() else {
-        eprintln!("SKIP: ../shared/womd/reference is absent; official reference values not checked");
-        return None;
-    };
-    let text = std::fs::read_to_string(dir.join("reference/reference_values.json")).ok()?;
-    Some((dir.join("reference"), serde_json::from_str(&text).ok()?))
+    let dir = common_womd::womd_dir("official occupancy reference values")?;
+    // Present but unreadable is a failure, not a skip.
+    let text = std::fs::read_to_string(dir.join("reference/reference_values.json")).expect("read reference_values.json");
+    Some((dir.join("reference"), serde_json::from_str(&text).expect("parse reference_values.json")))
 }
 
 fn close(got: f64, want: f64, what: &str) {

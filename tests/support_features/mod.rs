@@ -8,21 +8,20 @@ use opgp::womd::proto::{
     DynamicMapState, LaneCenter, MapFeature, MapPoint, ObjectState, Scenario, Track, TrafficSignalLaneState, map_feature::FeatureData,
 };
 
-/// `../shared/womd` next to the crate, else `/work/shared/womd`; None (with a message) if absent.
+#[path = "../common_womd.rs"]
+mod common_womd;
+
+/// `../shared/womd` next to the crate; None (with a message) if absent.
 pub fn womd_dir() -> Option<PathBuf> {
-    let local = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/womd");
-    let found = [local, PathBuf::from("/work/shared/womd")].into_iter().find(|p| p.join("waymo-open-dataset/motion_data_one_scenario.tfrecord").exists());
-    if found.is_none() {
-        eprintln!("SKIP: ../shared/womd (the real WOMD scenario and Waymo's reference grids) is absent");
-    }
-    found
+    common_womd::womd_dir("feature tests")
 }
 
 /// The real scenario, if present.
 pub fn real_scenario() -> Option<Scenario> {
     let dir = womd_dir()?;
     let path = dir.join("waymo-open-dataset/motion_data_one_scenario.tfrecord");
-    let mut v = opgp::womd::tfrecord::read_scenarios(path, Default::default()).ok()?;
+    // Present but unreadable is a failure, not a skip.
+    let mut v = opgp::womd::tfrecord::read_scenarios(path, Default::default()).expect("read the real scenario");
     if v.is_empty() { None } else { Some(v.remove(0)) }
 }
 
