@@ -9,6 +9,8 @@
 //! - [`features`]: ego frame, Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
 //! - [`metrics`]: Waymo's occupancy metrics (mergeable across shards) and planning metrics.
 //! - [`cache`]: compact sample shards on disk (`opgp preprocess`), read back with mmap.
+//! - [`refine`]: stage 2, the occupancy-guided Frenet refiner (batched Gauss-Newton; WGSL
+//!   kernels with CPU twins).
 //! - [`render`]: PNG pictures of scenes.
 //!
 //! See `DESIGN.md` in the repository for the data flow and the stage-2 math.
@@ -18,5 +20,6 @@ pub mod compute;
 pub mod features;
 pub mod gpu;
 pub mod metrics;
+pub mod refine;
 pub mod render;
 pub mod womd;

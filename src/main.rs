@@ -16,6 +16,10 @@ struct Cli {
 enum Command {
     /// Summarise the scenarios in WOMD TFRecord files.
     Inspect(cli::inspect::InspectArgs),
+    /// Write realistic synthetic scenarios in the exact WOMD TFRecord format.
+    Synth(cli::synth::SynthArgs),
+    /// Measure throughput (e.g. `opgp bench refine --batch 1024 --iters 50`).
+    Bench(cli::bench::BenchArgs),
     /// Show GPU adapters, the chosen device and backends.
     Info(cli::info::InfoArgs),
     /// Rasterise one scenario and dump its grids (Waymo-exact occupancy, flow, road graph).
@@ -34,6 +38,8 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Inspect(a) => cli::inspect::run(a),
         Command::Info(a) => cli::info::run(a),
+        Command::Bench(a) => cli::bench::run(a),
+        Command::Synth(a) => cli::synth::run(a),
         Command::Features(a) => cli::features::run(a),
         Command::ScoreOccupancy(a) => cli::score_occupancy::run(a),
         Command::Preprocess(a) => cli::preprocess::run(a),

@@ -2,4 +2,4 @@
 //! Table II) and planning (Table I).
 
 pub mod occupancy;
-// pub mod planning; (wired when the refiner lands)
+pub mod planning;

@@ -1,0 +1,107 @@
+// Shared structs and helpers of the refiner kernels (prepended to each kernel's source).
+// Keep in sync with src/gpu/layout.rs (structs) and src/refine/cpu/* (helpers of the same names).
+
+const WG_SIZE: u32 = 64u;
+const N_STEPS: u32 = 50u;
+const N_BLOCKS: u32 = 10u;
+const N_CURRENT_CLASSES: u32 = 3u;
+const N_CLASSES: u32 = 4u;
+const N_PRED_FRAMES: u32 = 5u;
+
+// Keep in sync with FrenetParams in src/gpu/layout.rs.
+struct FrenetParams {
+    n_problems: u32,
+    problem_offset: u32,
+    n_stations: u32,
+    n_lateral: u32,
+    station_spacing_m: f32,
+    lateral_spacing_m: f32,
+    grid_size: u32,
+    n_frames: u32,
+    pixels_per_m: f32,
+    sdc_row: f32,
+    sdc_col: f32,
+    epsilon: f32,
+    class_weights: vec4<f32>,
+}
+
+// Keep in sync with GnParams in src/gpu/layout.rs.
+struct GnParams {
+    n_problems: u32,
+    max_iterations: u32,
+    n_stations: u32,
+    n_frames: u32,
+    dt: f32,
+    frame_dt: f32,
+    station_spacing_m: f32,
+    safety_offset_m: f32,
+    w_progress: f32,
+    w_accel: f32,
+    w_jerk: f32,
+    w_lat_accel: f32,
+    w_route: f32,
+    w_red_light: f32,
+    w_safety: f32,
+    w_imitation_s: f32,
+    w_imitation_d: f32,
+    w_reverse: f32,
+    red_light_margin_m: f32,
+    lambda_init: f32,
+    lambda_up: f32,
+    lambda_down: f32,
+    lambda_min: f32,
+    lambda_max: f32,
+    cost_tol_rel: f32,
+    cost_tol_abs: f32,
+    grad_tol: f32,
+    phase: u32,
+}
+
+// Keep in sync with GnProblem in src/gpu/layout.rs.
+struct GnProblem {
+    s0: f32,
+    d0: f32,
+    v0: f32,
+    a0: f32,
+    dd0: f32,
+    v_limit: f32,
+    s_red: f32,
+    ego_front_m: f32,
+    has_red: u32,
+    status: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+// Keep in sync with GnSummary in src/gpu/layout.rs.
+struct GnSummary {
+    costs: array<f32, 10>,
+    initial_cost: f32,
+    iterations: u32,
+    termination: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+// Nearest pixel of an ego-frame point, or -1 outside the grid. Mirrors refine::cpu::pixel_of:
+// floor(v + 0.5), not round(), which rounds ties to even in WGSL.
+fn pixel_of(p: FrenetParams, x: f32, y: f32) -> i32 {
+    let row = floor(p.sdc_row + 0.5 - p.pixels_per_m * x);
+    let col = floor(p.sdc_col + 0.5 - p.pixels_per_m * y);
+    let size = f32(p.grid_size);
+    if (row >= 0.0 && row < size && col >= 0.0 && col < size) {
+        return i32(row) * i32(p.grid_size) + i32(col);
+    }
+    return -1;
+}
+
+// Lateral offset of cell j. Mirrors refine::cpu::frenet_gather::lateral_offset.
+fn lateral_offset(p: FrenetParams, j: u32) -> f32 {
+    return (f32(j) - 0.5 * (f32(p.n_lateral) - 1.0)) * p.lateral_spacing_m;
+}
+
+// NaN or ±inf, tested on the bits so that no fast-math assumption can fold it away.
+fn is_nonfinite(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) == 0x7f800000u;
+}

@@ -1,0 +1,136 @@
+//! `#[repr(C)]` bytemuck mirrors of every WGSL struct of the refiner kernels.
+//!
+//! Keep in sync with `shaders/common.wgsl` (same field order, names and types). The test
+//! `layout_sizes_match_naga` in `tests/gpu_refine.rs` compares each `size_of` here with the
+//! span naga reflects from the WGSL, so drift fails on CPU-only CI too. The CPU twins in
+//! `refine::cpu` take these same structs, so both sides read one definition of the inputs.
+
+use bytemuck::{Pod, Zeroable};
+
+/// Parameters of `frenet_gather` and `occupancy_cost` (a uniform).
+/// Keep in sync with `struct FrenetParams` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct FrenetParams {
+    /// Problems in this dispatch.
+    pub n_problems: u32,
+    /// Index of the dispatch's first problem in the batch (geometry and outputs are indexed
+    /// by `problem_offset + local`, the chunked occupancy and c_ogm buffers by `local`).
+    pub problem_offset: u32,
+    /// Stations S.
+    pub n_stations: u32,
+    /// Lateral cells D.
+    pub n_lateral: u32,
+    /// Station spacing, metres.
+    pub station_spacing_m: f32,
+    /// Lateral spacing, metres.
+    pub lateral_spacing_m: f32,
+    /// Occupancy grid side in pixels (128).
+    pub grid_size: u32,
+    /// Frames F (current + predicted = 6).
+    pub n_frames: u32,
+    /// Pixels per metre (1.6).
+    pub pixels_per_m: f32,
+    /// Row of the SDC (96).
+    pub sdc_row: f32,
+    /// Column of the SDC (64).
+    pub sdc_col: f32,
+    /// ε of s_safe.
+    pub epsilon: f32,
+    /// λ_u for vehicle, pedestrian, cyclist, occluded (WGSL `vec4<f32>`, offset 48).
+    pub class_weights: [f32; 4],
+}
+const _: () = assert!(core::mem::size_of::<FrenetParams>() == 64);
+
+/// Parameters of `gauss_newton` (a uniform). Keep in sync with `struct GnParams` in
+/// `shaders/common.wgsl`; the meaning of each field is documented on
+/// [`crate::refine::RefinerConfig`].
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+#[allow(missing_docs, reason = "fields are documented on RefinerConfig")]
+pub struct GnParams {
+    pub n_problems: u32,
+    pub max_iterations: u32,
+    pub n_stations: u32,
+    pub n_frames: u32,
+    pub dt: f32,
+    pub frame_dt: f32,
+    pub station_spacing_m: f32,
+    /// safety_margin_m + safety_slack_m.
+    pub safety_offset_m: f32,
+    pub w_progress: f32,
+    pub w_accel: f32,
+    pub w_jerk: f32,
+    pub w_lat_accel: f32,
+    pub w_route: f32,
+    pub w_red_light: f32,
+    pub w_safety: f32,
+    pub w_imitation_s: f32,
+    pub w_imitation_d: f32,
+    pub w_reverse: f32,
+    pub red_light_margin_m: f32,
+    pub lambda_init: f32,
+    pub lambda_up: f32,
+    pub lambda_down: f32,
+    pub lambda_min: f32,
+    pub lambda_max: f32,
+    pub cost_tol_rel: f32,
+    pub cost_tol_abs: f32,
+    pub grad_tol: f32,
+    /// Phase of the `gauss_newton` dispatch: 0 init, 1 one iteration, 2 finish (set by the host
+    /// kernel; ignored by the CPU twin, which loops).
+    pub phase: u32,
+}
+const _: () = assert!(core::mem::size_of::<GnParams>() == 112);
+
+/// One Gauss-Newton problem: the ego's Frenet state and the scalars of the costs.
+/// Keep in sync with `struct GnProblem` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct GnProblem {
+    /// Ego station s_0 (usually 0: stations start at the ego's projection), metres.
+    pub s0: f32,
+    /// Ego lateral offset d_0, metres (left positive).
+    pub d0: f32,
+    /// ṡ_{-1}: current speed along the route, m/s.
+    pub v0: f32,
+    /// s̈_{-1}: current acceleration along the route, m/s².
+    pub a0: f32,
+    /// ḋ_{-1}: current lateral speed, m/s.
+    pub dd0: f32,
+    /// Speed limit for the progress residual, m/s.
+    pub v_limit: f32,
+    /// Station of the red light's stop line, metres (read only when `has_red` is 1).
+    pub s_red: f32,
+    /// Distance from the ego's reference point to its front bumper, metres.
+    pub ego_front_m: f32,
+    /// 1 when a red light applies, else 0.
+    pub has_red: u32,
+    /// 0 when the host accepted the inputs; otherwise a [`crate::refine::Termination`] code,
+    /// and the kernel leaves the problem untouched.
+    pub status: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 2],
+}
+const _: () = assert!(core::mem::size_of::<GnProblem>() == 48);
+
+/// Per-problem result of `gauss_newton`. Keep in sync with `struct GnSummary` in
+/// `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct GnSummary {
+    /// ½‖r‖² per residual block at the returned iterate, in [`crate::refine::Block`] order.
+    pub costs: [f32; 10],
+    /// Total cost at the initial iterate.
+    pub initial_cost: f32,
+    /// Iterations in which at least one of the two subsystems was still being solved.
+    pub iterations: u32,
+    /// [`crate::refine::Termination`] code.
+    pub termination: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(core::mem::size_of::<GnSummary>() == 64);
+
+/// Workgroup size of every refiner kernel; mirrors `const WG_SIZE` in `shaders/common.wgsl`.
+pub const WG_SIZE: u32 = 64;

@@ -1,0 +1,59 @@
+//! WGSL sources of the refiner kernels, each assembled as `common.wgsl` + the kernel's file
+//! (one entry point `main` per kernel). The same strings are parsed and validated by naga in
+//! `tests/gpu_refine.rs`, so a shader error fails on CPU-only CI too.
+
+/// Which kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ShaderId {
+    /// `shaders/frenet_gather.wgsl`.
+    FrenetGather,
+    /// `shaders/occupancy_cost.wgsl`.
+    OccupancyCost,
+    /// `shaders/gauss_newton.wgsl`.
+    GaussNewton,
+}
+
+/// Shared structs and helpers (`shaders/common.wgsl`).
+pub const COMMON: &str = include_str!("../../shaders/common.wgsl");
+/// `common.wgsl` + `frenet_gather.wgsl`.
+pub const FRENET_GATHER: &str = concat!(
+    include_str!("../../shaders/common.wgsl"),
+    include_str!("../../shaders/frenet_gather.wgsl")
+);
+/// `common.wgsl` + `occupancy_cost.wgsl`.
+pub const OCCUPANCY_COST: &str = concat!(
+    include_str!("../../shaders/common.wgsl"),
+    include_str!("../../shaders/occupancy_cost.wgsl")
+);
+/// `common.wgsl` + `gauss_newton.wgsl`.
+pub const GAUSS_NEWTON: &str = concat!(
+    include_str!("../../shaders/common.wgsl"),
+    include_str!("../../shaders/gauss_newton.wgsl")
+);
+
+impl ShaderId {
+    /// Every kernel.
+    pub const ALL: [ShaderId; 3] = [
+        ShaderId::FrenetGather,
+        ShaderId::OccupancyCost,
+        ShaderId::GaussNewton,
+    ];
+
+    /// The assembled WGSL source.
+    pub fn source(self) -> &'static str {
+        match self {
+            ShaderId::FrenetGather => FRENET_GATHER,
+            ShaderId::OccupancyCost => OCCUPANCY_COST,
+            ShaderId::GaussNewton => GAUSS_NEWTON,
+        }
+    }
+
+    /// Pipeline label, `opgp.<name>`.
+    pub fn label(self) -> &'static str {
+        match self {
+            ShaderId::FrenetGather => "opgp.frenet_gather",
+            ShaderId::OccupancyCost => "opgp.occupancy_cost",
+            ShaderId::GaussNewton => "opgp.gauss_newton",
+        }
+    }
+}

@@ -1,0 +1,429 @@
+//! Planning metrics (the paper's Table I) on one refined plan of 50 steps at 10 Hz.
+//!
+//! Per sample ([`evaluate`]): L2 error at 1/3/5 s and ADE against the ground truth; collision
+//! of the ego box with ground-truth occupancy (at t = 1..5 s) or with ground-truth boxes (every
+//! step); off-route (a plan point more than 5 m from the route); red-light violation (the ego
+//! passes the stop station while the light is red); mean |longitudinal acceleration|, |jerk| and
+//! |lateral acceleration|. Fixes of the released code (OPGP-REFERENCE.md §7.1, §13 #17-19):
+//! errors are per sample (not a min over the batch); the red-light check projects the plan onto
+//! the route and compares with the stop station (DIPP logic); comfort uses the plan's own
+//! heading channel. Lateral acceleration is the acceleration vector (second difference of the
+//! positions) projected on the plan's normal, which includes the centripetal part v²κ; the
+//! released formula (displacement heading) gives 0 by construction.
+//!
+//! [`PlanningAccumulator`] sums samples and is mergeable, so sharded evaluation gives the same
+//! numbers as one run. Off-route and red-light rates are reported both plainly and relative to
+//! the ground truth as the paper does: #(plan violates ∧ GT does not) / #(GT does not).
+
+use serde::{Deserialize, Serialize};
+
+/// Plan steps.
+pub const STEPS: usize = 50;
+/// Step, seconds.
+pub const DT: f32 = 0.1;
+/// Off-route threshold, metres (code and paper).
+pub const OFF_ROUTE_M: f32 = 5.0;
+
+/// An oriented box: centre, heading, length (along heading) and width.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Box2 {
+    /// Centre x, metres (ego frame).
+    pub x: f32,
+    /// Centre y, metres.
+    pub y: f32,
+    /// Heading, radians.
+    pub heading: f32,
+    /// Length, metres.
+    pub length: f32,
+    /// Width, metres.
+    pub width: f32,
+}
+
+impl Box2 {
+    fn corners(&self) -> [[f32; 2]; 4] {
+        let (c, s) = (self.heading.cos(), self.heading.sin());
+        let (l, w) = (0.5 * self.length, 0.5 * self.width);
+        [[l, w], [-l, w], [-l, -w], [l, -w]]
+            .map(|[a, b]| [self.x + a * c - b * s, self.y + a * s + b * c])
+    }
+
+    /// Whether the two boxes overlap (separating-axis test; touching counts as overlap).
+    pub fn overlaps(&self, other: &Box2) -> bool {
+        let (ca, cb) = (self.corners(), other.corners());
+        for h in [self.heading, other.heading] {
+            for axis in [[h.cos(), h.sin()], [-h.sin(), h.cos()]] {
+                let proj = |c: &[[f32; 2]; 4]| {
+                    c.iter()
+                        .map(|p| p[0] * axis[0] + p[1] * axis[1])
+                        .fold((f32::MAX, f32::MIN), |(lo, hi), v| (lo.min(v), hi.max(v)))
+                };
+                let (a, b) = (proj(&ca), proj(&cb));
+                if a.1 < b.0 || b.1 < a.0 {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// Whether the point lies inside (or on) the box.
+    pub fn contains(&self, p: [f32; 2]) -> bool {
+        let (c, s) = (self.heading.cos(), self.heading.sin());
+        let (dx, dy) = (p[0] - self.x, p[1] - self.y);
+        (dx * c + dy * s).abs() <= 0.5 * self.length && (-dx * s + dy * c).abs() <= 0.5 * self.width
+    }
+}
+
+/// Ground-truth occupancy on the network's grid: `[5][128][128]` at t = 1..5 s (row =
+/// 96 − round(1.6x), col = 64 − round(1.6y)), all classes summed and the ego masked out.
+#[derive(Clone, Copy, Debug)]
+pub struct GtOccupancy<'a> {
+    /// The grid values; a cell counts as occupied above 0.5.
+    pub grid: &'a [f32],
+    /// Collision when more than this many occupied cells lie under the ego box (code: 3).
+    pub min_cells: usize,
+}
+
+/// One sample to evaluate.
+#[derive(Clone, Copy, Debug)]
+pub struct PlanningSample<'a> {
+    /// The plan: (x, y, heading) at t = 0.1..5.0 s, ego frame.
+    pub plan: &'a [[f32; 3]; STEPS],
+    /// Ground-truth future (x, y, heading).
+    pub gt: &'a [[f32; 3]; STEPS],
+    /// Which ground-truth steps are valid.
+    pub gt_valid: &'a [bool; STEPS],
+    /// Reference route polyline (ego frame).
+    pub route: &'a [[f32; 2]],
+    /// Stop-line arc length along the route from the ego's projection, if a red light applies.
+    pub red_light_station_m: Option<f32>,
+    /// Ego length and width, metres.
+    pub ego_size_m: [f32; 2],
+    /// Ground-truth occupancy, if available.
+    pub gt_occupancy: Option<GtOccupancy<'a>>,
+    /// Ground-truth boxes of other agents per step, if available.
+    pub gt_boxes: Option<&'a [Vec<Box2>]>,
+}
+
+/// Metrics of one sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlanningMetrics {
+    /// L2 error at 1, 3, 5 s (NaN where the ground truth is invalid).
+    pub l2_m: [f32; 3],
+    /// Mean L2 error over valid steps (NaN if none).
+    pub ade_m: f32,
+    /// The ego box hits ground-truth occupancy or a box.
+    pub collision: bool,
+    /// Some plan point is more than 5 m from the route.
+    pub off_route: bool,
+    /// The ground truth itself is off route (for the relative rate).
+    pub gt_off_route: bool,
+    /// The plan passes a red light's stop station.
+    pub red_light: bool,
+    /// The ground truth passes it (for the relative rate).
+    pub gt_red_light: bool,
+    /// Mean |longitudinal acceleration|, m/s².
+    pub accel: f32,
+    /// Mean |longitudinal jerk|, m/s³.
+    pub jerk: f32,
+    /// Mean |lateral acceleration|, m/s².
+    pub lat_accel: f32,
+}
+
+/// L2 errors at steps 9, 29, 49 and the ADE over valid steps.
+pub fn displacement_errors(
+    plan: &[[f32; 3]; STEPS],
+    gt: &[[f32; 3]; STEPS],
+    valid: &[bool; STEPS],
+) -> ([f32; 3], f32) {
+    let err = |k: usize| ((plan[k][0] - gt[k][0]).powi(2) + (plan[k][1] - gt[k][1]).powi(2)).sqrt();
+    let l2 = [9, 29, 49].map(|k| if valid[k] { err(k) } else { f32::NAN });
+    let (sum, n) = (0..STEPS)
+        .filter(|&k| valid[k])
+        .fold((0.0, 0usize), |(s, n), k| (s + err(k), n + 1));
+    (l2, if n > 0 { sum / n as f32 } else { f32::NAN })
+}
+
+/// Distance from `p` to the polyline (∞ for an empty one).
+pub fn distance_to_polyline(p: [f32; 2], line: &[[f32; 2]]) -> f32 {
+    if line.len() == 1 {
+        return ((p[0] - line[0][0]).powi(2) + (p[1] - line[0][1]).powi(2)).sqrt();
+    }
+    line.windows(2)
+        .map(|w| {
+            let (a, b) = (w[0], w[1]);
+            let v = [b[0] - a[0], b[1] - a[1]];
+            let len2 = (v[0] * v[0] + v[1] * v[1]).max(1e-12);
+            let t = (((p[0] - a[0]) * v[0] + (p[1] - a[1]) * v[1]) / len2).clamp(0.0, 1.0);
+            ((p[0] - a[0] - t * v[0]).powi(2) + (p[1] - a[1] - t * v[1]).powi(2)).sqrt()
+        })
+        .fold(f32::INFINITY, f32::min)
+}
+
+/// Whether any point is more than [`OFF_ROUTE_M`] from the route.
+pub fn off_route(plan: &[[f32; 3]; STEPS], route: &[[f32; 2]]) -> bool {
+    plan.iter()
+        .any(|p| distance_to_polyline([p[0], p[1]], route) > OFF_ROUTE_M)
+}
+
+/// Arc length along the route of the nearest route point to `p`, measured from the
+/// projection of the origin (the ego at t = 0).
+pub fn station_along(route: &[[f32; 2]], p: [f32; 2]) -> f32 {
+    let mut cum = 0.0;
+    let mut best = (f32::INFINITY, 0.0);
+    let mut origin = (f32::INFINITY, 0.0);
+    for w in route.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        let v = [b[0] - a[0], b[1] - a[1]];
+        let len = (v[0] * v[0] + v[1] * v[1]).sqrt().max(1e-9);
+        for (q, slot) in [(p, &mut best), ([0.0, 0.0], &mut origin)] {
+            let t = (((q[0] - a[0]) * v[0] + (q[1] - a[1]) * v[1]) / (len * len)).clamp(0.0, 1.0);
+            let d = (q[0] - a[0] - t * v[0]).powi(2) + (q[1] - a[1] - t * v[1]).powi(2);
+            if d < slot.0 {
+                *slot = (d, cum + t * len);
+            }
+        }
+        cum += len;
+    }
+    best.1 - origin.1
+}
+
+/// Whether the trajectory's reference point passes the stop station (DIPP's logic).
+pub fn red_light_violation(
+    traj: &[[f32; 3]; STEPS],
+    route: &[[f32; 2]],
+    station: Option<f32>,
+) -> bool {
+    station.is_some_and(|s| traj.iter().any(|p| station_along(route, [p[0], p[1]]) > s))
+}
+
+/// Mean |a_lon|, |jerk_lon|, |a_lat| with the acceleration vector (second differences of the
+/// positions, the ego at the origin at t = 0 and at rest relative to the first step)
+/// projected on the plan's heading.
+pub fn comfort(plan: &[[f32; 3]; STEPS]) -> (f32, f32, f32) {
+    let pos = |k: usize| [plan[k][0], plan[k][1]];
+    // Velocities between consecutive plan points (49 of them, as the code does).
+    let v: Vec<[f32; 2]> = (1..STEPS)
+        .map(|k| {
+            [
+                (pos(k)[0] - pos(k - 1)[0]) / DT,
+                (pos(k)[1] - pos(k - 1)[1]) / DT,
+            ]
+        })
+        .collect();
+    let mut a_lon = Vec::with_capacity(STEPS);
+    let mut a_lat = Vec::with_capacity(STEPS);
+    for k in 1..v.len() {
+        let a = [(v[k][0] - v[k - 1][0]) / DT, (v[k][1] - v[k - 1][1]) / DT];
+        let h = plan[k][2];
+        a_lon.push(a[0] * h.cos() + a[1] * h.sin());
+        a_lat.push(-a[0] * h.sin() + a[1] * h.cos());
+    }
+    let mean_abs = |x: &[f32]| {
+        if x.is_empty() {
+            0.0
+        } else {
+            x.iter().map(|v| v.abs()).sum::<f32>() / x.len() as f32
+        }
+    };
+    let jerk: Vec<f32> = a_lon.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
+    (mean_abs(&a_lon), mean_abs(&jerk), mean_abs(&a_lat))
+}
+
+/// Whether more than `occ.min_cells` occupied cells lie under the ego box at any of the five
+/// full seconds (plan steps 9, 19, 29, 39, 49).
+pub fn collides_with_occupancy(
+    plan: &[[f32; 3]; STEPS],
+    size: [f32; 2],
+    occ: &GtOccupancy<'_>,
+) -> bool {
+    (0..5).any(|f| {
+        let p = plan[10 * f + 9];
+        let ego = Box2 {
+            x: p[0],
+            y: p[1],
+            heading: p[2],
+            length: size[0],
+            width: size[1],
+        };
+        let plane = &occ.grid[f * 128 * 128..(f + 1) * 128 * 128];
+        let r = 0.5 * size[0].hypot(size[1]) * 1.6 + 1.0;
+        let (row_c, col_c) = (96.0 - 1.6 * p[0], 64.0 - 1.6 * p[1]);
+        let mut count = 0;
+        let lo = |c: f32| (c - r).floor().max(0.0) as usize;
+        let hi = |c: f32| ((c + r).ceil().max(0.0) as usize).min(127);
+        for row in lo(row_c)..=hi(row_c) {
+            for col in lo(col_c)..=hi(col_c) {
+                // Pixel centre in the ego frame.
+                let c = [(96.0 - row as f32) / 1.6, (64.0 - col as f32) / 1.6];
+                if plane[row * 128 + col] > 0.5 && ego.contains(c) {
+                    count += 1;
+                }
+            }
+        }
+        count > occ.min_cells
+    })
+}
+
+/// Whether the ego box overlaps any ground-truth box at the same step.
+pub fn collides_with_boxes(plan: &[[f32; 3]; STEPS], size: [f32; 2], boxes: &[Vec<Box2>]) -> bool {
+    plan.iter().zip(boxes).any(|(p, others)| {
+        let ego = Box2 {
+            x: p[0],
+            y: p[1],
+            heading: p[2],
+            length: size[0],
+            width: size[1],
+        };
+        others.iter().any(|o| ego.overlaps(o))
+    })
+}
+
+/// All metrics of one sample.
+pub fn evaluate(s: &PlanningSample<'_>) -> PlanningMetrics {
+    let (l2_m, ade_m) = displacement_errors(s.plan, s.gt, s.gt_valid);
+    let (accel, jerk, lat_accel) = comfort(s.plan);
+    let collision = s
+        .gt_occupancy
+        .is_some_and(|o| collides_with_occupancy(s.plan, s.ego_size_m, &o))
+        || s.gt_boxes
+            .is_some_and(|b| collides_with_boxes(s.plan, s.ego_size_m, b));
+    PlanningMetrics {
+        l2_m,
+        ade_m,
+        collision,
+        off_route: off_route(s.plan, s.route),
+        gt_off_route: off_route(s.gt, s.route),
+        red_light: red_light_violation(s.plan, s.route, s.red_light_station_m),
+        gt_red_light: red_light_violation(s.gt, s.route, s.red_light_station_m),
+        accel,
+        jerk,
+        lat_accel,
+    }
+}
+
+/// Mergeable sums of [`PlanningMetrics`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlanningAccumulator {
+    /// Samples added.
+    pub n: u64,
+    /// Sums and counts of the L2 errors at 1/3/5 s (NaN skipped).
+    pub l2_sum: [f64; 3],
+    /// Valid counts of `l2_sum`.
+    pub l2_n: [u64; 3],
+    /// Sum and count of ADE.
+    pub ade_sum: f64,
+    /// Valid count of `ade_sum`.
+    pub ade_n: u64,
+    /// Collisions.
+    pub collisions: u64,
+    /// Plans off route.
+    pub off_route: u64,
+    /// Plans off route whose ground truth is on route.
+    pub off_route_gt_ok: u64,
+    /// Ground truths on route.
+    pub gt_on_route: u64,
+    /// Red-light violations.
+    pub red_light: u64,
+    /// Violations whose ground truth does not violate.
+    pub red_light_gt_ok: u64,
+    /// Ground truths without a violation.
+    pub gt_no_red_light: u64,
+    /// Sums of the comfort metrics.
+    pub comfort_sum: [f64; 3],
+}
+
+/// Final numbers of an accumulator.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlanningReport {
+    /// Samples.
+    pub n: u64,
+    /// Mean L2 at 1/3/5 s.
+    pub l2_m: [f64; 3],
+    /// Mean ADE.
+    pub ade_m: f64,
+    /// Collision rate.
+    pub collision_rate: f64,
+    /// Off-route rate.
+    pub off_route_rate: f64,
+    /// Off-route rate relative to the ground truth (paper).
+    pub off_route_rate_vs_gt: f64,
+    /// Red-light violation rate.
+    pub red_light_rate: f64,
+    /// Red-light rate relative to the ground truth (paper).
+    pub red_light_rate_vs_gt: f64,
+    /// Mean |acc|, |jerk|, |lat acc|.
+    pub accel: f64,
+    /// Mean |jerk|.
+    pub jerk: f64,
+    /// Mean |lateral acc|.
+    pub lat_accel: f64,
+}
+
+impl PlanningAccumulator {
+    /// Adds one sample.
+    pub fn add(&mut self, m: &PlanningMetrics) {
+        self.n += 1;
+        for i in 0..3 {
+            if m.l2_m[i].is_finite() {
+                self.l2_sum[i] += f64::from(m.l2_m[i]);
+                self.l2_n[i] += 1;
+            }
+        }
+        if m.ade_m.is_finite() {
+            self.ade_sum += f64::from(m.ade_m);
+            self.ade_n += 1;
+        }
+        self.collisions += u64::from(m.collision);
+        self.off_route += u64::from(m.off_route);
+        self.gt_on_route += u64::from(!m.gt_off_route);
+        self.off_route_gt_ok += u64::from(m.off_route && !m.gt_off_route);
+        self.red_light += u64::from(m.red_light);
+        self.gt_no_red_light += u64::from(!m.gt_red_light);
+        self.red_light_gt_ok += u64::from(m.red_light && !m.gt_red_light);
+        for (s, v) in self
+            .comfort_sum
+            .iter_mut()
+            .zip([m.accel, m.jerk, m.lat_accel])
+        {
+            *s += f64::from(v);
+        }
+    }
+
+    /// Adds another accumulator (shards).
+    pub fn merge(&mut self, o: &PlanningAccumulator) {
+        self.n += o.n;
+        for i in 0..3 {
+            self.l2_sum[i] += o.l2_sum[i];
+            self.l2_n[i] += o.l2_n[i];
+            self.comfort_sum[i] += o.comfort_sum[i];
+        }
+        self.ade_sum += o.ade_sum;
+        self.ade_n += o.ade_n;
+        self.collisions += o.collisions;
+        self.off_route += o.off_route;
+        self.off_route_gt_ok += o.off_route_gt_ok;
+        self.gt_on_route += o.gt_on_route;
+        self.red_light += o.red_light;
+        self.red_light_gt_ok += o.red_light_gt_ok;
+        self.gt_no_red_light += o.gt_no_red_light;
+    }
+
+    /// Means and rates (0 where a denominator is 0).
+    pub fn report(&self) -> PlanningReport {
+        let div = |a: f64, b: u64| if b == 0 { 0.0 } else { a / b as f64 };
+        PlanningReport {
+            n: self.n,
+            l2_m: [0, 1, 2].map(|i| div(self.l2_sum[i], self.l2_n[i])),
+            ade_m: div(self.ade_sum, self.ade_n),
+            collision_rate: div(self.collisions as f64, self.n),
+            off_route_rate: div(self.off_route as f64, self.n),
+            off_route_rate_vs_gt: div(self.off_route_gt_ok as f64, self.gt_on_route),
+            red_light_rate: div(self.red_light as f64, self.n),
+            red_light_rate_vs_gt: div(self.red_light_gt_ok as f64, self.gt_no_red_light),
+            accel: div(self.comfort_sum[0], self.n),
+            jerk: div(self.comfort_sum[1], self.n),
+            lat_accel: div(self.comfort_sum[2], self.n),
+        }
+    }
+}

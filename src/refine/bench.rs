@@ -1,0 +1,271 @@
+//! `opgp bench refine`: a deterministic synthetic batch and the throughput measurement behind
+//! the CLI (`--batch N --iters K [--device cpu|gpu] [--json]`).
+//!
+//! The synthetic scenes are curved routes (|κ| ≤ 0.01 1/m) with a network plan that drives
+//! through them at a constant acceleration, about half of them with a vehicle ahead in the
+//! corridor (static or slower, in every occupancy frame), some with a pedestrian crossing and
+//! some with a red light, so all cost blocks are exercised.
+
+use std::time::Instant;
+
+use crate::gpu::GpuContext;
+use crate::refine::batch::RefineTimings;
+use crate::refine::{
+    CURRENT_LEN, GRID_PIXELS, N_PRED_FRAMES, N_STEPS, OCCUPANCY_LEN, RefineBatch, RefineError,
+    RefineProblem, Refiner, RefinerConfig, Termination,
+};
+
+/// What to measure.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchOptions {
+    /// Problems per batch, B.
+    pub batch: usize,
+    /// Gauss-Newton iterations at most.
+    pub iters: u32,
+    /// Seed of the synthetic batch.
+    pub seed: u64,
+    /// Timed repetitions after one warm-up; the median is reported.
+    pub repeats: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            batch: 1024,
+            iters: 50,
+            seed: 7,
+            repeats: 3,
+        }
+    }
+}
+
+/// What `opgp bench refine --json` prints (one object).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct BenchReport {
+    /// `cpu` or `gpu`.
+    pub device: String,
+    /// Adapter name on the GPU path.
+    pub adapter: Option<String>,
+    /// B.
+    pub batch: usize,
+    /// Iteration limit.
+    pub iters: u32,
+    /// Refined plans per second: B / median seconds per batch.
+    pub plans_per_s: f64,
+    /// Median seconds per batch.
+    pub seconds_per_batch: f64,
+    /// Seconds of every timed repetition.
+    pub runs_s: Vec<f64>,
+    /// Timing split of the median repetition.
+    pub timings: RefineTimings,
+    /// Mean Gauss-Newton iterations used per problem.
+    pub mean_iterations: f64,
+    /// Problems that converged before the limit.
+    pub converged: usize,
+    /// Problems that hit the limit.
+    pub max_iterations: usize,
+    /// Problems rejected for non-finite input (0 for the synthetic batch).
+    pub rejected: usize,
+    /// Mean total cost before and after refinement.
+    pub mean_initial_cost: f64,
+    /// Mean total cost after refinement.
+    pub mean_final_cost: f64,
+}
+
+/// splitmix64: a tiny deterministic generator, so the batch is the same everywhere.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [lo, hi).
+    fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * ((self.next() >> 40) as f32 / (1u64 << 24) as f32)
+    }
+    fn chance(&mut self, p: f32) -> bool {
+        self.uniform(0.0, 1.0) < p
+    }
+}
+
+/// Point and heading at arc length `l` of a circular arc of curvature `k` from the origin.
+fn arc(k: f32, l: f32) -> ([f32; 2], f32) {
+    if k.abs() < 1e-6 {
+        ([l, 0.0], 0.0)
+    } else {
+        ([(k * l).sin() / k, (1.0 - (k * l).cos()) / k], k * l)
+    }
+}
+
+/// Ego-frame point at Frenet (s, d) of the arc.
+fn arc_point(k: f32, s: f32, d: f32) -> [f32; 2] {
+    let (p, h) = arc(k, s);
+    [p[0] - d * h.sin(), p[1] + d * h.cos()]
+}
+
+/// Sets the pixels of a box (centre at Frenet (s, d) on the arc, `len` x `wid` metres) to `p`
+/// in one 128 x 128 plane.
+fn paint_box(plane: &mut [f32], k: f32, s: f32, d: f32, len: f32, wid: f32, p: f32) {
+    let steps_l = (len * 4.0) as i32;
+    let steps_w = (wid * 4.0) as i32;
+    for a in 0..=steps_l {
+        for b in 0..=steps_w {
+            let q = arc_point(
+                k,
+                s - 0.5 * len + a as f32 * 0.25,
+                d - 0.5 * wid + b as f32 * 0.25,
+            );
+            let row = (96.5 - 1.6 * q[0]).floor();
+            let col = (64.5 - 1.6 * q[1]).floor();
+            if (0.0..128.0).contains(&row) && (0.0..128.0).contains(&col) {
+                plane[row as usize * 128 + col as usize] = p;
+            }
+        }
+    }
+}
+
+/// A deterministic synthetic batch of `n` problems.
+pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
+    let mut rng = Rng(seed ^ 0x5EED_0F0B_1E55_0001);
+    let mut batch = RefineBatch {
+        problems: Vec::with_capacity(n),
+        occupancy: vec![0.0; n * OCCUPANCY_LEN],
+        current_occupancy: vec![0.0; n * CURRENT_LEN],
+    };
+    for b in 0..n {
+        let k = rng.uniform(-0.01, 0.01);
+        let d_ego = rng.uniform(-0.3, 0.3);
+        // The route is the arc shifted so that the ego sits d_ego left of it.
+        let route: Vec<[f32; 2]> = (-5..=115).map(|i| arc_point(k, i as f32, -d_ego)).collect();
+        let v = rng.uniform(3.0, 15.0);
+        let a = rng.uniform(-1.0, 1.0);
+        let mut plan = [[0.0f32; 3]; N_STEPS];
+        for (i, row) in plan.iter_mut().enumerate() {
+            let t = (i + 1) as f32 * 0.1;
+            let s = (v * t + 0.5 * a * t * t).max(0.0);
+            let dd = d_ego * (-t).exp();
+            let p = arc_point(k, s, dd - d_ego);
+            *row = [p[0], p[1], k * s];
+        }
+        let occ = &mut batch.occupancy[b * OCCUPANCY_LEN..(b + 1) * OCCUPANCY_LEN];
+        let cur = &mut batch.current_occupancy[b * CURRENT_LEN..(b + 1) * CURRENT_LEN];
+        if rng.chance(0.5) {
+            // A vehicle ahead in the corridor, static or slower than the ego.
+            let s_obs = rng.uniform(15.0, 45.0);
+            let v_obs = if rng.chance(0.5) {
+                0.0
+            } else {
+                rng.uniform(0.0, 0.6 * v)
+            };
+            let prob = rng.uniform(0.6, 1.0);
+            paint_box(&mut cur[..GRID_PIXELS], k, s_obs, -d_ego, 4.5, 2.0, 1.0);
+            for f in 0..N_PRED_FRAMES {
+                let plane = &mut occ[f * GRID_PIXELS..(f + 1) * GRID_PIXELS];
+                paint_box(
+                    plane,
+                    k,
+                    s_obs + v_obs * (f + 1) as f32,
+                    -d_ego,
+                    4.5,
+                    2.0,
+                    prob,
+                );
+            }
+        }
+        if rng.chance(0.2) {
+            // A pedestrian crossing the route from the right.
+            let s_ped = rng.uniform(20.0, 50.0);
+            for f in 0..N_PRED_FRAMES {
+                let plane = &mut occ
+                    [(N_PRED_FRAMES + f) * GRID_PIXELS..(N_PRED_FRAMES + f + 1) * GRID_PIXELS];
+                paint_box(
+                    plane,
+                    k,
+                    s_ped,
+                    -4.0 + 1.2 * (f + 1) as f32 - d_ego,
+                    0.8,
+                    0.8,
+                    0.7,
+                );
+            }
+        }
+        let red_light_station_m = if rng.chance(0.3) {
+            Some(rng.uniform(20.0, 60.0))
+        } else {
+            None
+        };
+        batch.problems.push(RefineProblem {
+            route,
+            plan,
+            speed_mps: v,
+            accel_mps2: a,
+            speed_limit_mps: rng.uniform(10.0, 20.0),
+            red_light_station_m,
+            ego_length_m: 4.8,
+        });
+    }
+    batch
+}
+
+/// Builds the synthetic batch, refines it once to warm up and `repeats` more times, and
+/// reports the median throughput. Runs on `gpu` when given, else on the CPU twins.
+pub fn bench_refine(
+    opts: &BenchOptions,
+    gpu: Option<&GpuContext>,
+) -> Result<BenchReport, RefineError> {
+    let config = RefinerConfig {
+        max_iterations: opts.iters,
+        ..RefinerConfig::default()
+    };
+    let refiner = Refiner::new(config, gpu)?;
+    let batch = synthetic_batch(opts.batch, opts.seed);
+    let mut last = refiner.refine(&batch)?;
+    let mut runs = Vec::with_capacity(opts.repeats.max(1));
+    let mut splits = Vec::with_capacity(opts.repeats.max(1));
+    for _ in 0..opts.repeats.max(1) {
+        let t = Instant::now();
+        last = refiner.refine(&batch)?;
+        runs.push(t.elapsed().as_secs_f64());
+        splits.push(last.timings);
+    }
+    let mut order: Vec<usize> = (0..runs.len()).collect();
+    order.sort_by(|&a, &b| runs[a].total_cmp(&runs[b]));
+    let median = order[order.len() / 2];
+    let secs = runs[median];
+    let count = |t: Termination| last.plans.iter().filter(|p| p.termination == t).count();
+    let n = last.plans.len().max(1) as f64;
+    Ok(BenchReport {
+        device: if gpu.is_some() { "gpu" } else { "cpu" }.to_string(),
+        adapter: gpu.map(|g| g.info.name.clone()),
+        batch: opts.batch,
+        iters: opts.iters,
+        plans_per_s: opts.batch as f64 / secs.max(1e-12),
+        seconds_per_batch: secs,
+        runs_s: runs,
+        timings: splits[median],
+        mean_iterations: last
+            .plans
+            .iter()
+            .map(|p| f64::from(p.iterations))
+            .sum::<f64>()
+            / n,
+        converged: count(Termination::Converged),
+        max_iterations: count(Termination::MaxIterations),
+        rejected: count(Termination::NonFiniteInput),
+        mean_initial_cost: last
+            .plans
+            .iter()
+            .map(|p| f64::from(p.initial_cost))
+            .sum::<f64>()
+            / n,
+        mean_final_cost: last
+            .plans
+            .iter()
+            .map(|p| f64::from(p.total_cost()))
+            .sum::<f64>()
+            / n,
+    })
+}

@@ -1,0 +1,277 @@
+//! [`RefinerConfig`]: every number of the stage-2 refiner, with its default and where it comes
+//! from (paper, released code, or this project, with the reason when we differ).
+//!
+//! The GPU kernels receive these values through [`crate::gpu::layout::FrenetParams`] and
+//! [`crate::gpu::layout::GnParams`]; [`RefinerConfig::frenet_params`] and
+//! [`RefinerConfig::gn_params`] are the only places that copy them over.
+
+use serde::{Deserialize, Serialize};
+
+use crate::gpu::layout::{FrenetParams, GnParams};
+use crate::refine::{N_FRAMES, N_PRED_FRAMES, RefineError};
+
+/// Configuration of the occupancy-guided Frenet refiner (TOML/JSON via serde; missing fields
+/// take the defaults below).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RefinerConfig {
+    /// Stations along the reference route, S. Default 1000 (paper). The released code uses
+    /// 1200 points of which 200 lie behind the ego; only stations ahead matter for the costs.
+    pub n_stations: u32,
+    /// Station spacing in metres. Default 0.1 (paper and code: cubic spline sampled every 0.1 m).
+    pub station_spacing_m: f32,
+    /// Lateral cells of the Frenet grid, D. Default 20 (paper; the code uses 60).
+    pub n_lateral: u32,
+    /// Lateral cell spacing in metres. Default 0.1 (DESIGN.md), so the 20 cells span ±0.95 m:
+    /// the corridor swept by the ego body. The code uses 60 cells at 0.3125 m (±9.2 m).
+    pub lateral_spacing_m: f32,
+    /// Class weights λ_u for (vehicle, pedestrian, cyclist, occluded) in
+    /// c_ogm = Σ_u λ_u Ô^u. Default (1, 3, 3, 1). The code weights pedestrians and cyclists by 10
+    /// and then clamps the sum to 1, i.e. any vulnerable-road-user probability above 0.1 counts
+    /// as fully occupied; without the clamp (DESIGN.md) a factor 3 keeps the same ordering while
+    /// leaving the mass proportional to probability. The current observed frame has no occluded
+    /// class, so λ_3 applies to predicted frames only.
+    pub class_weights: [f32; 4],
+    /// ε: s_safe is the first station whose column mass C(i) exceeds it. Default 1.0. One
+    /// 0.625 m pixel spans about six 0.1 m lateral cells, so this is one pixel at probability
+    /// ≈ 0.17, or a sixth of the corridor at probability 1. (The code thresholds cells at 0.3.)
+    pub epsilon: f32,
+    /// Gap the ego front keeps to the first occupied station, metres. Default 1.0 (ours: the
+    /// paper has none; the code uses a 5 m radius around the ego centre).
+    pub safety_margin_m: f32,
+    /// Extra distance added to the margin inside the cost, metres. Default 0.3. The safety cost
+    /// is soft and the station grid quantises the obstacle's edge to one station, so the hinge
+    /// starts this much earlier for the promised gap (`safety_margin_m`) to hold.
+    pub safety_slack_m: f32,
+    /// Gap the ego front keeps to a red light's stop line, metres. Default 1.0 (the code stops
+    /// the ego *centre* 3 m before the line, which leaves the bumper ≈ 0.6 m past it).
+    pub red_light_margin_m: f32,
+    /// Time between occupancy frames, seconds. Default 1.0 (paper: frames at t = 0..5 s).
+    pub frame_dt_s: f32,
+    /// Plan step, seconds. Default 0.1 (paper).
+    pub dt_s: f32,
+    /// Weight of the progress residual ṡ − v_limit. Default 0.2 (paper has the term, the code
+    /// none; small, so that imitation and safety dominate).
+    pub w_progress: f32,
+    /// Weight of the longitudinal acceleration residual s̈. Default 0.2 (paper; code has none).
+    pub w_accel: f32,
+    /// Weight of the longitudinal jerk residual s⃛. Default 0.05 (paper; code has none).
+    pub w_jerk: f32,
+    /// Weight of the lateral acceleration residual d̈. Default 0.5 (paper; code has none).
+    pub w_lat_accel: f32,
+    /// Weight of the route residual d (stay on the reference line). Default 0.3 (paper).
+    pub w_route: f32,
+    /// Weight of the red-light residual. Default 10 (code).
+    pub w_red_light: f32,
+    /// Weight of the occupancy-safety residual. Default 10 (code).
+    pub w_safety: f32,
+    /// Weight of imitation of the network plan along the route, s_k − ŝ_k. Default 1 (code).
+    pub w_imitation_s: f32,
+    /// Weight of imitation of the network plan across the route, d_k − d̂_k. Default 1 (code).
+    pub w_imitation_d: f32,
+    /// Weight of the no-reverse residual min(ṡ, 0). Default 10. Ours: the code clamps ṡ ≥ 0 in
+    /// some costs and not others (bug 15); a residual keeps the Jacobian honest instead.
+    pub w_reverse: f32,
+    /// Gauss-Newton iterations at most. Default 50 (code).
+    pub max_iterations: u32,
+    /// Initial Marquardt damping λ (H_ii ← H_ii·(1 + λ)). Default 1e-3. The code has no damping
+    /// (step size 0.3 instead); damping with accept/reject makes every accepted step lower the cost.
+    pub lambda_init: f32,
+    /// Factor on λ after a rejected step. Default 10.
+    pub lambda_up: f32,
+    /// Factor on λ after an accepted step. Default 0.3.
+    pub lambda_down: f32,
+    /// Lower bound of λ. Default 1e-7.
+    pub lambda_min: f32,
+    /// λ above this ends the subsystem as converged (no descent left at f32 precision). Default 1e8.
+    pub lambda_max: f32,
+    /// Relative cost decrease below which an accepted step counts as converged. Default 1e-5
+    /// (the code uses an absolute error tolerance of 1e-2 on ½‖r‖²).
+    pub cost_tol_rel: f32,
+    /// Absolute cost decrease below which an accepted step counts as converged. Default 1e-6.
+    pub cost_tol_abs: f32,
+    /// Infinity norm of Jᵀr below which a subsystem counts as converged. Default 1e-5.
+    pub grad_tol: f32,
+}
+
+impl Default for RefinerConfig {
+    fn default() -> Self {
+        Self {
+            n_stations: 1000,
+            station_spacing_m: 0.1,
+            n_lateral: 20,
+            lateral_spacing_m: 0.1,
+            class_weights: [1.0, 3.0, 3.0, 1.0],
+            epsilon: 1.0,
+            safety_margin_m: 1.0,
+            safety_slack_m: 0.3,
+            red_light_margin_m: 1.0,
+            frame_dt_s: 1.0,
+            dt_s: 0.1,
+            w_progress: 0.2,
+            w_accel: 0.2,
+            w_jerk: 0.05,
+            w_lat_accel: 0.5,
+            w_route: 0.3,
+            w_red_light: 10.0,
+            w_safety: 10.0,
+            w_imitation_s: 1.0,
+            w_imitation_d: 1.0,
+            w_reverse: 10.0,
+            max_iterations: 50,
+            lambda_init: 1e-3,
+            lambda_up: 10.0,
+            lambda_down: 0.3,
+            lambda_min: 1e-7,
+            lambda_max: 1e8,
+            cost_tol_rel: 1e-5,
+            cost_tol_abs: 1e-6,
+            grad_tol: 1e-5,
+        }
+    }
+}
+
+/// Occupancy grid of the network (fixed by the model, so not configurable): 128 x 128 pixels at
+/// 1.6 px/m, SDC at row 96, column 64, x forward = up (decreasing row), y left = decreasing column.
+pub const GRID_SIZE: u32 = 128;
+/// Pixels per metre of the occupancy grid.
+pub const PIXELS_PER_M: f32 = 1.6;
+/// Row of the SDC in the occupancy grid.
+pub const SDC_ROW: f32 = 96.0;
+/// Column of the SDC in the occupancy grid.
+pub const SDC_COL: f32 = 64.0;
+
+impl RefinerConfig {
+    /// Checks every field; returns the first bad one.
+    pub fn validate(&self) -> Result<(), RefineError> {
+        let bad = |field: &'static str, reason: &str| {
+            Err(RefineError::Config {
+                field,
+                reason: reason.to_string(),
+            })
+        };
+        if self.n_stations < 2 || self.n_stations > 100_000 {
+            return bad("n_stations", "must be in 2..=100000");
+        }
+        if self.n_lateral == 0 || self.n_lateral > 1024 {
+            return bad("n_lateral", "must be in 1..=1024");
+        }
+        if self.max_iterations == 0 || self.max_iterations > 10_000 {
+            return bad("max_iterations", "must be in 1..=10000");
+        }
+        let positive = [
+            ("station_spacing_m", self.station_spacing_m),
+            ("lateral_spacing_m", self.lateral_spacing_m),
+            ("frame_dt_s", self.frame_dt_s),
+            ("dt_s", self.dt_s),
+            ("lambda_init", self.lambda_init),
+            ("lambda_min", self.lambda_min),
+            ("lambda_max", self.lambda_max),
+        ];
+        for (field, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, "must be finite and > 0");
+            }
+        }
+        let non_negative = [
+            ("epsilon", self.epsilon),
+            ("safety_margin_m", self.safety_margin_m),
+            ("safety_slack_m", self.safety_slack_m),
+            ("red_light_margin_m", self.red_light_margin_m),
+            ("w_progress", self.w_progress),
+            ("w_accel", self.w_accel),
+            ("w_jerk", self.w_jerk),
+            ("w_lat_accel", self.w_lat_accel),
+            ("w_route", self.w_route),
+            ("w_red_light", self.w_red_light),
+            ("w_safety", self.w_safety),
+            ("w_imitation_s", self.w_imitation_s),
+            ("w_imitation_d", self.w_imitation_d),
+            ("w_reverse", self.w_reverse),
+            ("cost_tol_rel", self.cost_tol_rel),
+            ("cost_tol_abs", self.cost_tol_abs),
+            ("grad_tol", self.grad_tol),
+        ];
+        for (field, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, "must be finite and >= 0");
+            }
+        }
+        if self
+            .class_weights
+            .iter()
+            .any(|w| !(w.is_finite() && *w >= 0.0))
+        {
+            return bad("class_weights", "must be finite and >= 0");
+        }
+        if !(self.lambda_up > 1.0 && self.lambda_up.is_finite()) {
+            return bad("lambda_up", "must be > 1");
+        }
+        if !(self.lambda_down > 0.0 && self.lambda_down < 1.0) {
+            return bad("lambda_down", "must be in (0, 1)");
+        }
+        if self.lambda_min > self.lambda_max {
+            return bad("lambda_min", "must not exceed lambda_max");
+        }
+        if (self.dt_s * crate::refine::N_STEPS as f32)
+            > self.frame_dt_s * N_PRED_FRAMES as f32 + 1e-3
+        {
+            return bad("dt_s", "the plan must not outlast the last occupancy frame");
+        }
+        Ok(())
+    }
+
+    /// Parameters of `frenet_gather` and `occupancy_cost` for `n_problems` problems starting at
+    /// problem `problem_offset` of the batch.
+    pub fn frenet_params(&self, n_problems: u32, problem_offset: u32) -> FrenetParams {
+        FrenetParams {
+            n_problems,
+            problem_offset,
+            n_stations: self.n_stations,
+            n_lateral: self.n_lateral,
+            station_spacing_m: self.station_spacing_m,
+            lateral_spacing_m: self.lateral_spacing_m,
+            grid_size: GRID_SIZE,
+            n_frames: N_FRAMES as u32,
+            pixels_per_m: PIXELS_PER_M,
+            sdc_row: SDC_ROW,
+            sdc_col: SDC_COL,
+            epsilon: self.epsilon,
+            class_weights: self.class_weights,
+        }
+    }
+
+    /// Parameters of `gauss_newton` for `n_problems` problems, at most `max_iterations`.
+    pub fn gn_params(&self, n_problems: u32) -> GnParams {
+        GnParams {
+            n_problems,
+            max_iterations: self.max_iterations,
+            n_stations: self.n_stations,
+            n_frames: N_FRAMES as u32,
+            dt: self.dt_s,
+            frame_dt: self.frame_dt_s,
+            station_spacing_m: self.station_spacing_m,
+            safety_offset_m: self.safety_margin_m + self.safety_slack_m,
+            w_progress: self.w_progress,
+            w_accel: self.w_accel,
+            w_jerk: self.w_jerk,
+            w_lat_accel: self.w_lat_accel,
+            w_route: self.w_route,
+            w_red_light: self.w_red_light,
+            w_safety: self.w_safety,
+            w_imitation_s: self.w_imitation_s,
+            w_imitation_d: self.w_imitation_d,
+            w_reverse: self.w_reverse,
+            red_light_margin_m: self.red_light_margin_m,
+            lambda_init: self.lambda_init,
+            lambda_up: self.lambda_up,
+            lambda_down: self.lambda_down,
+            lambda_min: self.lambda_min,
+            lambda_max: self.lambda_max,
+            cost_tol_rel: self.cost_tol_rel,
+            cost_tol_abs: self.cost_tol_abs,
+            grad_tol: self.grad_tol,
+            phase: 0,
+        }
+    }
+}

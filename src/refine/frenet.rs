@@ -1,0 +1,313 @@
+//! Reference-line geometry: stations, tangents, normals and curvature of the ego's route, and
+//! the Cartesian ↔ Frenet conversions used before and after the optimisation.
+//!
+//! Conventions (ego frame, x forward, y left): station i lies at arc length s_i = i·Δs from the
+//! ego's projection onto the route, so the ego starts at s = 0; the normal n = (−t_y, t_x)
+//! points left, so d > 0 is left of the route (as in the released code). Beyond the route's
+//! ends the line continues straight along the end tangents, so a route shorter than
+//! S·Δs (100 m by default) still gives S stations, and points behind the start project to s < 0.
+
+use crate::refine::N_STEPS;
+
+/// Why a route cannot be turned into a reference line.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrenetError {
+    /// Fewer than two distinct finite points.
+    #[error("route needs at least two distinct finite points, got {0}")]
+    Degenerate(usize),
+}
+
+/// A route resampled at constant arc-length spacing.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReferenceLine {
+    /// Station spacing Δs, metres.
+    pub ds: f32,
+    /// Station positions r_i (ego frame, metres).
+    pub points: Vec<[f32; 2]>,
+    /// Unit tangents t_i.
+    pub tangents: Vec<[f32; 2]>,
+    /// Signed curvature κ_i (1/m, left turn positive).
+    pub curvature: Vec<f32>,
+}
+
+/// A point in Frenet coordinates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrenetPoint {
+    /// Arc length from the ego's projection, metres.
+    pub s: f32,
+    /// Signed lateral offset, metres (left positive).
+    pub d: f32,
+}
+
+fn sub(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
+    [a[0] - b[0], a[1] - b[1]]
+}
+fn dot(a: [f32; 2], b: [f32; 2]) -> f32 {
+    a[0] * b[0] + a[1] * b[1]
+}
+
+impl ReferenceLine {
+    /// Resamples `route` (a polyline in the ego frame) at `ds` metres into `n_stations` stations,
+    /// starting at the projection of `origin` (the ego position) onto the polyline.
+    pub fn from_polyline(
+        route: &[[f32; 2]],
+        origin: [f32; 2],
+        n_stations: usize,
+        ds: f32,
+    ) -> Result<Self, FrenetError> {
+        // Drop non-finite and repeated points: zero-length segments have no direction.
+        let mut pts: Vec<[f32; 2]> = Vec::with_capacity(route.len());
+        for p in route {
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return Err(FrenetError::Degenerate(0));
+            }
+            if pts.last().is_none_or(|q: &[f32; 2]| {
+                let v = sub(*p, *q);
+                dot(v, v) > 1e-12
+            }) {
+                pts.push(*p);
+            }
+        }
+        if pts.len() < 2 || n_stations < 2 || ds.is_nan() || ds <= 0.0 {
+            return Err(FrenetError::Degenerate(pts.len()));
+        }
+        // Cumulative arc length (f64: routes are long and the sums are reused 1000 times).
+        let mut cum = Vec::with_capacity(pts.len());
+        cum.push(0.0f64);
+        for w in pts.windows(2) {
+            let v = sub(w[1], w[0]);
+            cum.push(cum[cum.len() - 1] + f64::from(dot(v, v)).sqrt());
+        }
+        let s_origin = project_polyline(&pts, &cum, origin);
+        let eval = |arc: f64| -> [f32; 2] {
+            // Segment containing `arc` (binary search), the end segments extended straight.
+            let k = cum.partition_point(|&c| c <= arc);
+            let seg = k.saturating_sub(1).min(pts.len() - 2);
+            let len = cum[seg + 1] - cum[seg];
+            let t = (arc - cum[seg]) / len;
+            let a = pts[seg];
+            let b = pts[seg + 1];
+            [
+                (f64::from(a[0]) + t * f64::from(b[0] - a[0])) as f32,
+                (f64::from(a[1]) + t * f64::from(b[1] - a[1])) as f32,
+            ]
+        };
+        let points: Vec<[f32; 2]> = (0..n_stations)
+            .map(|i| eval(s_origin + i as f64 * f64::from(ds)))
+            .collect();
+        // Tangents by central differences of the resampled points (one-sided at the ends),
+        // evaluated half a station either side so the ends are not special.
+        let h = f64::from(ds) * 0.5;
+        let tangents: Vec<[f32; 2]> = (0..n_stations)
+            .map(|i| {
+                let arc = s_origin + i as f64 * f64::from(ds);
+                let v = sub(eval(arc + h), eval(arc - h));
+                let n = dot(v, v).sqrt();
+                if n > 0.0 {
+                    [v[0] / n, v[1] / n]
+                } else {
+                    [1.0, 0.0]
+                }
+            })
+            .collect();
+        let heading: Vec<f32> = tangents.iter().map(|t| t[1].atan2(t[0])).collect();
+        // Curvature from the heading change over ±CURV_WINDOW stations (±0.5 m): a polyline
+        // coarser than Δs has piecewise-constant tangents, and a one-station difference
+        // would see its vertices as spikes.
+        const CURV_WINDOW: usize = 5;
+        let curvature: Vec<f32> = (0..n_stations)
+            .map(|i| {
+                let a = i.saturating_sub(CURV_WINDOW);
+                let b = (i + CURV_WINDOW).min(n_stations - 1);
+                wrap_angle(heading[b] - heading[a]) / ((b - a) as f32 * ds)
+            })
+            .collect();
+        Ok(Self {
+            ds,
+            points,
+            tangents,
+            curvature,
+        })
+    }
+
+    /// Stations S.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Never true (a reference line has at least two stations); for clippy's `len` rule.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Per station (x, y, t_x, t_y): the layout of the `frenet_gather` geometry buffer.
+    pub fn geometry(&self) -> impl Iterator<Item = [f32; 4]> + '_ {
+        self.points
+            .iter()
+            .zip(&self.tangents)
+            .map(|(p, t)| [p[0], p[1], t[0], t[1]])
+    }
+
+    /// Fractional station index of arc length `s` and the two stations around it (clamped).
+    fn locate(&self, s: f32) -> (usize, f32) {
+        let x = s / self.ds;
+        let last = self.len() - 2;
+        let i = if x <= 0.0 {
+            0
+        } else {
+            (x.floor() as usize).min(last)
+        };
+        (i, x - i as f32)
+    }
+
+    /// Position, unit tangent and curvature at arc length `s` (linear between stations,
+    /// straight extrapolation beyond the ends).
+    pub fn frame_at(&self, s: f32) -> ([f32; 2], [f32; 2], f32) {
+        let (i, f) = self.locate(s);
+        let (p0, p1) = (self.points[i], self.points[i + 1]);
+        let p = [p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1])];
+        let fc = f.clamp(0.0, 1.0);
+        let (t0, t1) = (self.tangents[i], self.tangents[i + 1]);
+        let t = [t0[0] + fc * (t1[0] - t0[0]), t0[1] + fc * (t1[1] - t0[1])];
+        let n = dot(t, t).sqrt().max(1e-12);
+        let k = self.curvature[i] + fc * (self.curvature[i + 1] - self.curvature[i]);
+        (p, [t[0] / n, t[1] / n], k)
+    }
+
+    /// Cartesian → Frenet: the nearest point of the station polyline (extended straight beyond
+    /// the ends); d is signed by the left normal.
+    pub fn project(&self, p: [f32; 2]) -> FrenetPoint {
+        // Coarse pass over every COARSE-th station, then the exact segment search around the
+        // best one. Exact unless the route comes back within ~COARSE·Δs of itself.
+        const COARSE: usize = 8;
+        let n = self.len();
+        let mut best_i = 0;
+        let mut best_d = f32::INFINITY;
+        for i in (0..n).step_by(COARSE).chain(std::iter::once(n - 1)) {
+            let e = sub(p, self.points[i]);
+            let d2 = dot(e, e);
+            if d2 < best_d {
+                best_d = d2;
+                best_i = i;
+            }
+        }
+        let lo = best_i.saturating_sub(2 * COARSE);
+        let hi = (best_i + 2 * COARSE).min(n - 1);
+        self.project_range(p, lo, hi)
+    }
+
+    /// Nearest point over segments lo..hi (segment i joins stations i and i + 1).
+    fn project_range(&self, p: [f32; 2], lo: usize, hi: usize) -> FrenetPoint {
+        let n = self.len();
+        let mut best = (f32::INFINITY, 0.0f32, 0.0f32);
+        for i in lo..hi.min(n - 1) {
+            let a = self.points[i];
+            let v = sub(self.points[i + 1], a);
+            let w = sub(p, a);
+            let len2 = dot(v, v).max(1e-12);
+            let mut t = dot(w, v) / len2;
+            if i > 0 {
+                t = t.max(0.0);
+            }
+            if i < n - 2 {
+                t = t.min(1.0);
+            }
+            let q = [a[0] + t * v[0], a[1] + t * v[1]];
+            let e = sub(p, q);
+            let dist2 = dot(e, e);
+            if dist2 < best.0 {
+                let cross = v[0] * w[1] - v[1] * w[0];
+                let d = dist2.sqrt().copysign(cross);
+                best = (dist2, (i as f32 + t) * self.ds, d);
+            }
+        }
+        FrenetPoint {
+            s: best.1,
+            d: best.2,
+        }
+    }
+
+    /// Frenet → Cartesian position r(s) + d·n(s).
+    pub fn to_cartesian(&self, s: f32, d: f32) -> [f32; 2] {
+        let (p, t, _) = self.frame_at(s);
+        [p[0] - d * t[1], p[1] + d * t[0]]
+    }
+
+    /// Frenet state → pose (x, y, heading). Heading = route tangent + atan2(ḋ, ṡ·(1 − κd)):
+    /// the exact kinematic relation, which reduces to the DESIGN.md atan(ḋ/ṡ) on straight routes.
+    /// Below 0.1 m/s the direction is undefined and the route tangent alone is used.
+    pub fn pose(&self, s: f32, d: f32, s_dot: f32, d_dot: f32) -> [f32; 3] {
+        let (p, t, k) = self.frame_at(s);
+        let base = t[1].atan2(t[0]);
+        let along = s_dot * (1.0 - k * d);
+        let rel = if along.hypot(d_dot) < 0.1 {
+            0.0
+        } else {
+            d_dot.atan2(along.max(0.0))
+        };
+        [p[0] - d * t[1], p[1] + d * t[0], wrap_angle(base + rel)]
+    }
+
+    /// Frenet states (s, d, ṡ, ḋ) of the current ego pose: position (0, 0), heading 0 in the ego
+    /// frame, moving at `speed` with acceleration `accel` along its heading. Returns
+    /// (s0, d0, ṡ, ḋ, s̈).
+    pub fn ego_state(&self, speed: f32, accel: f32) -> (f32, f32, f32, f32, f32) {
+        let fp = self.project([0.0, 0.0]);
+        let (_, t, k) = self.frame_at(fp.s);
+        // Ego heading is 0 in its own frame, so the relative angle is −(route heading).
+        let rel = -t[1].atan2(t[0]);
+        let scale = 1.0 / (1.0 - k * fp.d).max(0.1);
+        (
+            fp.s,
+            fp.d,
+            speed * rel.cos() * scale,
+            speed * rel.sin(),
+            accel * rel.cos() * scale,
+        )
+    }
+
+    /// Projects the 50 plan points; returns (ŝ_k, d̂_k).
+    pub fn project_plan(&self, plan: &[[f32; 3]; N_STEPS]) -> [[f32; 2]; N_STEPS] {
+        let mut out = [[0.0; 2]; N_STEPS];
+        for (o, p) in out.iter_mut().zip(plan) {
+            let fp = self.project([p[0], p[1]]);
+            *o = [fp.s, fp.d];
+        }
+        out
+    }
+}
+
+/// Arc length of the nearest point of a polyline with cumulative lengths `cum` (end segments
+/// extended straight).
+fn project_polyline(pts: &[[f32; 2]], cum: &[f64], p: [f32; 2]) -> f64 {
+    let n = pts.len();
+    let mut best = (f32::INFINITY, 0.0f64);
+    for i in 0..n - 1 {
+        let a = pts[i];
+        let v = sub(pts[i + 1], a);
+        let w = sub(p, a);
+        let mut t = dot(w, v) / dot(v, v);
+        if i > 0 {
+            t = t.max(0.0);
+        }
+        if i < n - 2 {
+            t = t.min(1.0);
+        }
+        let e = sub(p, [a[0] + t * v[0], a[1] + t * v[1]]);
+        let dist2 = dot(e, e);
+        if dist2 < best.0 {
+            best = (dist2, cum[i] + f64::from(t) * (cum[i + 1] - cum[i]));
+        }
+    }
+    best.1
+}
+
+/// Wraps an angle to (−π, π].
+pub fn wrap_angle(a: f32) -> f32 {
+    let two_pi = std::f32::consts::TAU;
+    let mut x = (a + std::f32::consts::PI).rem_euclid(two_pi) - std::f32::consts::PI;
+    if x <= -std::f32::consts::PI {
+        x += two_pi;
+    }
+    x
+}

@@ -1,0 +1,162 @@
+//! Stage 2 of OPGP: the occupancy-guided Frenet refiner.
+//!
+//! The network's top plan is projected onto the reference route ([`frenet`]); the predicted
+//! occupancy is resampled onto a Frenet grid along the route (`frenet_gather`), reduced to
+//! per-station prefix sums (`occupancy_cost`), and a damped Gauss-Newton optimisation of the
+//! progress, comfort, route, red-light, occupancy-safety and imitation costs refines the plan
+//! (`gauss_newton`). The math is in [`problem`]; each of the three steps exists twice, as a
+//! WGSL kernel (`shaders/*.wgsl`, driven from [`crate::gpu::kernels`]) and as its CPU twin of
+//! the same name in [`cpu`]. [`Refiner`] picks the GPU when it is given a
+//! [`crate::gpu::GpuContext`] and the CPU twins (rayon over problems) otherwise.
+
+pub mod batch;
+pub mod bench;
+pub mod config;
+pub mod cpu;
+pub mod frenet;
+pub mod problem;
+
+pub use batch::{
+    ComputeDevice, RefineBatch, RefineProblem, RefineTimings, RefinedBatch, RefinedPlan, Refiner,
+};
+pub use config::RefinerConfig;
+pub use frenet::{FrenetError, ReferenceLine};
+
+/// Plan steps (10 Hz for 5 s), fixed by the network's plan head.
+pub const N_STEPS: usize = 50;
+/// Optimisation variables: ṡ_0..ṡ_49 then ḋ_0..ḋ_49.
+pub const N_VARS: usize = 2 * N_STEPS;
+/// Occupancy frames on the Frenet grid: the current observed one and 5 predicted (t = 1..5 s).
+pub const N_FRAMES: usize = 6;
+/// Predicted occupancy frames of the network.
+pub const N_PRED_FRAMES: usize = 5;
+/// Classes of the predicted occupancy: vehicle, pedestrian, cyclist, occluded.
+pub const N_CLASSES: usize = 4;
+/// Classes of the current observed occupancy: vehicle, pedestrian, cyclist.
+pub const N_CURRENT_CLASSES: usize = 3;
+/// Pixels per occupancy frame (128 x 128).
+pub const GRID_PIXELS: usize = 128 * 128;
+/// f32 values of predicted occupancy per problem: [4 classes][5 frames][128][128].
+pub const OCCUPANCY_LEN: usize = N_CLASSES * N_PRED_FRAMES * GRID_PIXELS;
+/// f32 values of current observed occupancy per problem: [3 classes][128][128].
+pub const CURRENT_LEN: usize = N_CURRENT_CLASSES * GRID_PIXELS;
+/// Residual blocks.
+pub const N_BLOCKS: usize = 10;
+
+/// The residual blocks, in the order of [`crate::gpu::layout::GnSummary::costs`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[repr(u8)]
+pub enum Block {
+    /// ṡ_k − v_limit.
+    Progress = 0,
+    /// s̈_k.
+    Accel = 1,
+    /// s⃛_k.
+    Jerk = 2,
+    /// d̈_k.
+    LatAccel = 3,
+    /// d_k.
+    Route = 4,
+    /// Penetration of the front past the red light's stop point.
+    RedLight = 5,
+    /// c_safe of the front, interpolated between occupancy frames.
+    Safety = 6,
+    /// s_k − ŝ_k.
+    ImitationS = 7,
+    /// d_k − d̂_k.
+    ImitationD = 8,
+    /// min(ṡ_k, 0).
+    Reverse = 9,
+}
+
+impl Block {
+    /// All blocks in index order.
+    pub const ALL: [Block; N_BLOCKS] = [
+        Block::Progress,
+        Block::Accel,
+        Block::Jerk,
+        Block::LatAccel,
+        Block::Route,
+        Block::RedLight,
+        Block::Safety,
+        Block::ImitationS,
+        Block::ImitationD,
+        Block::Reverse,
+    ];
+
+    /// Snake-case name used in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Block::Progress => "progress",
+            Block::Accel => "accel",
+            Block::Jerk => "jerk",
+            Block::LatAccel => "lat_accel",
+            Block::Route => "route",
+            Block::RedLight => "red_light",
+            Block::Safety => "safety",
+            Block::ImitationS => "imitation_s",
+            Block::ImitationD => "imitation_d",
+            Block::Reverse => "reverse",
+        }
+    }
+}
+
+/// Why the optimisation of one problem stopped. The codes are shared with the WGSL kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Termination {
+    /// Both subsystems met a tolerance before the iteration limit.
+    Converged,
+    /// The iteration limit was reached; the best (= last accepted) iterate is returned.
+    MaxIterations,
+    /// An input (plan, state, route, or occupancy inside the Frenet corridor) was not finite,
+    /// or the route had fewer than two distinct points; the problem was not solved and the
+    /// network plan is returned (non-finite values replaced by 0).
+    NonFiniteInput,
+}
+
+impl Termination {
+    /// The code used in [`crate::gpu::layout::GnSummary::termination`].
+    pub fn code(self) -> u32 {
+        match self {
+            Termination::Converged => 0,
+            Termination::MaxIterations => 1,
+            Termination::NonFiniteInput => 2,
+        }
+    }
+
+    /// Inverse of [`Termination::code`]; unknown codes read as `NonFiniteInput` (nothing else
+    /// can be trusted about such a result).
+    pub fn from_code(code: u32) -> Self {
+        match code {
+            0 => Termination::Converged,
+            1 => Termination::MaxIterations,
+            _ => Termination::NonFiniteInput,
+        }
+    }
+}
+
+/// Errors of the refiner API (solver outcomes are data, see [`Termination`]).
+#[derive(Debug, thiserror::Error)]
+pub enum RefineError {
+    /// A configuration field is out of range.
+    #[error("refiner config: {field} {reason}")]
+    Config {
+        /// Field name.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// An input array has the wrong length.
+    #[error("refine batch: {what} has {got} values, expected {expected}")]
+    Shape {
+        /// Which array.
+        what: &'static str,
+        /// Expected length.
+        expected: usize,
+        /// Actual length.
+        got: usize,
+    },
+    /// The GPU path failed (validation error, lost device, failed readback).
+    #[error("refiner gpu: {0}")]
+    Gpu(String),
+}
