@@ -7,7 +7,7 @@
 
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{
-    MAX_WORKGROUPS_PER_DIM, make_pipeline, output, submit_and_read, uniform, upload, validated,
+    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, output, submit_and_read, uniform, upload, validated,
 };
 use crate::gpu::layout::{FrenetParams, WG_SIZE};
 use crate::gpu::shaders::ShaderId;
@@ -41,32 +41,18 @@ impl FrenetGatherKernel {
         timestamps: Option<wgpu::ComputePassTimestampWrites<'_>>,
     ) {
         let ub = uniform(&ctx.device, "opgp.frenet_gather.params", params);
-        let bg = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(ShaderId::FrenetGather.label()),
-            layout: &self.layout,
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: ub.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: geometry.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: wgpu::BindingResource::Buffer(occupancy),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: wgpu::BindingResource::Buffer(current),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: c_ogm.as_entire_binding(),
-                },
+        let bg = bind_group(
+            &ctx.device,
+            ShaderId::FrenetGather.label(),
+            &self.layout,
+            &[
+                ub.as_entire_binding(),
+                geometry.as_entire_binding(),
+                wgpu::BindingResource::Buffer(occupancy),
+                wgpu::BindingResource::Buffer(current),
+                c_ogm.as_entire_binding(),
             ],
-        });
+        );
         let x = (params.n_stations * params.n_lateral).div_ceil(WG_SIZE);
         debug_assert!(x <= MAX_WORKGROUPS_PER_DIM && params.n_problems <= MAX_WORKGROUPS_PER_DIM);
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {

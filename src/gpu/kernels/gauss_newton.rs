@@ -9,7 +9,7 @@
 
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{
-    MAX_WORKGROUPS_PER_DIM, make_pipeline, output, submit_and_read, uniform, upload, validated,
+    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, output, submit_and_read, uniform, upload, validated,
 };
 use crate::gpu::layout::{GnParams, GnProblem, GnSummary, WG_SIZE};
 use crate::gpu::shaders::ShaderId;
@@ -55,21 +55,9 @@ impl GaussNewtonKernel {
                     "opgp.gauss_newton.params",
                     &GnParams { phase, ..*params },
                 );
-                let mut entries = vec![wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: ub.as_entire_binding(),
-                }];
-                for (i, b) in buffers.iter().enumerate() {
-                    entries.push(wgpu::BindGroupEntry {
-                        binding: i as u32 + 1,
-                        resource: b.as_entire_binding(),
-                    });
-                }
-                ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some(ShaderId::GaussNewton.label()),
-                    layout: &self.layout,
-                    entries: &entries,
-                })
+                let mut resources = vec![ub.as_entire_binding()];
+                resources.extend(buffers.iter().map(|b| b.as_entire_binding()));
+                bind_group(&ctx.device, ShaderId::GaussNewton.label(), &self.layout, &resources)
             })
             .collect();
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {

@@ -128,6 +128,22 @@ pub(crate) fn uniform<T: bytemuck::Pod>(
     })
 }
 
+/// A bind group whose binding `i` is `resources[i]`: every kernel binds its uniform at 0 and
+/// its storage buffers in order after it (the WGSL convention of `shaders/`).
+pub(crate) fn bind_group(
+    device: &wgpu::Device,
+    label: &str,
+    layout: &wgpu::BindGroupLayout,
+    resources: &[wgpu::BindingResource<'_>],
+) -> wgpu::BindGroup {
+    let entries: Vec<wgpu::BindGroupEntry<'_>> = resources
+        .iter()
+        .enumerate()
+        .map(|(i, r)| wgpu::BindGroupEntry { binding: i as u32, resource: r.clone() })
+        .collect();
+    device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(label), layout, entries: &entries })
+}
+
 /// An uninitialised storage buffer of `bytes` (≥ 16) that can be copied from.
 pub(crate) fn output(device: &wgpu::Device, label: &str, bytes: u64) -> wgpu::Buffer {
     device.create_buffer(&wgpu::BufferDescriptor {

@@ -6,7 +6,7 @@
 
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{
-    MAX_WORKGROUPS_PER_DIM, make_pipeline, max_binding, output, submit_and_read, uniform, upload,
+    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, max_binding, output, submit_and_read, uniform, upload,
     validated,
 };
 use crate::gpu::layout::FrenetParams;
@@ -51,32 +51,18 @@ impl OccupancyCostKernel {
         timestamps: Option<wgpu::ComputePassTimestampWrites<'_>>,
     ) {
         let ub = uniform(&ctx.device, "opgp.occupancy_cost.params", params);
-        let bg = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(ShaderId::OccupancyCost.label()),
-            layout: &self.layout,
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: ub.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: c_ogm.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: pq.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: i_safe.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: flags.as_entire_binding(),
-                },
+        let bg = bind_group(
+            &ctx.device,
+            ShaderId::OccupancyCost.label(),
+            &self.layout,
+            &[
+                ub.as_entire_binding(),
+                c_ogm.as_entire_binding(),
+                pq.as_entire_binding(),
+                i_safe.as_entire_binding(),
+                flags.as_entire_binding(),
             ],
-        });
+        );
         debug_assert!(params.n_problems <= MAX_WORKGROUPS_PER_DIM);
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some(ShaderId::OccupancyCost.label()),
