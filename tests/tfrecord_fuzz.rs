@@ -143,52 +143,38 @@ fn apply(base: &[u8], muts: &[Mutation]) -> Vec<u8> {
     b
 }
 
-/// Reads everything; returns (scenarios, errors). Every error must be typed and displayable.
+/// Drains a reader; returns (scenarios, errors). Every error must be typed and displayable,
+/// and every decoded scenario a real value: re-encoding and decoding gives it back.
+fn drain<R: std::io::Read>(mut r: RecordReader<R>) -> (usize, usize) {
+    let (mut ok, mut errs) = (0, 0);
+    while let Some(item) = r.next_scenario() {
+        match item {
+            Ok((_, s)) => {
+                let again = Scenario::decode(s.encode_to_vec().as_slice()).expect("re-decode");
+                assert_eq!(again, s);
+                ok += 1;
+            }
+            Err(e) => {
+                assert!(!e.to_string().is_empty());
+                errs += 1;
+            }
+        }
+    }
+    (ok, errs + r.skipped().len())
+}
+
+/// Reads `bytes` through a real file (sized source) or from memory (unsized stream).
 fn read_all(bytes: Vec<u8>, skip: bool, sized: bool) -> (usize, usize) {
     let opts = ReaderOptions { skip_corrupt: skip, ..ReaderOptions::default() };
-    let mut ok = 0;
-    let mut errs = 0;
-    let check = |s: &Scenario| {
-        // A decoded scenario is a real value: re-encoding and decoding gives it back.
-        let again = Scenario::decode(s.encode_to_vec().as_slice()).expect("re-decode");
-        assert_eq!(&again, s);
-    };
     if sized {
         let dir = std::env::temp_dir().join(format!("opgp-fuzz-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("tmp dir");
         let path = dir.join("f.tfrecord");
         std::fs::write(&path, &bytes).expect("write");
-        let mut r = RecordReader::open(&path, opts).expect("open");
-        while let Some(item) = r.next_scenario() {
-            match item {
-                Ok((_, s)) => {
-                    check(&s);
-                    ok += 1;
-                }
-                Err(e) => {
-                    assert!(!e.to_string().is_empty());
-                    errs += 1;
-                }
-            }
-        }
-        errs += r.skipped().len();
+        drain(RecordReader::open(&path, opts).expect("open"))
     } else {
-        let mut r = RecordReader::new(Cursor::new(bytes), "mem", opts);
-        while let Some(item) = r.next_scenario() {
-            match item {
-                Ok((_, s)) => {
-                    check(&s);
-                    ok += 1;
-                }
-                Err(e) => {
-                    assert!(!e.to_string().is_empty());
-                    errs += 1;
-                }
-            }
-        }
-        errs += r.skipped().len();
+        drain(RecordReader::new(Cursor::new(bytes), "mem", opts))
     }
-    (ok, errs)
 }
 
 #[test]
