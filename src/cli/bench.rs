@@ -37,6 +37,9 @@ pub struct RefineBenchArgs {
     /// Seed of the synthetic batch.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Run every iteration up to `--iters` (convergence tests off): the worst case per plan.
+    #[arg(long)]
+    pub no_early_stop: bool,
     /// Print one JSON object (with `plans_per_s`) instead of text.
     #[arg(long)]
     pub json: bool,
@@ -57,7 +60,7 @@ fn refine(a: RefineBenchArgs) -> anyhow::Result<()> {
         DeviceChoice::Gpu => Some(GpuContext::new(&GpuOptions::from_env())?),
         DeviceChoice::Auto => GpuContext::new(&GpuOptions { allow_software: false, ..GpuOptions::from_env() }).ok(),
     };
-    let opts = BenchOptions { batch: a.batch, iters: a.iters, seed: a.seed, repeats: a.repeats };
+    let opts = BenchOptions { batch: a.batch, iters: a.iters, seed: a.seed, repeats: a.repeats, no_early_stop: a.no_early_stop };
     let report = bench_refine(&opts, gpu.as_ref())?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);

@@ -26,6 +26,9 @@ pub struct BenchOptions {
     pub seed: u64,
     /// Timed repetitions after one warm-up; the median is reported.
     pub repeats: usize,
+    /// Turn the convergence tests off so every problem runs the whole iteration budget: the
+    /// worst case per plan (a fixed-iteration solver like the published one).
+    pub no_early_stop: bool,
 }
 
 impl Default for BenchOptions {
@@ -35,6 +38,7 @@ impl Default for BenchOptions {
             iters: 50,
             seed: 7,
             repeats: 3,
+            no_early_stop: false,
         }
     }
 }
@@ -216,10 +220,16 @@ pub fn bench_refine(
     opts: &BenchOptions,
     gpu: Option<&GpuContext>,
 ) -> Result<BenchReport, RefineError> {
-    let config = RefinerConfig {
+    let mut config = RefinerConfig {
         max_iterations: opts.iters,
         ..RefinerConfig::default()
     };
+    if opts.no_early_stop {
+        config.cost_tol_rel = 0.0;
+        config.cost_tol_abs = 0.0;
+        config.grad_tol = 0.0;
+        config.lambda_max = 1e30;
+    }
     let refiner = Refiner::new(config, gpu)?;
     let batch = synthetic_batch(opts.batch, opts.seed);
     let mut last = refiner.refine(&batch)?;
