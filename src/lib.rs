@@ -7,6 +7,7 @@
 //! - [`gpu`]: the one wgpu device of the process, shared with burn.
 //! - [`compute`]: which device runs the network and the refiner.
 //! - [`features`]: ego frame, Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
+//! - [`model`]: stage 1, the occupancy-prediction and planning network (burn).
 //! - [`metrics`]: Waymo's occupancy metrics (mergeable across shards) and planning metrics.
 //! - [`cache`]: compact sample shards on disk (`opgp preprocess`), read back with mmap.
 //! - [`refine`]: stage 2, the occupancy-guided Frenet refiner (batched Gauss-Newton; WGSL
@@ -20,6 +21,7 @@ pub mod compute;
 pub mod features;
 pub mod gpu;
 pub mod metrics;
+pub mod model;
 pub mod refine;
 pub mod render;
 pub mod womd;

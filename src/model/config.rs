@@ -1,0 +1,432 @@
+//! [`OpgpConfig`]: every size and loss weight of the stage-1 network in one serde struct.
+//!
+//! The defaults are the published OPGP network (paper sizes, 128 × 128 input grid, k = 6
+//! modes); `assets/configs/paper.toml` spells them out and `assets/configs/tiny.toml` shrinks
+//! them to train on a 2-core CPU in minutes. Where we differ from the paper or the released
+//! code the field's doc comment says so and why (see `OPGP-REFERENCE.md` §4-§5, §13).
+
+use serde::{Deserialize, Serialize};
+
+use super::ModelError;
+
+/// Shapes of the input and output tensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InputConfig {
+    /// Visual raster side, cells (H = W). Paper: 128 (the released code uses 256 with a crop).
+    pub grid: usize,
+    /// Occupancy output side, cells. Paper: 128. When smaller than `grid` the visual features
+    /// are centre-cropped to it (the released 256 → 128 layout).
+    pub output_grid: usize,
+    /// Visual raster channels: 11 history frames × 3 classes + road-graph planes (+ 6 history
+    /// flow channels when the features include them). Default 33 + 9 = 42.
+    pub visual_channels: usize,
+    /// Cells per metre of the grids. Paper: 1.6. Used for the coordinate channels.
+    pub pixels_per_meter: f32,
+    /// Row of the SDC in the input grid (it faces row 0). Paper: 96 on the 128 grid.
+    pub sdc_row: f32,
+    /// Column of the SDC in the input grid. Paper: 64 on the 128 grid.
+    pub sdc_col: f32,
+    /// History steps T (10 past + current). Paper: 11.
+    pub history_steps: usize,
+    /// Agents A: the ego (index 0) + up to 31 neighbours. Paper: 32 (code: 33).
+    pub agents: usize,
+    /// Features per agent step (x, y, vx, vy, heading, type one-hot, size…), set by the features.
+    pub agent_features: usize,
+    /// Route lanes L. Paper: 3.
+    pub route_lanes: usize,
+    /// Points per route lane. Paper: 100.
+    pub lane_points: usize,
+    /// Features per lane point. Paper: 17.
+    pub lane_features: usize,
+    /// Crosswalks. Paper: 3.
+    pub crosswalks: usize,
+    /// Points per crosswalk. Paper: 50.
+    pub crosswalk_points: usize,
+    /// Features per crosswalk point (x, y, heading). Paper: 3.
+    pub crosswalk_features: usize,
+    /// Occupancy classes: vehicle, pedestrian, cyclist, occluded. Paper: 4.
+    pub occupancy_classes: usize,
+    /// Occupancy frames (t = 1…5 s). Paper: 5.
+    pub occupancy_frames: usize,
+    /// Planned steps at `plan.dt`. Paper: 50.
+    pub future_steps: usize,
+}
+
+impl Default for InputConfig {
+    fn default() -> Self {
+        Self {
+            grid: 128,
+            output_grid: 128,
+            visual_channels: 42,
+            pixels_per_meter: 1.6,
+            sdc_row: 96.0,
+            sdc_col: 64.0,
+            history_steps: 11,
+            agents: 32,
+            agent_features: 11,
+            route_lanes: 3,
+            lane_points: 100,
+            lane_features: 17,
+            crosswalks: 3,
+            crosswalk_points: 50,
+            crosswalk_features: 3,
+            occupancy_classes: 4,
+            occupancy_frames: 5,
+            future_steps: 50,
+        }
+    }
+}
+
+/// Visual encoder: per-pixel MLP, patch embedding, Swin-V2 stages with patch merging.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VisualConfig {
+    /// Hidden width of the per-pixel MLP. Paper: 192.
+    pub pixel_hidden: usize,
+    /// Embedding width of stage 0; stage s has `embed_dim · 2^s` channels. Paper: 96.
+    pub embed_dim: usize,
+    /// Patch size of the patch embedding. Paper: 2.
+    pub patch_size: usize,
+    /// Blocks per stage. Paper: [2, 2, 2].
+    pub depths: Vec<usize>,
+    /// Heads per stage. Paper: [6, 12, 24].
+    pub heads: Vec<usize>,
+    /// Attention window side (clamped to the stage resolution). Paper: 8.
+    pub window: usize,
+    /// MLP expansion of the Swin blocks. Paper: 4.
+    pub mlp_ratio: usize,
+    /// Hidden width of the continuous relative-position-bias meta-MLP. Paper: 256.
+    pub cpb_hidden: usize,
+}
+
+impl Default for VisualConfig {
+    fn default() -> Self {
+        Self {
+            pixel_hidden: 192,
+            embed_dim: 96,
+            patch_size: 2,
+            depths: vec![2, 2, 2],
+            heads: vec![6, 12, 24],
+            window: 8,
+            mlp_ratio: 4,
+            cpb_hidden: 256,
+        }
+    }
+}
+
+/// Vector encoder: agent LSTMs, lane and crosswalk MLPs, transformer fusion.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VectorConfig {
+    /// Token width (also the planning head width). Paper: 256.
+    pub d_model: usize,
+    /// Stacked LSTM layers of the agent encoders. Paper: 2.
+    pub lstm_layers: usize,
+    /// Hidden width of the lane MLP. Paper: 384 (after a 512-wide embedding concat that we
+    /// replace by one linear layer: the lane features arrive as numbers/one-hots).
+    pub lane_hidden: usize,
+    /// Hidden widths of the crosswalk MLP. Paper: [64, 128].
+    pub crosswalk_hidden: Vec<usize>,
+    /// Points max-pooled into one map token. Paper: 10.
+    pub segment_points: usize,
+    /// Fusion transformer layers. Paper: 2.
+    pub fusion_layers: usize,
+    /// Fusion heads. Paper: 8.
+    pub heads: usize,
+    /// Fusion feed-forward width. Paper: 1024.
+    pub ff_dim: usize,
+}
+
+impl Default for VectorConfig {
+    fn default() -> Self {
+        Self {
+            d_model: 256,
+            lstm_layers: 2,
+            lane_hidden: 384,
+            crosswalk_hidden: vec![64, 128],
+            segment_points: 10,
+            fusion_layers: 2,
+            heads: 8,
+            ff_dim: 1024,
+        }
+    }
+}
+
+/// Occupancy decoder: per-frame cross-attention, FPN upsampling, logit and flow heads.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OccupancyConfig {
+    /// Heads of the per-frame cross-attention (width = the last visual stage). Paper: 8.
+    pub heads: usize,
+    /// Feed-forward expansion of the cross-attention blocks. Paper: 4 (384 → 1536).
+    pub ff_ratio: usize,
+    /// Predict the 2 backward-flow channels. Paper: true.
+    pub flow: bool,
+}
+
+impl Default for OccupancyConfig {
+    fn default() -> Self {
+        Self {
+            heads: 8,
+            ff_ratio: 4,
+            flow: true,
+        }
+    }
+}
+
+/// Planning head: learned mode queries, attention, action MLP, unicycle integration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanConfig {
+    /// Number of modes k. Paper: 6 (the released code: 9).
+    pub modes: usize,
+    /// Attention heads. Paper: 8.
+    pub heads: usize,
+    /// Feed-forward width. Paper: 1024.
+    pub ff_dim: usize,
+    /// Hidden width of the action and score MLPs. Paper: 128.
+    pub head_hidden: usize,
+    /// Integration step, s. Paper: 0.1.
+    pub dt: f32,
+    /// Acceleration clamp, m/s². Code: 5.
+    pub max_accel: f32,
+    /// Yaw-rate clamp, rad/s. Code: 1.
+    pub max_yaw_rate: f32,
+}
+
+impl Default for PlanConfig {
+    fn default() -> Self {
+        Self {
+            modes: 6,
+            heads: 8,
+            ff_dim: 1024,
+            head_hidden: 128,
+            dt: 0.1,
+            max_accel: 5.0,
+            max_yaw_rate: 1.0,
+        }
+    }
+}
+
+/// Loss weights and focal-loss parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LossConfig {
+    /// Focal γ. Code: 1.
+    pub focal_gamma: f32,
+    /// Focal α per class (vehicle, pedestrian, cyclist, occluded), torchvision semantics
+    /// (positives weighted α, negatives 1 − α). Code: [0.1, 0.01, 0.01, 0.05].
+    pub focal_alpha: Vec<f32>,
+    /// Weight of (mean focal loss of the observed classes + focal loss of the occluded
+    /// class). Code: 100.
+    pub occupancy_weight: f32,
+    /// Ego cells: false (code) sets their target to 0 and keeps them in the mean; true leaves
+    /// them out of the loss altogether.
+    pub exclude_ego_cells: bool,
+    /// Weight of the flow smooth-L1 (ignored when the model has no flow head). Code: 1.
+    pub flow_weight: f32,
+    /// Weight of the winner-take-all smooth-L1 on (x, y, heading). Code: 1.
+    pub plan_weight: f32,
+    /// Extra smooth-L1 weight at `keypoint_steps`. Code: 0.5.
+    pub keypoint_weight: f32,
+    /// Steps of the extra smooth-L1 (1, 3, 5 s). Code: [9, 29, 49].
+    pub keypoint_steps: Vec<usize>,
+    /// Winner selection: argmin of ADE + `fde_select_weight` · FDE on xy. Code: 0.5.
+    pub fde_select_weight: f32,
+    /// Weight of the mode-score cross-entropy. Code: 2.
+    pub score_weight: f32,
+    /// Label smoothing of that cross-entropy. Code: 0.2.
+    pub label_smoothing: f32,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            focal_gamma: 1.0,
+            focal_alpha: vec![0.1, 0.01, 0.01, 0.05],
+            occupancy_weight: 100.0,
+            exclude_ego_cells: false,
+            flow_weight: 1.0,
+            plan_weight: 1.0,
+            keypoint_weight: 0.5,
+            keypoint_steps: vec![9, 29, 49],
+            fde_select_weight: 0.5,
+            score_weight: 2.0,
+            label_smoothing: 0.2,
+        }
+    }
+}
+
+/// The whole stage-1 network. Defaults = the published sizes (≈ `assets/configs/paper.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OpgpConfig {
+    /// Tensor shapes.
+    pub input: InputConfig,
+    /// Visual encoder.
+    pub visual: VisualConfig,
+    /// Vector encoder.
+    pub vector: VectorConfig,
+    /// Occupancy decoder.
+    pub occupancy: OccupancyConfig,
+    /// Planning head.
+    pub plan: PlanConfig,
+    /// Losses.
+    pub loss: LossConfig,
+    /// Dropout of every attention/FFN/MLP layer. Paper: 0.1 (0 in the Swin stages, as published).
+    pub dropout: f64,
+}
+
+impl Default for OpgpConfig {
+    fn default() -> Self {
+        Self {
+            input: InputConfig::default(),
+            visual: VisualConfig::default(),
+            vector: VectorConfig::default(),
+            occupancy: OccupancyConfig::default(),
+            plan: PlanConfig::default(),
+            loss: LossConfig::default(),
+            dropout: 0.1,
+        }
+    }
+}
+
+impl OpgpConfig {
+    /// The published configuration (= `Default`).
+    pub fn paper() -> Self {
+        Self::default()
+    }
+
+    /// Parses a TOML document (missing fields take the paper defaults) and validates it.
+    pub fn from_toml_str(text: &str) -> Result<Self, ModelError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| ModelError::Config(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads and validates a TOML config file.
+    pub fn from_file(path: impl AsRef<std::path::Path>) -> Result<Self, ModelError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ModelError::Io(format!("reading {}: {e}", path.display())))?;
+        let cfg: Self = toml::from_str(&text)
+            .map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?;
+        cfg.validate().map_err(|e| match e {
+            ModelError::Config(m) => ModelError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Serialises to TOML (for checkpoints: the config that made them).
+    pub fn to_toml_string(&self) -> Result<String, ModelError> {
+        toml::to_string(self).map_err(|e| ModelError::Config(e.to_string()))
+    }
+
+    /// Channels of visual stage `s`.
+    pub fn stage_channels(&self, s: usize) -> usize {
+        self.visual.embed_dim << s
+    }
+
+    /// Resolution (side, tokens) of visual stage `s` before the output crop.
+    pub fn stage_resolution(&self, s: usize) -> usize {
+        self.input.grid / self.visual.patch_size / (1 << s)
+    }
+
+    /// Resolution of visual stage `s` after the centre crop to the output area.
+    pub fn cropped_resolution(&self, s: usize) -> usize {
+        self.stage_resolution(s) * self.input.output_grid / self.input.grid
+    }
+
+    /// Number of scene tokens after fusion: agents + lane segments + crosswalk segments.
+    pub fn scene_tokens(&self) -> usize {
+        let i = &self.input;
+        let sp = self.vector.segment_points;
+        i.agents + i.route_lanes * i.lane_points / sp + i.crosswalks * i.crosswalk_points / sp
+    }
+
+    /// Checks that the sizes fit together (divisibility, one entry per stage/class…).
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |m: String| Err(ModelError::Config(m));
+        let (i, v) = (&self.input, &self.visual);
+        let stages = v.depths.len();
+        if stages == 0 || v.heads.len() != stages {
+            return bad(format!(
+                "visual.depths ({}) and visual.heads ({}) need one entry per stage",
+                stages,
+                v.heads.len()
+            ));
+        }
+        if i.output_grid == 0 || i.grid < i.output_grid || i.grid % i.output_grid != 0 {
+            return bad(format!(
+                "input.grid {} must be a multiple of input.output_grid {}",
+                i.grid, i.output_grid
+            ));
+        }
+        let down = v.patch_size << (stages - 1);
+        if v.patch_size == 0 || i.output_grid % down != 0 {
+            return bad(format!(
+                "input.output_grid {} must be divisible by patch_size · 2^(stages-1) = {down}",
+                i.output_grid
+            ));
+        }
+        for s in 0..stages {
+            let (c, h) = (self.stage_channels(s), v.heads[s]);
+            if h == 0 || c % h != 0 {
+                return bad(format!(
+                    "stage {s}: {c} channels not divisible by {h} heads"
+                ));
+            }
+            let r = self.stage_resolution(s);
+            let w = v.window.min(r);
+            if w == 0 || r % w != 0 {
+                return bad(format!(
+                    "stage {s}: resolution {r} not divisible by window {w}"
+                ));
+            }
+        }
+        let d = self.vector.d_model;
+        let last = self.stage_channels(stages - 1);
+        for (name, heads, dim) in [
+            ("vector.heads", self.vector.heads, d),
+            ("plan.heads", self.plan.heads, d),
+            ("occupancy.heads", self.occupancy.heads, last),
+        ] {
+            if heads == 0 || dim % heads != 0 {
+                return bad(format!("{name} = {heads} does not divide the width {dim}"));
+            }
+        }
+        let sp = self.vector.segment_points;
+        if sp == 0 || i.lane_points % sp != 0 || i.crosswalk_points % sp != 0 {
+            return bad(format!(
+                "vector.segment_points {sp} must divide lane_points and crosswalk_points"
+            ));
+        }
+        if i.agents == 0 || i.history_steps == 0 || self.vector.lstm_layers == 0 {
+            return bad("agents, history_steps and vector.lstm_layers must be > 0".into());
+        }
+        if i.occupancy_classes < 2 || self.loss.focal_alpha.len() != i.occupancy_classes {
+            return bad(format!(
+                "loss.focal_alpha has {} entries for {} occupancy classes (≥ 2: observed…, occluded)",
+                self.loss.focal_alpha.len(),
+                i.occupancy_classes
+            ));
+        }
+        if let Some(&k) = self
+            .loss
+            .keypoint_steps
+            .iter()
+            .find(|&&k| k >= i.future_steps)
+        {
+            return bad(format!(
+                "loss.keypoint_steps entry {k} ≥ future_steps {}",
+                i.future_steps
+            ));
+        }
+        if self.plan.modes == 0 || !(0.0..1.0).contains(&self.dropout) {
+            return bad("plan.modes must be > 0 and dropout in [0, 1)".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,242 @@
+//! Training losses (OPGP-REFERENCE.md §5): per-class sigmoid focal loss on the occupancy
+//! logits (torchvision semantics), smooth-L1 on the backward flow where it exists, and the
+//! imitation loss — winner-take-all smooth-L1 on (x, y, heading) plus a label-smoothed
+//! cross-entropy that teaches the scores which mode won.
+//!
+//! Fixed relative to the released code: the heading target is the heading (the loader fed
+//! vy, §13 #6), invalid future steps are left out, and the flow normaliser is never zero.
+
+use burn::tensor::activation::{log_sigmoid, log_softmax, sigmoid};
+use burn::tensor::{Int, Tensor};
+
+use super::OpgpOutput;
+use super::config::LossConfig;
+use super::input::ModelTargets;
+
+/// Smooth-L1 (Huber, β = 1) elementwise: `0.5 d²` for |d| < 1, `|d| − 0.5` otherwise.
+pub fn smooth_l1<const D: usize>(diff: Tensor<D>) -> Tensor<D> {
+    let a = diff.abs();
+    let quad = a.clone().lower_elem(1.0);
+    let lin = a.clone().sub_scalar(0.5);
+    lin.mask_where(quad, a.square().mul_scalar(0.5))
+}
+
+/// Sigmoid focal loss elementwise (torchvision `sigmoid_focal_loss`, no reduction):
+/// `α_t · (1 − p_t)^γ · BCE(x, t)` with `p_t = p t + (1 − p)(1 − t)` and
+/// `α_t = α t + (1 − α)(1 − t)`; α < 0 disables the α weighting.
+pub fn focal_loss<const D: usize>(
+    logits: Tensor<D>,
+    targets: Tensor<D>,
+    alpha: f32,
+    gamma: f32,
+) -> Tensor<D> {
+    let p = sigmoid(logits.clone());
+    // BCE with logits, stable: −t·log σ(x) − (1 − t)·log σ(−x).
+    let ce = (targets.clone() * log_sigmoid(logits.clone())
+        + targets.clone().neg().add_scalar(1.0) * log_sigmoid(logits.neg()))
+    .neg();
+    let p_t = p.clone() * targets.clone()
+        + (p.neg().add_scalar(1.0)) * (targets.clone().neg().add_scalar(1.0));
+    let one_minus = (p_t.neg().add_scalar(1.0)).clamp_min(0.0);
+    let modulator = if gamma == 1.0 {
+        one_minus
+    } else {
+        one_minus.powf_scalar(gamma)
+    };
+    let loss = ce * modulator;
+    if alpha < 0.0 {
+        return loss;
+    }
+    let alpha_t =
+        targets.clone().mul_scalar(alpha) + (targets.neg().add_scalar(1.0)).mul_scalar(1.0 - alpha);
+    loss * alpha_t
+}
+
+/// Index of the winning mode per sample: argmin over modes of
+/// `ADE + fde_weight · FDE` on (x, y) (valid steps only; FDE at the last step).
+///
+/// # Shapes
+/// - plans: `[B, K, S, 3]`, gt: `[B, S, 5]`, valid: `[B, S]`
+/// - output: `[B]`
+pub fn winner_take_all(
+    plans: Tensor<4>,
+    gt: Tensor<3>,
+    valid: Tensor<2>,
+    fde_weight: f32,
+) -> Tensor<1, Int> {
+    let [b, k, s, _] = plans.dims();
+    let gt_xy = gt.narrow(2, 0, 2).unsqueeze_dim::<4>(1);
+    let d = (plans.detach().narrow(3, 0, 2) - gt_xy)
+        .square()
+        .sum_dim(3)
+        .sqrt()
+        .reshape([b, k, s]);
+    let v = valid.unsqueeze_dim::<3>(1);
+    let ade = (d.clone() * v.clone()).sum_dim(2).reshape([b, k])
+        / v.clone().sum_dim(2).clamp_min(1.0).reshape([b, 1]);
+    let fde = (d * v).narrow(2, s - 1, 1).reshape([b, k]);
+    (ade + fde.mul_scalar(fde_weight)).argmin(1).reshape([b])
+}
+
+/// The individual loss terms (weighted) and their sum.
+#[derive(Debug, Clone)]
+pub struct LossTerms {
+    /// Sum of all terms; what training back-propagates. `[1]`
+    pub total: Tensor<1>,
+    /// `occupancy_weight · (mean focal of the observed classes + focal of the occluded class)`.
+    pub occupancy: Tensor<1>,
+    /// `flow_weight · flow smooth-L1` (zero without flow head or target).
+    pub flow: Tensor<1>,
+    /// `plan_weight · (smooth-L1 over all steps + keypoint_weight · smooth-L1 at the keypoints)`.
+    pub plan: Tensor<1>,
+    /// `score_weight · cross-entropy(scores, winner)`.
+    pub score: Tensor<1>,
+}
+
+impl LossTerms {
+    /// (total, occupancy, flow, plan, score) read back as f32.
+    pub fn values(&self) -> [f32; 5] {
+        [
+            &self.total,
+            &self.occupancy,
+            &self.flow,
+            &self.plan,
+            &self.score,
+        ]
+        .map(|t| t.clone().into_scalar::<f32>())
+    }
+}
+
+/// Mean over all elements, reducing one axis at a time (whole-tensor reductions over
+/// > 65,536 elements are wrong on lavapipe, DESIGN.md "GPU").
+fn mean_5d(x: Tensor<5>) -> Tensor<1> {
+    let [a, b, c, d, e] = x.dims();
+    let n = (a * b * c * d * e) as f32;
+    x.reshape([a * b * c, d * e])
+        .sum_dim(1)
+        .sum_dim(0)
+        .reshape([1])
+        .div_scalar(n)
+}
+
+fn sum_5d(x: Tensor<5>) -> Tensor<1> {
+    let [a, b, c, d, e] = x.dims();
+    x.reshape([a * b * c, d * e])
+        .sum_dim(1)
+        .sum_dim(0)
+        .reshape([1])
+}
+
+/// Occupancy focal loss, weighted.
+fn occupancy_loss(logits: Tensor<5>, targets: &ModelTargets, cfg: &LossConfig) -> Tensor<1> {
+    let k = logits.dims()[1];
+    let not_ego: Tensor<5> = (targets.ego_mask.clone().neg().add_scalar(1.0)).unsqueeze_dim(1);
+    let target = targets.occupancy.clone() * not_ego.clone();
+    let per_class: Vec<Tensor<1>> = (0..k)
+        .map(|c| {
+            let l = focal_loss(
+                logits.clone().narrow(1, c, 1),
+                target.clone().narrow(1, c, 1),
+                cfg.focal_alpha[c],
+                cfg.focal_gamma,
+            );
+            if cfg.exclude_ego_cells {
+                sum_5d(l * not_ego.clone()) / sum_5d(not_ego.clone()).clamp_min(1.0)
+            } else {
+                mean_5d(l)
+            }
+        })
+        .collect();
+    let observed = Tensor::cat(per_class[..k - 1].to_vec(), 0).mean_dim(0);
+    (observed + per_class[k - 1].clone()).mul_scalar(cfg.occupancy_weight)
+}
+
+/// Flow smooth-L1 over cells where the target flow is non-zero, per flow cell.
+fn flow_loss(flow: Tensor<5>, target: Tensor<5>) -> Tensor<1> {
+    let exists = target.clone().abs().sum_dim(1).greater_elem(0.0).float(); // [B, 1, T, H, W]
+    let l = smooth_l1(flow * exists.clone() - target);
+    sum_5d(l) / sum_5d(exists).clamp_min(1.0)
+}
+
+/// Imitation loss: (plan term, score term), both weighted.
+fn plan_loss(
+    plans: Tensor<4>,
+    scores: Tensor<2>,
+    targets: &ModelTargets,
+    cfg: &LossConfig,
+) -> (Tensor<1>, Tensor<1>) {
+    let [b, k, s, _] = plans.dims();
+    let device = plans.device();
+    let valid = targets.ego_future_valid.clone();
+    let winner = winner_take_all(
+        plans.clone(),
+        targets.ego_future.clone(),
+        valid.clone(),
+        cfg.fde_select_weight,
+    );
+    let index = winner.clone().reshape([b, 1, 1, 1]).expand([b, 1, s, 3]);
+    let best = plans.gather(1, index).reshape([b, s, 3]);
+    let gt = targets.ego_future.clone().narrow(2, 0, 3);
+    let err = smooth_l1(best - gt) * valid.clone().unsqueeze_dim::<3>(2); // [B, S, 3]
+    let n_valid = valid
+        .clone()
+        .sum_dim(1)
+        .sum_dim(0)
+        .reshape([1])
+        .mul_scalar(3.0)
+        .clamp_min(1.0);
+    let mut plan_term = err.clone().sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n_valid;
+    if !cfg.keypoint_steps.is_empty() {
+        let idx: Vec<i64> = cfg.keypoint_steps.iter().map(|&i| i as i64).collect();
+        let idx = Tensor::<1, Int>::from_data(
+            burn::tensor::TensorData::new(idx, [cfg.keypoint_steps.len()]),
+            &device,
+        );
+        let kv = valid
+            .select(1, idx.clone())
+            .sum_dim(1)
+            .sum_dim(0)
+            .reshape([1])
+            .mul_scalar(3.0)
+            .clamp_min(1.0);
+        let kp = err
+            .select(1, idx)
+            .sum_dim(2)
+            .sum_dim(1)
+            .sum_dim(0)
+            .reshape([1])
+            / kv;
+        plan_term = plan_term + kp.mul_scalar(cfg.keypoint_weight);
+    }
+    // Cross-entropy with label smoothing ε: target (1 − ε)·onehot + ε/K.
+    let eps = cfg.label_smoothing;
+    let onehot = winner.one_hot::<2>(k).float();
+    let q = onehot.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);
+    let ce = (q * log_softmax(scores, 1))
+        .sum_dim(1)
+        .mean_dim(0)
+        .reshape([1])
+        .neg();
+    (
+        plan_term.mul_scalar(cfg.plan_weight),
+        ce.mul_scalar(cfg.score_weight),
+    )
+}
+
+/// All losses of a forward pass against its targets.
+pub fn opgp_loss(out: &OpgpOutput, targets: &ModelTargets, cfg: &LossConfig) -> LossTerms {
+    let occupancy = occupancy_loss(out.occupancy.clone(), targets, cfg);
+    let flow = match (&out.flow, &targets.flow) {
+        (Some(f), Some(t)) => flow_loss(f.clone(), t.clone()).mul_scalar(cfg.flow_weight),
+        _ => Tensor::zeros([1], &out.occupancy.device()),
+    };
+    let (plan, score) = plan_loss(out.plans.clone(), out.scores.clone(), targets, cfg);
+    let total = occupancy.clone() + flow.clone() + plan.clone() + score.clone();
+    LossTerms {
+        total,
+        occupancy,
+        flow,
+        plan,
+        score,
+    }
+}

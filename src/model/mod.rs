@@ -1,0 +1,178 @@
+//! Stage 1: the OPGP network ([`Opgp`]) on burn 0.22 (modules carry no backend type; the
+//! [`Device`] decides: `Device::ndarray()` on CPU, wgpu on a GPU, `.autodiff()` to train).
+//!
+//! ```text
+//! raster [B,C_vis,H,W] ──► VisualEncoder (pixel MLP, patch embed, Swin-V2 stages) ──► maps s=0..S-1
+//! agents/lanes/crosswalks ─► VectorEncoder (LSTMs, polyline MLPs, fusion transformer) ─► scene tokens
+//! maps + tokens ──► OccupancyDecoder ──► logits [B,4,5,128,128], flow [B,2,5,128,128]
+//! coarsest map + tokens + ego state ──► PlanHead ──► plans [B,k,50,3], scores [B,k]
+//! ```
+//!
+//! Sizes: [`OpgpConfig`] (`assets/configs/paper.toml`, `tiny.toml`). Losses: [`loss`].
+//! Checkpoints: [`Opgp::save`] / [`Opgp::load`] write and read burn's burnpack record of the
+//! weights only; store the config that made them beside it ([`OpgpConfig::to_toml_string`]).
+//!
+//! Paper config: 19,964,689 parameters (`Opgp::num_params`, equal to a count from the layer
+//! shapes; the released code has ≈ 21.2 M: its 9 modes, embeddings, flow Swin stage and
+//! temporal Conv3d weights, see the submodule docs for each difference).
+
+pub mod config;
+pub mod input;
+pub mod layers;
+pub mod loss;
+pub mod occupancy_head;
+pub mod plan_head;
+pub mod vector;
+pub mod visual;
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+pub use config::{
+    InputConfig, LossConfig, OccupancyConfig, OpgpConfig, PlanConfig, VectorConfig, VisualConfig,
+};
+pub use input::{HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
+pub use loss::{LossTerms, focal_loss, opgp_loss, smooth_l1, winner_take_all};
+pub use plan_head::{PlanOutput, integrate_unicycle};
+
+use occupancy_head::OccupancyDecoder;
+use plan_head::PlanHead;
+use vector::VectorEncoder;
+use visual::VisualEncoder;
+
+/// Errors of the model layer: bad configs, wrongly sized input buffers, checkpoint I/O.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// The config is inconsistent or unreadable.
+    #[error("model config: {0}")]
+    Config(String),
+    /// An input or target buffer has the wrong number of values.
+    #[error("{name}: expected {expected}, got {got} values")]
+    Shape {
+        /// Which buffer.
+        name: &'static str,
+        /// The shape the config asks for.
+        expected: String,
+        /// What was given.
+        got: usize,
+    },
+    /// A file could not be read or written.
+    #[error("{0}")]
+    Io(String),
+    /// A checkpoint could not be saved or does not fit this model.
+    #[error("checkpoint {path}: {msg}")]
+    Record {
+        /// The checkpoint file.
+        path: String,
+        /// What went wrong.
+        msg: String,
+    },
+}
+
+/// Network outputs.
+///
+/// # Shapes
+/// - `occupancy`: `[B, 4, 5, H, W]` logits (vehicle, pedestrian, cyclist, occluded; t = 1…5 s)
+/// - `flow`: `[B, 2, 5, H, W]` backward flow (dx, dy) in cells, `None` without a flow head
+/// - `plans`: `[B, k, 50, 3]` (x, y, heading), ego frame
+/// - `scores`: `[B, k]` mode logits
+#[derive(Debug, Clone)]
+pub struct OpgpOutput {
+    /// `[B, 4, 5, H, W]`
+    pub occupancy: Tensor<5>,
+    /// `[B, 2, 5, H, W]`
+    pub flow: Option<Tensor<5>>,
+    /// `[B, k, 50, 3]`
+    pub plans: Tensor<4>,
+    /// `[B, k]`
+    pub scores: Tensor<2>,
+}
+
+/// The OPGP stage-1 network.
+#[derive(Module, Debug)]
+pub struct Opgp {
+    visual: VisualEncoder,
+    vector: VectorEncoder,
+    occupancy: OccupancyDecoder,
+    plan: PlanHead,
+    // Plan integration constants (dt, clamps); copied so `forward` needs no config.
+    dt: f32,
+    max_accel: f32,
+    max_yaw_rate: f32,
+}
+
+impl Opgp {
+    /// Builds a freshly initialised network. Parameter init draws from burn's RNG: call
+    /// `device.seed(s)` first for reproducible weights.
+    pub fn new(cfg: &OpgpConfig, device: &Device) -> Result<Self, ModelError> {
+        cfg.validate()?;
+        Ok(Self {
+            visual: VisualEncoder::new(cfg, device),
+            vector: VectorEncoder::new(cfg, device),
+            occupancy: OccupancyDecoder::new(cfg, device),
+            plan: PlanHead::new(cfg, device),
+            dt: cfg.plan.dt,
+            max_accel: cfg.plan.max_accel,
+            max_yaw_rate: cfg.plan.max_yaw_rate,
+        })
+    }
+
+    /// Forward pass. Dropout is active only on an autodiff device (use `model.valid()` for
+    /// inference on a training model).
+    ///
+    /// # Shapes
+    /// See [`ModelInput`] and [`OpgpOutput`].
+    pub fn forward(&self, input: &ModelInput) -> OpgpOutput {
+        let maps = self.visual.forward(input.visual.clone());
+        let scene = self.vector.forward(input);
+        let occ = self.occupancy.forward(&maps, &scene);
+        let plan_cfg = PlanConfig {
+            dt: self.dt,
+            max_accel: self.max_accel,
+            max_yaw_rate: self.max_yaw_rate,
+            ..PlanConfig::default()
+        };
+        let bev = maps[maps.len() - 1].clone();
+        let plan = self
+            .plan
+            .forward(&scene, bev, input.ego_state.clone(), &plan_cfg);
+        OpgpOutput {
+            occupancy: occ.logits,
+            flow: occ.flow,
+            plans: plan.plans,
+            scores: plan.scores,
+        }
+    }
+
+    /// Number of scalar parameters.
+    pub fn num_params(&self) -> usize {
+        Module::num_params(self)
+    }
+
+    /// Writes the weights as a burnpack record to `path`.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), ModelError> {
+        let path = path.as_ref();
+        self.clone()
+            .save_file(path)
+            .map_err(|e| ModelError::Record {
+                path: path.display().to_string(),
+                msg: e.to_string(),
+            })
+    }
+
+    /// Loads weights written by [`Opgp::save`] into this (same-config) network.
+    pub fn load(self, path: impl AsRef<Path>) -> Result<Self, ModelError> {
+        let path = path.as_ref();
+        let record = burn::store::ModuleRecord::load(path).map_err(|e| ModelError::Record {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        self.try_load_record(record)
+            .map_err(|e| ModelError::Record {
+                path: path.display().to_string(),
+                msg: e.to_string(),
+            })
+    }
+}

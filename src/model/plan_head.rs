@@ -1,0 +1,167 @@
+//! Planning head: k learned mode queries, self-attention among them, separate
+//! cross-attention to the fused scene tokens and to the coarsest BEV tokens, a feed-forward
+//! block, then per mode an action sequence (acceleration, yaw rate) and a score. The actions
+//! are integrated by a unicycle model from the ego's true current speed and heading (the
+//! released code reads θ0 and v0 from the wrong columns, OPGP-REFERENCE.md §13 #7).
+//!
+//! Mode queries start from N(0, 1) (the code: Kaiming-uniform, ≈ ±0.05): at that scale the
+//! k queries are almost equal and winner-take-all needs many steps to pull the modes apart.
+
+use burn::module::{Module, Param};
+use burn::nn::attention::{MhaInput, MultiHeadAttention};
+use burn::nn::{
+    Dropout, DropoutConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
+};
+use burn::tensor::activation::{elu, gelu};
+use burn::tensor::{Device, Tensor};
+
+use super::config::{OpgpConfig, PlanConfig};
+use super::layers::{FeedForward, mha};
+use super::vector::SceneEncoding;
+
+/// Linear → ELU → Dropout → Linear.
+#[derive(Module, Debug)]
+pub struct EluMlp {
+    fc1: Linear,
+    fc2: Linear,
+    dropout: Dropout,
+}
+
+impl EluMlp {
+    fn new(d: usize, hidden: usize, out: usize, dropout: f64, device: &Device) -> Self {
+        Self {
+            fc1: LinearConfig::new(d, hidden).init(device),
+            fc2: LinearConfig::new(hidden, out).init(device),
+            dropout: DropoutConfig::new(dropout).init(),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.fc2
+            .forward(self.dropout.forward(elu(self.fc1.forward(x), 1.0)))
+    }
+}
+
+/// Integrates actions with a unicycle model (semi-implicit Euler, as the released code):
+/// `a = clamp(a, ±max_accel)`, `ω = clamp(ω, ±max_yaw_rate)`,
+/// `v_i = max(v0 + Σ_{j≤i} a_j dt, 0)`, `θ_i = θ0 + Σ_{j≤i} ω_j dt`,
+/// `x_i = x0 + Σ_{j≤i} v_j cos θ_j dt`, `y_i = y0 + Σ_{j≤i} v_j sin θ_j dt`.
+/// v0 = ‖(vx, vy)‖ and θ0 = heading of the current ego state. The heading is not wrapped
+/// (the code's `fmod` would make it jump by 2π inside a plan).
+///
+/// # Shapes
+/// - actions: `[B, K, S, 2]` (accel m/s², yaw rate rad/s)
+/// - ego_state: `[B, 5]` (x, y, heading, vx, vy)
+/// - output: `[B, K, S, 3]` (x, y, heading)
+pub fn integrate_unicycle(actions: Tensor<4>, ego_state: Tensor<2>, cfg: &PlanConfig) -> Tensor<4> {
+    let [b, k, s, _] = actions.dims();
+    let dt = cfg.dt;
+    let col = |i: usize| ego_state.clone().narrow(1, i, 1).reshape([b, 1, 1]);
+    let (x0, y0, h0) = (col(0), col(1), col(2));
+    let v0 = (col(3).square() + col(4).square()).sqrt();
+    let accel = actions
+        .clone()
+        .narrow(3, 0, 1)
+        .reshape([b, k, s])
+        .clamp(-cfg.max_accel, cfg.max_accel);
+    let yaw = actions
+        .narrow(3, 1, 1)
+        .reshape([b, k, s])
+        .clamp(-cfg.max_yaw_rate, cfg.max_yaw_rate);
+    let v = (accel.mul_scalar(dt).cumsum(2) + v0).clamp_min(0.0);
+    let heading = yaw.mul_scalar(dt).cumsum(2) + h0;
+    let x = (v.clone() * heading.clone().cos()).mul_scalar(dt).cumsum(2) + x0;
+    let y = (v * heading.clone().sin()).mul_scalar(dt).cumsum(2) + y0;
+    Tensor::stack(vec![x, y, heading], 3)
+}
+
+/// Plans and scores of all modes.
+#[derive(Debug, Clone)]
+pub struct PlanOutput {
+    /// `[B, K, S, 3]` (x, y, heading).
+    pub plans: Tensor<4>,
+    /// `[B, K]` mode logits.
+    pub scores: Tensor<2>,
+}
+
+/// The planning head.
+#[derive(Module, Debug)]
+pub struct PlanHead {
+    queries: Param<Tensor<2>>,
+    self_attn: MultiHeadAttention,
+    scene_attn: MultiHeadAttention,
+    bev_proj: Linear,
+    bev_attn: MultiHeadAttention,
+    norm1: LayerNorm,
+    ffn: FeedForward,
+    norm2: LayerNorm,
+    actions: EluMlp,
+    score: EluMlp,
+    steps: usize,
+}
+
+impl PlanHead {
+    /// Builds the head; its width is `vector.d_model`.
+    pub fn new(cfg: &OpgpConfig, device: &Device) -> Self {
+        let (p, d) = (&cfg.plan, cfg.vector.d_model);
+        let bev_c = cfg.stage_channels(cfg.visual.depths.len() - 1);
+        let steps = cfg.input.future_steps;
+        Self {
+            queries: Initializer::Normal {
+                mean: 0.0,
+                std: 1.0,
+            }
+            .init([p.modes, d], device),
+            self_attn: mha(d, p.heads, cfg.dropout, device),
+            scene_attn: mha(d, p.heads, cfg.dropout, device),
+            bev_proj: LinearConfig::new(bev_c, d).init(device),
+            bev_attn: mha(d, p.heads, cfg.dropout, device),
+            norm1: LayerNormConfig::new(d).init(device),
+            ffn: FeedForward::new(d, p.ff_dim, cfg.dropout, device),
+            norm2: LayerNormConfig::new(d).init(device),
+            actions: EluMlp::new(d, p.head_hidden, 2 * steps, cfg.dropout, device),
+            score: EluMlp::new(d, p.head_hidden, 1, cfg.dropout, device),
+            steps,
+        }
+    }
+
+    /// # Shapes
+    /// - scene: tokens `[B, N, d]` + padding `[B, N]`; bev: `[B, r, r, C_last]`
+    /// - ego_state: `[B, 5]`
+    /// - output: plans `[B, K, S, 3]`, scores `[B, K]`
+    pub fn forward(
+        &self,
+        scene: &SceneEncoding,
+        bev: Tensor<4>,
+        ego_state: Tensor<2>,
+        cfg: &PlanConfig,
+    ) -> PlanOutput {
+        let [b, _, d] = scene.tokens.dims();
+        let [_, r, _, c] = bev.dims();
+        let k = self.queries.dims()[0];
+        let q: Tensor<3> = self.queries.val().unsqueeze_dim::<3>(0).expand([b, k, d]);
+        let sa = self
+            .self_attn
+            .forward(MhaInput::self_attn(q.clone()))
+            .context;
+        let scene_in = MhaInput::new(sa.clone(), scene.tokens.clone(), scene.tokens.clone())
+            .mask_pad(scene.pad.clone());
+        let cross = self.scene_attn.forward(scene_in).context;
+        let bev = gelu(self.bev_proj.forward(bev.reshape([b, r * r, c])));
+        let bev = self
+            .bev_attn
+            .forward(MhaInput::new(sa, bev.clone(), bev))
+            .context;
+        let h = self.norm1.forward(cross + bev + q);
+        let h = self.norm2.forward(h.clone() + self.ffn.forward(h));
+        let actions = self
+            .actions
+            .forward(h.clone())
+            .reshape([b, k, self.steps, 2]);
+        let scores = self.score.forward(h).reshape([b, k]);
+        PlanOutput {
+            plans: integrate_unicycle(actions, ego_state, cfg),
+            scores,
+        }
+    }
+}

@@ -1,0 +1,173 @@
+//! Vector encoder: agent history LSTMs (one for the ego, one shared by the neighbours), map
+//! polyline MLPs with sinusoidal point encodings and segment max-pooling, and a transformer
+//! fusing all scene tokens with a key-padding mask.
+//!
+//! Differences from the released code (OPGP-REFERENCE.md §4.1): agent types come in as
+//! one-hot input features instead of a type embedding; lane attributes come in as numbers /
+//! one-hots and go through one MLP instead of seven embeddings; a map segment is padding only
+//! when *none* of its points is valid (the code drops a segment when any point is missing),
+//! and invalid points never win the max-pool.
+
+use burn::module::Module;
+use burn::nn::transformer::{
+    TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput,
+};
+use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig, Lstm, LstmConfig};
+use burn::tensor::activation::relu;
+use burn::tensor::{Bool, Device, Tensor};
+
+use super::config::OpgpConfig;
+use super::input::ModelInput;
+use super::layers::{segment_max_pool, sinusoidal_encoding};
+
+/// Stacked LSTM returning the top layer's output at the last step.
+#[derive(Module, Debug)]
+pub struct AgentEncoder {
+    layers: Vec<Lstm>,
+}
+
+impl AgentEncoder {
+    fn new(features: usize, d: usize, layers: usize, device: &Device) -> Self {
+        let layers = (0..layers)
+            .map(|i| LstmConfig::new(if i == 0 { features } else { d }, d, true).init(device))
+            .collect();
+        Self { layers }
+    }
+
+    /// # Shapes
+    /// - x: `[N, T, F]` → `[N, d]`
+    fn forward(&self, x: Tensor<3>) -> Tensor<2> {
+        let mut h = x;
+        for l in &self.layers {
+            h = l.forward(h, None).0;
+        }
+        let [n, t, d] = h.dims();
+        h.narrow(1, t - 1, 1).reshape([n, d])
+    }
+}
+
+/// Point MLP (ReLU between layers) + positional encoding over the point index.
+#[derive(Module, Debug)]
+pub struct PolylineEncoder {
+    layers: Vec<Linear>,
+    dropout: Dropout,
+}
+
+impl PolylineEncoder {
+    fn new(widths: &[usize], dropout: f64, device: &Device) -> Self {
+        let layers = widths
+            .windows(2)
+            .map(|w| LinearConfig::new(w[0], w[1]).init(device))
+            .collect();
+        Self {
+            layers,
+            dropout: DropoutConfig::new(dropout).init(),
+        }
+    }
+
+    /// # Shapes
+    /// - x: `[B, G, P, F]` → `[B, G, P, d]`
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut h = x;
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(h);
+            if i < last {
+                h = relu(h);
+            }
+        }
+        let [_, _, p, d] = h.dims();
+        let pe = sinusoidal_encoding(p, d, &h.device())
+            .unsqueeze_dim::<3>(0)
+            .unsqueeze_dim::<4>(0);
+        self.dropout.forward(h + pe)
+    }
+}
+
+/// Fused scene tokens and their padding mask.
+#[derive(Debug, Clone)]
+pub struct SceneEncoding {
+    /// `[B, N, d]` with N = agents + lane segments + crosswalk segments.
+    pub tokens: Tensor<3>,
+    /// `[B, N]`, true = padding (ignored as attention key).
+    pub pad: Tensor<2, Bool>,
+}
+
+/// The vector encoder.
+#[derive(Module, Debug)]
+pub struct VectorEncoder {
+    ego: AgentEncoder,
+    neighbours: AgentEncoder,
+    lanes: PolylineEncoder,
+    crosswalks: PolylineEncoder,
+    fusion: TransformerEncoder,
+    segment_points: usize,
+}
+
+impl VectorEncoder {
+    /// Builds the encoder from `cfg.input` and `cfg.vector`.
+    pub fn new(cfg: &OpgpConfig, device: &Device) -> Self {
+        let (i, v) = (&cfg.input, &cfg.vector);
+        let d = v.d_model;
+        let mut cw = vec![i.crosswalk_features];
+        cw.extend(&v.crosswalk_hidden);
+        cw.push(d);
+        Self {
+            ego: AgentEncoder::new(i.agent_features, d, v.lstm_layers, device),
+            neighbours: AgentEncoder::new(i.agent_features, d, v.lstm_layers, device),
+            lanes: PolylineEncoder::new(&[i.lane_features, v.lane_hidden, d], cfg.dropout, device),
+            crosswalks: PolylineEncoder::new(&cw, cfg.dropout, device),
+            fusion: TransformerEncoderConfig::new(d, v.ff_dim, v.heads, v.fusion_layers)
+                .with_dropout(cfg.dropout)
+                .init(device),
+            segment_points: v.segment_points,
+        }
+    }
+
+    /// # Shapes
+    /// - see [`ModelInput`]; output tokens `[B, A + L·P/10 + C·Q/10, d]`
+    pub fn forward(&self, input: &ModelInput) -> SceneEncoding {
+        let [b, a, t, f] = input.agents.dims();
+        // Padded steps are zeroed (the LSTM is not packed, as in the released code).
+        let agents = input.agents.clone() * input.agents_mask.clone().unsqueeze_dim::<4>(3);
+        let ego = self
+            .ego
+            .forward(agents.clone().narrow(1, 0, 1).reshape([b, t, f]));
+        let mut agent_tokens = vec![ego.unsqueeze_dim::<3>(1)];
+        if a > 1 {
+            let n =
+                self.neighbours
+                    .forward(agents.narrow(1, 1, a - 1).reshape([b * (a - 1), t, f]));
+            let d = n.dims()[1];
+            agent_tokens.push(n.reshape([b, a - 1, d]));
+        }
+        let agent_tokens = Tensor::cat(agent_tokens, 1);
+        // An agent is padding when it is not valid at the current step; the ego never is.
+        let current = input
+            .agents_mask
+            .clone()
+            .narrow(2, t - 1, 1)
+            .reshape([b, a]);
+        let ego_col = Tensor::<2>::ones([b, 1], &current.device());
+        let current = if a > 1 {
+            Tensor::cat(vec![ego_col, current.narrow(1, 1, a - 1)], 1)
+        } else {
+            ego_col
+        };
+        let agent_pad = current.lower_equal_scalar(0.5);
+
+        let lanes = self.lanes.forward(input.lanes.clone());
+        let (lane_tokens, lane_pad) =
+            segment_max_pool(lanes, input.lanes_mask.clone(), self.segment_points);
+        let cws = self.crosswalks.forward(input.crosswalks.clone());
+        let (cw_tokens, cw_pad) =
+            segment_max_pool(cws, input.crosswalks_mask.clone(), self.segment_points);
+
+        let tokens = Tensor::cat(vec![agent_tokens, lane_tokens, cw_tokens], 1);
+        let pad = Tensor::cat(vec![agent_pad, lane_pad, cw_pad], 1);
+        let tokens = self
+            .fusion
+            .forward(TransformerEncoderInput::new(tokens).mask_pad(pad.clone()));
+        SceneEncoding { tokens, pad }
+    }
+}
