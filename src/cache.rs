@@ -289,3 +289,20 @@ impl CacheReader {
         decode_sample(bytes).map_err(|e| bad(format!("record {r}: {e}")))
     }
 }
+
+/// Name of the file beside a cache's shards recording the feature config it was built with.
+pub const MANIFEST: &str = "features.json";
+
+/// The feature config a cache folder was built with (its [`MANIFEST`]), or `None` where the
+/// folder has none (a cache made by an older build; callers fall back to a preset).
+pub fn folder_config(dir: &Path) -> Result<Option<FeatureConfig>, CacheError> {
+    let path = dir.join(MANIFEST);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(CacheError::Io { path, source }),
+    };
+    let corrupt = |reason: String| CacheError::Corrupt { path: path.clone(), reason };
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| corrupt(e.to_string()))?;
+    serde_json::from_value(v["config"].clone()).map(Some).map_err(|e| corrupt(format!("its feature config: {e}")))
+}

@@ -13,6 +13,7 @@
 //! - [`refine`]: stage 2, the occupancy-guided Frenet refiner (batched Gauss-Newton; WGSL
 //!   kernels with CPU twins).
 //! - [`render`]: PNG pictures of scenes.
+//! - [`train`]: `opgp train` (AdamW, cosine warm restarts, checkpoints, resume).
 //!
 //! See `DESIGN.md` in the repository for the data flow and the stage-2 math.
 
@@ -24,4 +25,5 @@ pub mod metrics;
 pub mod model;
 pub mod refine;
 pub mod render;
+pub mod train;
 pub mod womd;

@@ -18,6 +18,8 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Write realistic synthetic scenarios in the exact WOMD TFRecord format.
     Synth(cli::synth::SynthArgs),
+    /// Train the stage-1 network on a sample cache.
+    Train(cli::train::TrainArgs),
     /// Measure throughput (e.g. `opgp bench refine --batch 1024 --iters 50`).
     Bench(cli::bench::BenchArgs),
     /// Show GPU adapters, the chosen device and backends.
@@ -33,12 +35,18 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        // Mesa prints "XDG_RUNTIME_DIR is invalid" on every adapter enumeration without it.
+        // SAFETY: first statement of main, before any thread exists.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
+    }
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect(a) => cli::inspect::run(a),
         Command::Info(a) => cli::info::run(a),
         Command::Bench(a) => cli::bench::run(a),
+        Command::Train(a) => cli::train::run(a),
         Command::Synth(a) => cli::synth::run(a),
         Command::Features(a) => cli::features::run(a),
         Command::ScoreOccupancy(a) => cli::score_occupancy::run(a),

@@ -8,3 +8,4 @@ pub mod preprocess;
 pub mod render;
 pub mod score_occupancy;
 pub mod synth;
+pub mod train;

@@ -276,6 +276,50 @@ pub struct OpgpConfig {
     pub loss: LossConfig,
     /// Dropout of every attention/FFN/MLP layer. Paper: 0.1 (0 in the Swin stages, as published).
     pub dropout: f64,
+    /// Training schedule (`opgp train`).
+    pub train: TrainConfig,
+}
+
+/// Training schedule and optimiser of `opgp train`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Peak learning rate of AdamW. Paper and code: 1e-4.
+    pub lr: f64,
+    /// Floor of the cosine schedule. Code: 1e-6 (`eta_min`).
+    pub lr_min: f64,
+    /// Epochs of one cosine cycle before a warm restart. Code: 2 (`T_0`, `T_mult` 1).
+    pub restart_epochs: f64,
+    /// AdamW decoupled weight decay. Code: 0.01 (torch's AdamW default).
+    pub weight_decay: f64,
+    /// Gradient-norm clip. Code: 5.
+    pub grad_clip_norm: f32,
+    /// Epochs. Paper: 30.
+    pub epochs: usize,
+    /// Samples per optimiser step on one device. Code: 8 per process (paper: 64 in total).
+    pub batch_size: usize,
+    /// Seed of initial weights, shuffling and dropout (`--seed` overrides).
+    pub seed: u64,
+    /// Fraction of cache samples held out for validation, chosen by a hash of the scenario id
+    /// (so the split does not depend on file order). Default 0.1. Ours: the code validates on
+    /// WOMD's validation split; pass `--val-cache` to do the same.
+    pub val_fraction: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            lr_min: 1e-6,
+            restart_epochs: 2.0,
+            weight_decay: 0.01,
+            grad_clip_norm: 5.0,
+            epochs: 30,
+            batch_size: 8,
+            seed: 0,
+            val_fraction: 0.1,
+        }
+    }
 }
 
 impl Default for OpgpConfig {
@@ -288,6 +332,7 @@ impl Default for OpgpConfig {
             plan: PlanConfig::default(),
             loss: LossConfig::default(),
             dropout: 0.1,
+            train: TrainConfig::default(),
         }
     }
 }

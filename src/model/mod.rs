@@ -16,6 +16,7 @@
 //! shapes; the released code has ≈ 21.2 M: its 9 modes, embeddings, flow Swin stage and
 //! temporal Conv3d weights, see the submodule docs for each difference).
 
+pub mod batching;
 pub mod config;
 pub mod input;
 pub mod layers;
@@ -31,7 +32,8 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 pub use config::{
-    InputConfig, LossConfig, OccupancyConfig, OpgpConfig, PlanConfig, VectorConfig, VisualConfig,
+    InputConfig, LossConfig, OccupancyConfig, OpgpConfig, PlanConfig, TrainConfig, VectorConfig,
+    VisualConfig,
 };
 pub use input::{HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
 pub use loss::{LossTerms, focal_loss, opgp_loss, smooth_l1, winner_take_all};

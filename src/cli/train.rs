@@ -1,0 +1,89 @@
+//! `opgp train`: train the stage-1 network on a sample cache.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use opgp::cache::folder_config;
+use opgp::compute::{Compute, DeviceChoice};
+use opgp::features::FeatureConfig;
+use opgp::gpu::burn_interop::burn_device;
+use opgp::model::OpgpConfig;
+use opgp::train::{train, TrainOptions};
+
+/// Train the OPGP network (AdamW, cosine warm restarts, gradient clipping) on cached samples.
+///
+/// The run folder gets `config.toml`, `metrics.csv` / `metrics.jsonl` (one row per epoch:
+/// train losses; validation loss, occupancy PR-AUC and soft-IoU per class, minADE / minFDE)
+/// and `checkpoint/` (replaced atomically after each epoch). Same seed on the CPU, same
+/// loss curve.
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Network and schedule, e.g. assets/configs/tiny.toml or assets/configs/paper.toml.
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// Cache folder written by `opgp preprocess`.
+    #[arg(long, value_name = "DIR")]
+    pub cache: PathBuf,
+    /// Run folder (created).
+    #[arg(long, value_name = "RUN")]
+    pub out: PathBuf,
+    /// Validation cache; without it a hashed `val_fraction` of --cache is held out.
+    #[arg(long, value_name = "DIR")]
+    pub val_cache: Option<PathBuf>,
+    /// Continue from the run folder's last checkpoint (same config and seed).
+    #[arg(long)]
+    pub resume: bool,
+    /// Override the config's epochs.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Override the config's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// auto (wgpu on a hardware GPU, else ndarray), cpu (ndarray) or gpu (wgpu, any adapter).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+/// Runs the subcommand.
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let mut config = if args.resume && args.out.join("config.toml").is_file() {
+        // A resumed run keeps the config it started with.
+        OpgpConfig::from_file(args.out.join("config.toml"))?
+    } else {
+        OpgpConfig::from_file(&args.config)?
+    };
+    if let Some(e) = args.epochs {
+        config.train.epochs = e;
+    }
+    if let Some(s) = args.seed {
+        config.train.seed = s;
+    }
+    let features = folder_config(&args.cache)?.unwrap_or_else(FeatureConfig::opgp);
+    let compute = Compute::resolve(args.device)?;
+    let device = match &compute {
+        Compute::Gpu(ctx) => burn_device(ctx)?,
+        #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+        Compute::Cpu => burn::tensor::Device::ndarray(),
+    };
+    eprintln!("training on {}", compute.describe());
+    let opts = TrainOptions {
+        config,
+        cache: args.cache.clone(),
+        features,
+        val_cache: args.val_cache,
+        out: args.out.clone(),
+        resume: args.resume,
+        progress: true,
+    };
+    let history = train(&opts, &device).with_context(|| format!("training into {}", args.out.display()))?;
+    if let (Some(first), Some(last)) = (history.first(), history.last()) {
+        println!(
+            "trained {} epochs: train loss {:.4} -> {:.4}; run folder {}",
+            history.len(),
+            first.train_loss,
+            last.train_loss,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
