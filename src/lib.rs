@@ -6,6 +6,7 @@
 //! - [`womd`]: WOMD `Scenario` protobufs, CRC-checked streaming TFRecord I/O.
 //! - [`gpu`]: the one wgpu device of the process, shared with burn.
 //! - [`compute`]: which device runs the network and the refiner.
+//! - [`eval`]: stage 1 → stage 2 over a dataset: Table I and Table II, sharded and mergeable.
 //! - [`features`]: ego frame, Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
 //! - [`model`]: stage 1, the occupancy-prediction and planning network (burn).
 //! - [`metrics`]: Waymo's occupancy metrics (mergeable across shards) and planning metrics.
@@ -19,6 +20,7 @@
 
 pub mod cache;
 pub mod compute;
+pub mod eval;
 pub mod features;
 pub mod gpu;
 pub mod metrics;

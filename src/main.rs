@@ -18,6 +18,12 @@ enum Command {
     Inspect(cli::inspect::InspectArgs),
     /// Write realistic synthetic scenarios in the exact WOMD TFRecord format.
     Synth(cli::synth::SynthArgs),
+    /// Evaluate OPGP: Table I and Table II over a dataset (sharded, mergeable).
+    Eval(cli::eval::EvalArgs),
+    /// Plan one scene and draw its occupancy, network plans, refined plan and logged future.
+    Plan(cli::plan::PlanArgs),
+    /// Merge partial results of sharded eval runs.
+    Merge(cli::merge::MergeArgs),
     /// Train the stage-1 network on a sample cache.
     Train(cli::train::TrainArgs),
     /// Measure throughput (e.g. `opgp bench refine --batch 1024 --iters 50`).
@@ -47,6 +53,9 @@ fn main() -> std::process::ExitCode {
         Command::Info(a) => cli::info::run(a),
         Command::Bench(a) => cli::bench::run(a),
         Command::Train(a) => cli::train::run(a),
+        Command::Eval(a) => cli::eval::run(a),
+        Command::Merge(a) => cli::merge::run(a),
+        Command::Plan(a) => cli::plan::run(a),
         Command::Synth(a) => cli::synth::run(a),
         Command::Features(a) => cli::features::run(a),
         Command::ScoreOccupancy(a) => cli::score_occupancy::run(a),

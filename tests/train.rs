@@ -126,3 +126,42 @@ fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
     let (_, cfg) = load_run(&dir.path().join("c"), &device).expect("load the run");
     assert_eq!(cfg.train.seed, 3);
 }
+
+/// The shipped tiny model (assets/models/tiny, trained on `opgp synth --seed 1` scenes) against
+/// simple baselines on the bundled validation shard (`--seed 20230505`, never trained on):
+/// Waymo's vehicle occupancy PR-AUC above "current occupancy stays where it is", and the
+/// top-scoring plan's error below a constant-velocity extrapolation of the ego.
+#[test]
+fn shipped_tiny_model_beats_the_constant_velocity_baseline() {
+    use opgp::eval::{evaluate, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1, ShardSpec};
+    use opgp::refine::{Refiner, RefinerConfig};
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+    let device = burn::tensor::Device::ndarray();
+    let net = NetworkStage1::load(&root.join("assets/models/tiny"), device).expect("the shipped model loads");
+    let input = EvalInput::TfRecord {
+        files: vec![root.join("assets/data/val/synth-00000-of-00001.tfrecord")],
+        features: FeatureConfig::opgp(),
+    };
+    let refiner = Refiner::new(RefinerConfig::default(), None).expect("refiner");
+    let opts = EvalOptions {
+        shard: ShardSpec { index: 0, count: 1 },
+        batch_items: 8,
+        out_dir: None,
+        resume: false,
+        skip_corrupt: false,
+        device: "cpu".into(),
+        config: EvalConfig::default(),
+    };
+    let report = |s: &dyn opgp::eval::Stage1| {
+        let out = evaluate(&input, s, &refiner, &opts).expect("evaluate");
+        let json = EvalReport::new(&out.partial.accumulator, "cpu", &s.name()).to_json();
+        serde_json::from_str::<serde_json::Value>(&json).expect("json")
+    };
+    let (n, cv) = (report(&net), report(&ConstantVelocity));
+    let auc = |r: &serde_json::Value| r["occupancy"]["vehicle"]["auc"].as_f64().expect("vehicle auc");
+    let l2 = |r: &serde_json::Value, k: &str| r["planning"]["vanilla_il"][k].as_f64().expect("l2");
+    eprintln!("vehicle AUC {:.3} vs {:.3}; L2 3 s {:.2} vs {:.2}, 5 s {:.2} vs {:.2}", auc(&n), auc(&cv), l2(&n, "l2_3s"), l2(&cv, "l2_3s"), l2(&n, "l2_5s"), l2(&cv, "l2_5s"));
+    assert!(auc(&n) > auc(&cv), "vehicle occupancy PR-AUC {} <= persistence {}", auc(&n), auc(&cv));
+    assert!(l2(&n, "l2_3s") < l2(&cv, "l2_3s") && l2(&n, "l2_5s") < l2(&cv, "l2_5s"));
+}

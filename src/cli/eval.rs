@@ -1,0 +1,272 @@
+//! `opgp eval`: stage 1 + stage 2 over a dataset, the paper's Table I and Table II.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use opgp::compute::{Compute, DeviceChoice};
+use opgp::eval::accumulate::{ChangedScene, EvalAccumulator};
+use opgp::eval::picture::plan_scene;
+use opgp::eval::run::evaluate_with_progress;
+use opgp::eval::{BUNDLED_MODEL, ConstantVelocity, NetworkStage1, EvalConfig, EvalInput, EvalOptions, EvalReport, ShardSpec, Stage1};
+use opgp::features::FeatureConfig;
+use opgp::gpu::burn_interop::burn_device;
+use opgp::refine::{Refiner, RefinerConfig};
+use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream, expand_paths};
+
+/// The bundled synthetic validation shard (relative to the project root).
+pub const DEFAULT_DATA: &str = "assets/data/val/*.tfrecord";
+/// The one real WOMD scenario, used too when present (never bundled).
+pub const REAL_SCENARIO: &str = "../shared/womd/waymo-open-dataset/motion_data_one_scenario.tfrecord";
+
+/// A network-free stage 1.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Baseline {
+    /// Constant velocity: the ego keeps its velocity, every agent stays where it is.
+    Cv,
+}
+
+/// Evaluate OPGP: stage 1 (network) and stage 2 (refiner) over a dataset; print Table I
+/// (Vanilla-IL = top network plan, OPGP = refined) and Table II (occupancy PR-AUC, soft-IoU).
+///
+/// With no arguments it evaluates the bundled synthetic validation shard (and the real WOMD
+/// scenario at ../shared/womd when present). Results are sharded with `--shard I/N` (or a
+/// Slurm array / Kubernetes indexed Job) and written to OUT/part-IIIII-of-NNNNN.json after
+/// every batch; `opgp merge` combines the parts into exactly the unsharded numbers. Rerunning
+/// an interrupted shard continues where it stopped.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Training run folder (or checkpoint file) of the network. Without it, `--baseline`.
+    #[arg(long, value_name = "RUN")]
+    pub checkpoint: Option<PathBuf>,
+    /// Network-free stage 1 to use when no checkpoint is given.
+    #[arg(long, value_enum, conflicts_with = "checkpoint")]
+    pub baseline: Option<Baseline>,
+    /// WOMD TFRecord files or globs (quote globs), or one sample-cache folder from
+    /// `opgp preprocess`. Default: assets/data/val/*.tfrecord plus the real scenario in
+    /// ../shared/womd when present.
+    #[arg(long, num_args = 1.., value_name = "FILES|CACHE")]
+    pub data: Vec<String>,
+    /// Output folder: partial results, and report.json + report.md for an unsharded run.
+    #[arg(long, value_name = "DIR", default_value = "runs/eval")]
+    pub out: PathBuf,
+    /// Evaluate only shard I of N (scenario i goes to shard i mod N). Without it, I comes from
+    /// SLURM_ARRAY_TASK_ID (N from SLURM_ARRAY_TASK_COUNT) or JOB_COMPLETION_INDEX (N from
+    /// --num-shards).
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
+    /// Number of shards N when I comes from the environment.
+    #[arg(long, value_name = "N", conflicts_with = "shard")]
+    pub num_shards: Option<usize>,
+    /// Print the report as one JSON object instead of Markdown tables.
+    #[arg(long)]
+    pub json: bool,
+    /// `auto` (a hardware GPU if any, else the CPU), `cpu`, or `gpu` (any adapter, the
+    /// software one included).
+    #[arg(long, default_value = "auto", value_name = "auto|cpu|gpu")]
+    pub device: DeviceChoice,
+    /// Scenarios (or cached samples) per batch.
+    #[arg(long, default_value_t = 8, value_name = "N")]
+    pub batch: usize,
+    /// Ignore this shard's earlier partial result and start over.
+    #[arg(long)]
+    pub fresh: bool,
+    /// Fail on a corrupt TFRecord record instead of skipping and counting it.
+    #[arg(long)]
+    pub strict: bool,
+    /// A TOML `EvalConfig` (protocol numbers; defaults documented in the library).
+    #[arg(long, value_name = "FILE")]
+    pub eval_config: Option<PathBuf>,
+    /// A TOML `RefinerConfig` for stage 2.
+    #[arg(long, value_name = "FILE")]
+    pub refiner_config: Option<PathBuf>,
+    /// Write OUT/worst-RR-ID.png for the N scenes where refinement moved the plan most (at most
+    /// the `keep_most_changed` of the eval config, 16 by default; TFRecord input only): network
+    /// plans grey, Vanilla-IL red, OPGP white, the log yellow.
+    #[arg(long, value_name = "N")]
+    pub render_worst: Option<usize>,
+    /// Worker threads for featurisation and the CPU refiner (default: all cores).
+    #[arg(long, value_name = "N")]
+    pub jobs: Option<usize>,
+}
+
+/// Reads a TOML config, or the default.
+fn toml_or_default<T: serde::de::DeserializeOwned + Default>(path: Option<&Path>, what: &str) -> anyhow::Result<T> {
+    match path {
+        None => Ok(T::default()),
+        Some(p) => {
+            let text = fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {what} {}", p.display()))
+        }
+    }
+}
+
+/// The default data: the bundled shard (cwd, else the crate's own folder) and the real
+/// scenario when present.
+fn default_data() -> Vec<String> {
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let base = if Path::new("assets/data/val").is_dir() { PathBuf::new() } else { manifest.to_path_buf() };
+    let mut v = vec![base.join(DEFAULT_DATA).to_string_lossy().into_owned()];
+    let real = base.join(REAL_SCENARIO);
+    if real.is_file() {
+        v.push(real.to_string_lossy().into_owned());
+    }
+    v
+}
+
+/// TFRecord files, or a cache folder with the config it was built with (its features.json).
+fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
+    let data = if data.is_empty() { default_data() } else { data.to_vec() };
+    if let [one] = data.as_slice() {
+        let p = Path::new(one);
+        if p.is_dir() || p.extension().is_some_and(|e| e == opgp::cache::EXTENSION) {
+            let dir = if p.is_dir() { p } else { p.parent().unwrap_or(Path::new(".")) };
+            let manifest = dir.join("features.json");
+            let features = match fs::read_to_string(&manifest) {
+                Ok(text) => {
+                    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", manifest.display()))?;
+                    serde_json::from_value(v["config"].clone())
+                        .with_context(|| format!("reading the feature config in {}", manifest.display()))?
+                }
+                Err(_) => FeatureConfig::opgp(),
+            };
+            return Ok(EvalInput::Cache { path: p.to_path_buf(), features });
+        }
+    }
+    let files = expand_paths(&data).context("finding the evaluation data")?;
+    Ok(EvalInput::TfRecord { files, features: FeatureConfig::opgp() })
+}
+
+/// Stage 1 from the arguments.
+fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage1>> {
+    let run = match (&args.checkpoint, args.baseline) {
+        (Some(ckpt), _) => {
+            if !ckpt.exists() {
+                bail!("checkpoint {} does not exist (give a training run folder from `opgp train`, or --baseline cv)", ckpt.display());
+            }
+            // A checkpoint file inside a run folder's checkpoint/ names the run folder.
+            let run = if ckpt.is_file() { ckpt.parent().and_then(Path::parent).unwrap_or(Path::new(".")) } else { ckpt.as_path() };
+            run.to_path_buf()
+        }
+        (None, Some(Baseline::Cv)) => return Ok(Box::new(ConstantVelocity)),
+        (None, None) => {
+            let bundled = PathBuf::from(BUNDLED_MODEL);
+            if !bundled.join("config.toml").is_file() {
+                eprintln!("note: no --checkpoint and no bundled model at {BUNDLED_MODEL}: stage 1 is the constant-velocity baseline");
+                return Ok(Box::new(ConstantVelocity));
+            }
+            bundled
+        }
+    };
+    let device = match compute {
+        Compute::Gpu(ctx) => burn_device(ctx)?,
+        #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+        Compute::Cpu => burn::tensor::Device::ndarray(),
+    };
+    let net = NetworkStage1::load(&run, device).with_context(|| format!("loading the network from {}", run.display()))?;
+    Ok(Box::new(net))
+}
+
+/// Runs the subcommand.
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let cfg: EvalConfig = toml_or_default(args.eval_config.as_deref(), "eval config")?;
+    let rcfg: RefinerConfig = toml_or_default(args.refiner_config.as_deref(), "refiner config")?;
+    let shard = ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;
+    let input = input_of(&args.data)?;
+    let compute = Compute::resolve(args.device).context("choosing the device")?;
+    let stage1 = stage1_of(&args, &compute)?;
+    let device = match &compute {
+        Compute::Gpu(g) => format!("gpu: {}", g.summary()),
+        Compute::Cpu => "cpu".to_string(),
+    };
+    let refiner = Refiner::new(rcfg, compute.gpu()).context("building the refiner")?;
+    let options = EvalOptions {
+        shard,
+        batch_items: args.batch,
+        out_dir: Some(args.out.clone()),
+        resume: !args.fresh,
+        skip_corrupt: !args.strict,
+        device: device.clone(),
+        config: cfg,
+    };
+    // The global pool (not `install`): a stage 1 need not be `Send`.
+    if let Some(n) = args.jobs {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting worker threads")?;
+    }
+    let bar = ProgressBar::new_spinner();
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {pos} scenes  [{elapsed_precise}]  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+    );
+    bar.set_message(format!("shard {}/{} on {device}", shard.index, shard.count));
+    let outcome = evaluate_with_progress(&input, stage1.as_ref(), &refiner, &options, &mut |n| bar.set_position(n))
+        .with_context(|| format!("evaluating shard {}/{} (partial results in {})", shard.index, shard.count, args.out.display()))?;
+    bar.finish_and_clear();
+    let p = &outcome.partial;
+    let report = EvalReport::new(&p.accumulator, &p.device, &p.stage1);
+    let t = &p.timings;
+    eprintln!(
+        "shard {}/{}: {} scenes ({} resumed items); stage 1 {:.1} samples/s ({:.2} s), stage 2 {:.1} scenes/s ({:.2} s), features {:.2} s, metrics {:.2} s",
+        shard.index,
+        shard.count,
+        report.scenes,
+        outcome.resumed_items,
+        t.stage1_samples as f64 / t.stage1_s.max(1e-9),
+        t.stage1_s,
+        t.stage2_problems as f64 / t.stage2_s.max(1e-9),
+        t.stage2_s,
+        t.features_s,
+        t.metrics_s
+    );
+    if let Some(path) = &outcome.path {
+        eprintln!("partial result: {}", path.display());
+    }
+    if shard.count == 1 {
+        let json = args.out.join("report.json");
+        fs::write(&json, report.to_json()).with_context(|| format!("writing {}", json.display()))?;
+        let md = args.out.join("report.md");
+        fs::write(&md, report.to_markdown()).with_context(|| format!("writing {}", md.display()))?;
+    } else {
+        eprintln!("this is shard {}/{}: combine all shards with `opgp merge {}`", shard.index, shard.count, args.out.display());
+    }
+    if let Some(n) = args.render_worst {
+        let written = render_worst(n, &input, &p.accumulator, stage1.as_ref(), &refiner, &options, &args.out)?;
+        eprintln!("wrote {written} pictures of the scenes refinement changed most to {}", args.out.display());
+    }
+    if args.json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.to_markdown());
+    }
+    Ok(())
+}
+
+/// Pictures of the `n` most-changed scenes (re-read from the TFRecord input, re-planned).
+fn render_worst(
+    n: usize,
+    input: &EvalInput,
+    acc: &EvalAccumulator,
+    stage1: &dyn Stage1,
+    refiner: &Refiner,
+    options: &EvalOptions,
+    out: &Path,
+) -> anyhow::Result<usize> {
+    let EvalInput::TfRecord { files, features } = input else {
+        eprintln!("note: --render-worst needs TFRecord input (a cache holds no scenario to draw)");
+        return Ok(0);
+    };
+    let wanted: Vec<&ChangedScene> = acc.most_changed.iter().take(n).collect();
+    let mut written = 0;
+    let reader = ReaderOptions { skip_corrupt: true, ..ReaderOptions::default() };
+    for item in ScenarioStream::new(files.clone(), reader) {
+        let (_, scenario) = item.context("re-reading scenes to draw")?;
+        for (rank, w) in wanted.iter().enumerate().filter(|(_, w)| w.scenario_id == scenario.scenario_id()) {
+            let img = plan_scene(&scenario, features, w.anchor_step as usize, stage1, refiner, &options.config, 4)?;
+            let path = out.join(format!("worst-{rank:02}-{}.png", w.scenario_id));
+            img.write_png(&path).with_context(|| format!("writing {}", path.display()))?;
+            written += 1;
+        }
+    }
+    Ok(written)
+}

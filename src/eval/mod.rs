@@ -1,0 +1,89 @@
+//! `opgp eval`: stage 1 and stage 2 over a dataset, the paper's Table I and Table II, sharded
+//! and mergeable.
+//!
+//! - [`stage1`]: the [`Stage1`] trait the network implements (occupancy, k plans, scores per
+//!   sample), and [`ConstantVelocity`], a network-free baseline used as reference and in tests.
+//! - [`stage2`]: samples + stage-1 output → [`crate::refine::RefineBatch`] (top-scoring plan,
+//!   reference route, ego state, predicted and current occupancy) → the refiner.
+//! - [`accumulate`]: [`EvalAccumulator`], exact under merge (integer counts, 2⁻⁴⁰ fixed-point
+//!   sums, bucketed PR-AUC), so N merged shards give bit-identical numbers to one run.
+//! - [`report`]: the JSON object (`planning.vanilla_il`, `planning.opgp`, `occupancy`, …) and
+//!   Markdown tables next to the paper's numbers.
+//! - [`picture`]: a scene with its network plans, refined plan and logged future (PNG).
+//! - [`run`]: [`evaluate`] streams TFRecord files or a sample cache in batches, selects a
+//!   [`shard`], writes [`partial`] results atomically after every batch and resumes from them;
+//!   [`merge_partials`] adds shards up.
+//!
+//! "Vanilla-IL" is the top-scoring network plan without refinement and "OPGP" the refined
+//! plan, both scored on the same scenes (OPGP-REFERENCE.md §8).
+
+pub mod accumulate;
+pub mod config;
+pub mod network;
+pub mod partial;
+pub mod picture;
+pub mod report;
+pub mod run;
+pub mod shard;
+pub mod stage1;
+pub mod stage2;
+
+pub use accumulate::{EvalAccumulator, ExactPlanning, OccupancyTable};
+pub use config::EvalConfig;
+pub use partial::{Partial, merge_partials};
+pub use report::{EvalReport, PlanningRow};
+pub use run::{EvalInput, EvalOptions, EvalOutcome, evaluate};
+pub use shard::ShardSpec;
+pub use network::{BUNDLED_MODEL, NetworkStage1};
+pub use stage1::{ConstantVelocity, Stage1, Stage1Output};
+pub use stage2::{Stage2Batch, Stage2Scene, build_refine_batch};
+
+use thiserror::Error;
+
+/// Why an evaluation could not run or go on. Per-scene problems (a corrupt record, a scene
+/// without a route) are not errors: they are counted in [`EvalAccumulator::skipped`].
+#[derive(Debug, Error)]
+pub enum EvalError {
+    /// Stage 1 (the network) failed on a batch.
+    #[error("stage 1 ({model}) failed: {source}")]
+    Stage1 {
+        /// [`Stage1::name`].
+        model: String,
+        /// The cause.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// Stage 1 returned arrays of the wrong size.
+    #[error("stage 1 output: {0}")]
+    Shape(String),
+    /// The refiner failed (GPU error, bad shapes).
+    #[error(transparent)]
+    Refine(#[from] crate::refine::RefineError),
+    /// Reading TFRecord input failed beyond a skippable record.
+    #[error(transparent)]
+    Input(#[from] crate::womd::tfrecord::TfRecordError),
+    /// Opening a sample cache failed.
+    #[error(transparent)]
+    Cache(#[from] crate::cache::CacheError),
+    /// A configuration or option is unusable (grid not the network's, bad shard, …).
+    #[error("eval config: {0}")]
+    Config(String),
+    /// Writing or reading partial results failed.
+    #[error("{path}: {reason}")]
+    Partial {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
+    /// Partial results that cannot be merged (different settings, the same shard twice).
+    #[error("cannot merge: {0}")]
+    Merge(String),
+}
+
+impl EvalError {
+    /// Wraps any error of a stage-1 implementation.
+    pub fn stage1(model: impl Into<String>, source: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> Self {
+        Self::Stage1 { model: model.into(), source: source.into() }
+    }
+}

@@ -1,0 +1,155 @@
+//! [`Partial`]: one shard's result file (`OUT/part-IIIII-of-NNNNN.json`), written atomically,
+//! and [`merge_partials`], which adds shards into the numbers of one unsharded run.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::{EvalAccumulator, EvalConfig, EvalError, ShardSpec};
+use crate::refine::RefinerConfig;
+
+/// Version of the partial-result file format.
+pub const PARTIAL_FORMAT: u32 = 1;
+
+/// Wall-clock seconds by stage (summed over batches; merged parts add up).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timings {
+    /// Reading and featurising (or decoding cached samples).
+    pub features_s: f64,
+    /// Stage 1.
+    pub stage1_s: f64,
+    /// Stage 2 (building the refine batch and refining).
+    pub stage2_s: f64,
+    /// Metrics.
+    pub metrics_s: f64,
+    /// Samples through stage 1.
+    pub stage1_samples: u64,
+    /// Problems through stage 2.
+    pub stage2_problems: u64,
+}
+
+impl Timings {
+    /// Adds another part's timings.
+    pub fn merge(&mut self, o: &Self) {
+        self.features_s += o.features_s;
+        self.stage1_s += o.stage1_s;
+        self.stage2_s += o.stage2_s;
+        self.metrics_s += o.metrics_s;
+        self.stage1_samples += o.stage1_samples;
+        self.stage2_problems += o.stage2_problems;
+    }
+}
+
+/// A shard's partial result, as written to `OUT/part-IIIII-of-NNNNN.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Partial {
+    /// [`PARTIAL_FORMAT`].
+    pub format: u32,
+    /// Which shard.
+    pub shard: ShardSpec,
+    /// The whole shard has been evaluated.
+    pub complete: bool,
+    /// Stream items of this shard already counted.
+    pub items_done: u64,
+    /// Corrupt records of the whole stream already seen (their counting is shared out).
+    pub stream_errors_seen: u64,
+    /// Stage 1's name.
+    pub stage1: String,
+    /// Device label.
+    pub device: String,
+    /// Input file names.
+    pub inputs: Vec<String>,
+    /// Feature config hash (hex).
+    pub features_hash: String,
+    /// The protocol.
+    pub eval_config: EvalConfig,
+    /// The refiner's config.
+    pub refiner_config: RefinerConfig,
+    /// Timings (not part of the report).
+    pub timings: Timings,
+    /// The sums.
+    pub accumulator: EvalAccumulator,
+}
+
+impl Partial {
+    /// Whether `other` was made with the same settings (all but shard, progress, timings).
+    pub fn same_settings(&self, o: &Self) -> bool {
+        self.format == o.format
+            && self.stage1 == o.stage1
+            && self.inputs == o.inputs
+            && self.features_hash == o.features_hash
+            && self.eval_config == o.eval_config
+            && self.refiner_config == o.refiner_config
+    }
+
+    /// Reads a partial file.
+    pub fn read(path: &Path) -> Result<Self, EvalError> {
+        let err = |reason: String| EvalError::Partial { path: path.to_path_buf(), reason };
+        let text = fs::read(path).map_err(|e| err(e.to_string()))?;
+        let p: Self = serde_json::from_slice(&text).map_err(|e| err(format!("not an opgp partial result: {e}")))?;
+        if p.format != PARTIAL_FORMAT {
+            return Err(err(format!("format {}, this build reads {PARTIAL_FORMAT}", p.format)));
+        }
+        Ok(p)
+    }
+
+    /// Writes atomically: `path.tmp`, sync, rename.
+    pub fn write(&self, path: &Path) -> Result<(), EvalError> {
+        let err = |reason: String| EvalError::Partial { path: path.to_path_buf(), reason };
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".tmp");
+        let tmp = PathBuf::from(tmp);
+        let bytes = serde_json::to_vec(self).map_err(|e| err(e.to_string()))?;
+        {
+            use std::io::Write;
+            let mut f = fs::File::create(&tmp).map_err(|e| err(format!("creating {}: {e}", tmp.display())))?;
+            f.write_all(&bytes).map_err(|e| err(e.to_string()))?;
+            f.sync_all().map_err(|e| err(e.to_string()))?;
+        }
+        fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+    }
+}
+
+/// Merges complete or partial shard results (any order): the accumulator equals one run over
+/// the union. Errors when parts disagree on settings or repeat a shard. Returns the merged
+/// partial (shard = 0/N, `complete` only when all N shards are present and complete) and the
+/// missing shard indices.
+pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalError> {
+    let first = parts.first().ok_or_else(|| EvalError::Merge("no partial results given".into()))?;
+    let n = first.shard.count;
+    let mut seen = vec![false; n];
+    let mut merged = first.clone();
+    merged.accumulator = EvalAccumulator::new(&first.eval_config);
+    merged.timings = Timings::default();
+    merged.items_done = 0;
+    let mut devices: Vec<String> = Vec::new();
+    let mut complete = true;
+    for p in parts {
+        if !p.same_settings(first) {
+            return Err(EvalError::Merge(format!(
+                "shard {}/{} was made with other settings (model, data or configs) than shard {}/{}",
+                p.shard.index, p.shard.count, first.shard.index, n
+            )));
+        }
+        if p.shard.count != n {
+            return Err(EvalError::Merge(format!("shard counts differ: {} and {n}", p.shard.count)));
+        }
+        if std::mem::replace(&mut seen[p.shard.index], true) {
+            return Err(EvalError::Merge(format!("shard {}/{n} given twice", p.shard.index)));
+        }
+        merged.accumulator.merge(&p.accumulator);
+        merged.timings.merge(&p.timings);
+        merged.items_done += p.items_done;
+        complete &= p.complete;
+        if !devices.contains(&p.device) {
+            devices.push(p.device.clone());
+        }
+    }
+    devices.sort();
+    merged.device = devices.join(" + ");
+    let missing: Vec<usize> = (0..n).filter(|&i| !seen[i]).collect();
+    merged.complete = complete && missing.is_empty();
+    merged.shard = ShardSpec { index: 0, count: n };
+    Ok((merged, missing))
+}

@@ -1,0 +1,348 @@
+//! [`evaluate`]: stream a dataset through stage 1 and stage 2 in batches and accumulate both
+//! tables, one shard at a time, with partial results that survive interruption.
+//!
+//! - Input: TFRecord files (scenario → [`build_sample`] at every anchor step) or a sample
+//!   cache ([`CacheReader`]). The unit of sharding is a stream item: a good scenario record in
+//!   file order, or a cached sample; shard I of N owns items i ≡ I (mod N). The j-th corrupt
+//!   record of the stream is counted by shard j mod N, so merged skip counts are exact too.
+//! - Skips, counted by reason, never errors: corrupt records (`corrupt_record`), scenarios
+//!   that cannot be featurised (`FeatureError::reason`, e.g. `no_route`), samples whose route
+//!   is unusable (`no_route`).
+//! - Partial results: after every batch the shard's [`Partial`] is written to
+//!   `OUT/part-IIIII-of-NNNNN.json` (temp file + rename, so a crash leaves the previous
+//!   complete file). A rerun with `resume` continues after the items already counted; results
+//!   do not depend on where batches start, so the resumed total equals an uninterrupted run.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Deserialize;
+
+use crate::cache::{CacheReader, shard_files};
+use crate::features::{FeatureConfig, Sample, anchor_steps, build_sample};
+use crate::refine::Refiner;
+use crate::womd::Scenario;
+use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
+
+pub use super::partial::{PARTIAL_FORMAT, Partial, Timings, merge_partials};
+pub use super::shard::ShardSpec;
+use super::stage2::build_refine_batch;
+use super::{EvalAccumulator, EvalConfig, EvalError, Stage1};
+
+/// What to evaluate.
+#[derive(Clone, Debug, PartialEq)]
+pub enum EvalInput {
+    /// WOMD TFRecord files, featurised with `features`.
+    TfRecord {
+        /// Files in stream order.
+        files: Vec<PathBuf>,
+        /// Feature config (the network's).
+        features: FeatureConfig,
+    },
+    /// A sample cache folder (or one shard file) built with `features`.
+    Cache {
+        /// Folder or `.opgc` file.
+        path: PathBuf,
+        /// The config it was built with.
+        features: FeatureConfig,
+    },
+}
+
+impl EvalInput {
+    /// The feature config.
+    pub fn features(&self) -> &FeatureConfig {
+        match self {
+            Self::TfRecord { features, .. } | Self::Cache { features, .. } => features,
+        }
+    }
+
+    /// File names of the input (labels partial results; shards must agree on them).
+    pub fn names(&self) -> Result<Vec<String>, EvalError> {
+        let name = |p: &Path| p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned());
+        Ok(match self {
+            Self::TfRecord { files, .. } => files.iter().map(|p| name(p)).collect(),
+            Self::Cache { path, .. } => shard_files(path)?.iter().map(|p| name(p)).collect(),
+        })
+    }
+}
+
+/// How to run (nothing here changes the numbers, except which shard is evaluated).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalOptions {
+    /// Which shard.
+    pub shard: ShardSpec,
+    /// Stream items (scenarios or cached samples) per batch. Default 8.
+    pub batch_items: usize,
+    /// Folder for the partial results (none: keep them in memory only).
+    pub out_dir: Option<PathBuf>,
+    /// Continue from this shard's partial in `out_dir` when it exists with the same settings.
+    pub resume: bool,
+    /// Skip and count corrupt TFRecord records instead of failing. Default true.
+    pub skip_corrupt: bool,
+    /// Label of the device(s) that run the stages, for the report.
+    pub device: String,
+    /// The protocol.
+    pub config: EvalConfig,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            shard: ShardSpec::default(),
+            batch_items: 8,
+            out_dir: None,
+            resume: true,
+            skip_corrupt: true,
+            device: "cpu".into(),
+            config: EvalConfig::default(),
+        }
+    }
+}
+
+/// What [`evaluate`] returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalOutcome {
+    /// The shard's partial result (complete).
+    pub partial: Partial,
+    /// Where it was written, if anywhere.
+    pub path: Option<PathBuf>,
+    /// Items that were already counted by a previous, interrupted run.
+    pub resumed_items: u64,
+}
+
+/// Evaluates one shard of `input`; see the module docs. `progress` is called after every
+/// batch with the shard's items done so far.
+pub fn evaluate(input: &EvalInput, stage1: &dyn Stage1, refiner: &Refiner, options: &EvalOptions) -> Result<EvalOutcome, EvalError> {
+    evaluate_with_progress(input, stage1, refiner, options, &mut |_| {})
+}
+
+/// [`evaluate`] with a progress callback.
+pub fn evaluate_with_progress(
+    input: &EvalInput,
+    stage1: &dyn Stage1,
+    refiner: &Refiner,
+    options: &EvalOptions,
+    progress: &mut dyn FnMut(u64),
+) -> Result<EvalOutcome, EvalError> {
+    options.config.validate()?;
+    if options.batch_items == 0 {
+        return Err(EvalError::Config("batch_items must be positive".into()));
+    }
+    let features = input.features();
+    features.validate().map_err(|e| EvalError::Config(e.to_string()))?;
+    let fresh = Partial {
+        format: PARTIAL_FORMAT,
+        shard: options.shard,
+        complete: false,
+        items_done: 0,
+        stream_errors_seen: 0,
+        stage1: stage1.name(),
+        device: options.device.clone(),
+        inputs: input.names()?,
+        features_hash: format!("{:016x}", features.hash()),
+        eval_config: options.config.clone(),
+        refiner_config: refiner.config().clone(),
+        timings: Timings::default(),
+        accumulator: EvalAccumulator::new(&options.config),
+    };
+    let path = match &options.out_dir {
+        Some(dir) => {
+            fs::create_dir_all(dir).map_err(|e| EvalError::Partial { path: dir.clone(), reason: e.to_string() })?;
+            Some(dir.join(options.shard.file_name()))
+        }
+        None => None,
+    };
+    let mut state = match path.as_deref().filter(|p| options.resume && p.exists()) {
+        Some(p) => {
+            let old = Partial::read(p)?;
+            if !old.same_settings(&fresh) || old.shard != fresh.shard {
+                return Err(EvalError::Partial {
+                    path: p.to_path_buf(),
+                    reason: "holds results made with other settings (model, data, configs); rerun with --fresh or another --out".into(),
+                });
+            }
+            old
+        }
+        None => fresh,
+    };
+    let resumed_items = state.items_done;
+    if !state.complete {
+        let mut run = Run { stage1, refiner, options, state: &mut state, path: path.as_deref() };
+        match input {
+            EvalInput::TfRecord { files, features } => run.tfrecords(files, features, progress)?,
+            EvalInput::Cache { path: cache, features } => run.cache(cache, features, progress)?,
+        }
+        state.complete = true;
+        if let Some(p) = &path {
+            state.write(p)?;
+        }
+    }
+    Ok(EvalOutcome { partial: state, path, resumed_items })
+}
+
+/// One shard's run in progress.
+struct Run<'a> {
+    stage1: &'a dyn Stage1,
+    refiner: &'a Refiner<'a>,
+    options: &'a EvalOptions,
+    state: &'a mut Partial,
+    path: Option<&'a Path>,
+}
+
+impl Run<'_> {
+    fn tfrecords(&mut self, files: &[PathBuf], features: &FeatureConfig, progress: &mut dyn FnMut(u64)) -> Result<(), EvalError> {
+        let reader = ReaderOptions { skip_corrupt: self.options.skip_corrupt, ..ReaderOptions::default() };
+        let mut stream = ScenarioStream::new(files.to_vec(), reader);
+        let shard = self.options.shard;
+        let (mut item, mut owned_seen) = (0u64, 0u64);
+        let mut pending: Vec<Scenario> = Vec::new();
+        loop {
+            let t_read = Instant::now();
+            let next = stream.next().transpose()?;
+            self.state.timings.features_s += t_read.elapsed().as_secs_f64();
+            let errors = stream.skipped_count() as u64;
+            // Corrupt records met since the last count; record j belongs to shard j mod N.
+            let mut corrupt = 0;
+            for j in self.state.stream_errors_seen..errors {
+                corrupt += u64::from(shard.owns(j));
+            }
+            self.state.stream_errors_seen = self.state.stream_errors_seen.max(errors);
+            self.state.accumulator.skip("corrupt_record", corrupt);
+            let Some((_, scenario)) = next else { break };
+            let mine = shard.owns(item);
+            item += 1;
+            if !mine {
+                continue;
+            }
+            owned_seen += 1;
+            if owned_seen <= self.state.items_done {
+                continue; // counted by the interrupted run
+            }
+            pending.push(scenario);
+            if pending.len() == self.options.batch_items {
+                self.tfrecord_batch(&std::mem::take(&mut pending), features)?;
+                progress(self.state.items_done);
+            }
+        }
+        if !pending.is_empty() {
+            self.tfrecord_batch(&pending, features)?;
+            progress(self.state.items_done);
+        }
+        Ok(())
+    }
+
+    fn tfrecord_batch(&mut self, scenarios: &[Scenario], features: &FeatureConfig) -> Result<(), EvalError> {
+        let t0 = Instant::now();
+        let built: Vec<Result<Sample, &'static str>> = scenarios
+            .par_iter()
+            .flat_map_iter(|s| anchor_steps(s, features).into_iter().map(move |a| build_sample(s, features, a).map_err(|e| e.reason())))
+            .collect();
+        let mut samples = Vec::with_capacity(built.len());
+        for b in built {
+            match b {
+                Ok(s) => samples.push(s),
+                Err(reason) => self.state.accumulator.skip(reason, 1),
+            }
+        }
+        self.state.timings.features_s += t0.elapsed().as_secs_f64();
+        self.samples_batch(&samples, scenarios.len() as u64)
+    }
+
+    fn cache(&mut self, path: &Path, features: &FeatureConfig, progress: &mut dyn FnMut(u64)) -> Result<(), EvalError> {
+        let reader = CacheReader::open(path, features)?;
+        let shard = self.options.shard;
+        if self.state.items_done == 0 && shard.index == 0 && self.state.accumulator.skipped.is_empty() {
+            // Scenarios `opgp preprocess` could not turn into samples, listed beside each shard.
+            for (reason, n) in preprocess_failures(path) {
+                self.state.accumulator.skip(&reason, n);
+            }
+        }
+        let mine: Vec<usize> = (0..reader.len()).filter(|&i| shard.owns(i as u64)).skip(self.state.items_done as usize).collect();
+        for chunk in mine.chunks(self.options.batch_items) {
+            let t0 = Instant::now();
+            let mut samples = Vec::with_capacity(chunk.len());
+            for &i in chunk {
+                match reader.get(i) {
+                    Ok(s) => samples.push(s),
+                    Err(_) => self.state.accumulator.skip("corrupt_record", 1),
+                }
+            }
+            self.state.timings.features_s += t0.elapsed().as_secs_f64();
+            self.samples_batch(&samples, chunk.len() as u64)?;
+            progress(self.state.items_done);
+        }
+        Ok(())
+    }
+
+    /// Stage 1, stage 2 and metrics of one batch, then the partial is saved.
+    fn samples_batch(&mut self, samples: &[Sample], items: u64) -> Result<(), EvalError> {
+        let cfg = &self.options.config;
+        if !samples.is_empty() {
+            let t0 = Instant::now();
+            let out = self.stage1.predict(samples)?;
+            let (h, w) = (samples[0].history.height, samples[0].history.width);
+            out.validate(samples.len(), h, w)?;
+            let t1 = Instant::now();
+            let super::Stage2Batch { batch, scenes, skips } = build_refine_batch(samples, &out, cfg)?;
+            let refined = if batch.is_empty() { None } else { Some(self.refiner.refine(&batch)?) };
+            let t2 = Instant::now();
+            let acc = &mut self.state.accumulator;
+            for (_, reason) in &skips {
+                acc.skip(reason, 1);
+            }
+            if let Some(r) = &refined {
+                // Scenes in parallel, each into its own accumulator; integer sums make the
+                // merge order irrelevant.
+                let parts: Vec<Result<EvalAccumulator, EvalError>> = scenes
+                    .par_iter()
+                    .zip(&r.plans)
+                    .map(|(scene, plan)| {
+                        let mut a = EvalAccumulator::new(cfg);
+                        a.add_scene(&samples[scene.sample], &out, scene.sample, plan, cfg)?;
+                        Ok(a)
+                    })
+                    .collect();
+                for part in parts {
+                    acc.merge(&part?);
+                }
+            }
+            let tm = &mut self.state.timings;
+            tm.stage1_s += (t1 - t0).as_secs_f64();
+            tm.stage2_s += (t2 - t1).as_secs_f64();
+            tm.metrics_s += t2.elapsed().as_secs_f64();
+            tm.stage1_samples += samples.len() as u64;
+            tm.stage2_problems += scenes.len() as u64;
+        }
+        self.state.items_done += items;
+        if let Some(p) = self.path {
+            self.state.write(p)?;
+        }
+        Ok(())
+    }
+}
+
+/// Failures recorded by `opgp preprocess` (`*.opgc.failures.json`), counted by reason.
+fn preprocess_failures(path: &Path) -> BTreeMap<String, u64> {
+    #[derive(Deserialize)]
+    struct F {
+        reason: String,
+    }
+    let mut out = BTreeMap::new();
+    let files: Vec<PathBuf> = match shard_files(path) {
+        Ok(v) => v,
+        Err(_) => return out,
+    };
+    for f in files {
+        let mut p = f.into_os_string();
+        p.push(".failures.json");
+        let Ok(text) = fs::read(PathBuf::from(p)) else { continue };
+        let Ok(list) = serde_json::from_slice::<Vec<F>>(&text) else { continue };
+        for x in list {
+            *out.entry(x.reason).or_default() += 1;
+        }
+    }
+    out
+}

@@ -1,0 +1,121 @@
+//! Stage 2 inputs: samples + [`Stage1Output`] → [`RefineBatch`].
+//!
+//! Per sample the refiner gets the top-scoring plan, the reference route (the sample's 0.1 m
+//! stations, behind and ahead of the ego), the current speed and acceleration, the speed
+//! limit, the red-light stop station, the SDC's length, the predicted occupancy `[4][5][128]²`
+//! and the current observed occupancy `[3][128]²`. A sample whose route is unusable is left out
+//! with a reason (counted as a skip by the caller), never an error.
+
+use crate::features::Sample;
+use crate::refine::{GRID_PIXELS, RefineBatch, RefineProblem};
+
+use super::stage1::{Stage1Output, current_occupancy, ego_motion};
+use super::{EvalConfig, EvalError};
+
+/// Skip reason: the route has fewer than two distinct finite stations.
+pub const NO_ROUTE: &str = "no_route";
+
+/// A sample that went into the refine batch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stage2Scene {
+    /// Index of the sample in the evaluated batch.
+    pub sample: usize,
+    /// Its problem (also in the batch, same order).
+    pub problem: RefineProblem,
+}
+
+/// The route as a polyline, or why it cannot serve as a reference line.
+pub fn route_polyline(sample: &Sample) -> Result<Vec<[f32; 2]>, &'static str> {
+    let r = &sample.route;
+    let pts: Vec<[f32; 2]> = r.x.iter().zip(&r.y).map(|(&x, &y)| [x, y]).collect();
+    if pts.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
+        return Err(NO_ROUTE);
+    }
+    let distinct = pts.windows(2).any(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]) > 1e-6);
+    if pts.len() < 2 || !distinct {
+        return Err(NO_ROUTE);
+    }
+    Ok(pts)
+}
+
+/// Speed limit for the progress cost: the limit at the ego's station, else the first positive
+/// one ahead, else `fallback_speed_limit_factor` × the current speed.
+pub fn speed_limit(sample: &Sample, speed: f32, cfg: &EvalConfig) -> f32 {
+    let r = &sample.route;
+    let ego = (r.ego_index as usize).min(r.speed_limit.len());
+    r.speed_limit[ego..].iter().copied().find(|v| v.is_finite() && *v > 0.0).unwrap_or(cfg.fallback_speed_limit_factor * speed.max(0.0))
+}
+
+/// The SDC's length and width at the anchor step (agent 0), metres.
+pub fn ego_size(sample: &Sample) -> [f32; 2] {
+    let s = &sample.agents.size;
+    [s.first().copied().unwrap_or(0.0), s.get(1).copied().unwrap_or(0.0)]
+}
+
+/// Stage 2's batch and what went into it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Stage2Batch {
+    /// The refiner's input.
+    pub batch: RefineBatch,
+    /// The samples in it, in batch order.
+    pub scenes: Vec<Stage2Scene>,
+    /// Samples left out: (index in the evaluated batch, reason).
+    pub skips: Vec<(usize, &'static str)>,
+}
+
+/// The refine problem of sample `b`, or why it has none.
+pub fn refine_problem(sample: &Sample, out: &Stage1Output, b: usize, cfg: &EvalConfig) -> Result<RefineProblem, &'static str> {
+    let route = route_polyline(sample)?;
+    let ([vx, _], accel) = ego_motion(sample);
+    // The refiner's v0 is the speed along the ego heading (0 in this frame).
+    Ok(RefineProblem {
+        route,
+        plan: *out.top_plan(b),
+        speed_mps: vx,
+        accel_mps2: accel,
+        speed_limit_mps: speed_limit(sample, vx, cfg),
+        red_light_station_m: sample.route.red_light_s(),
+        ego_length_m: ego_size(sample)[0],
+    })
+}
+
+/// The predicted occupancy as stage 2 sees it: probabilities below
+/// [`EvalConfig::occupancy_threshold`] are zeroed, and so is every cell under the SDC's own
+/// box at the current step. A network smears some probability over the ego's own footprint;
+/// no plan can move out of an obstacle it is standing on, so left in, such mass only makes
+/// the safety cost unsatisfiable and the refiner brakes for nothing.
+pub fn stage2_occupancy(sample: &Sample, pred: &[f32], cfg: &EvalConfig) -> Vec<f32> {
+    let n = sample.history_ego.plane_len();
+    let t_last = sample.history_ego.planes.saturating_sub(1);
+    let ego = sample.history_ego.plane_u8(t_last);
+    let thr = cfg.occupancy_threshold;
+    pred.iter()
+        .enumerate()
+        .map(|(i, &p)| if p < thr || ego.get(i % n).is_some_and(|&e| e != 0) { 0.0 } else { p })
+        .collect()
+}
+
+/// Builds the refine batch of `samples` (stage-1 output `out`, already validated).
+pub fn build_refine_batch(samples: &[Sample], out: &Stage1Output, cfg: &EvalConfig) -> Result<Stage2Batch, EvalError> {
+    if out.height * out.width != GRID_PIXELS {
+        return Err(EvalError::Config(format!(
+            "the refiner needs the network's 128x128 grid, the samples have {}x{}",
+            out.height, out.width
+        )));
+    }
+    let mut batch = RefineBatch::default();
+    let mut scenes = Vec::new();
+    let mut skips = Vec::new();
+    for (b, s) in samples.iter().enumerate() {
+        match refine_problem(s, out, b, cfg) {
+            Ok(problem) => {
+                batch.problems.push(problem.clone());
+                batch.occupancy.extend(stage2_occupancy(s, out.occupancy_of(b), cfg));
+                batch.current_occupancy.extend(current_occupancy(s));
+                scenes.push(Stage2Scene { sample: b, problem });
+            }
+            Err(reason) => skips.push((b, reason)),
+        }
+    }
+    Ok(Stage2Batch { batch, scenes, skips })
+}
