@@ -77,6 +77,16 @@ impl Compute {
         }
     }
 
+    /// The burn device the network runs on: burn-wgpu on our shared wgpu device, or
+    /// burn-ndarray on the CPU. Call once per process (burn registers a wgpu setup once).
+    pub fn burn_device(&self) -> Result<burn::tensor::Device, crate::gpu::burn_interop::BurnInteropError> {
+        match self {
+            Self::Gpu(ctx) => crate::gpu::burn_interop::burn_device(ctx),
+            #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+            Self::Cpu => Ok(burn::tensor::Device::ndarray()),
+        }
+    }
+
     /// One line for logs and reports: which backend runs the network and the refiner.
     pub fn describe(&self) -> String {
         match self {

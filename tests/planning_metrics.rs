@@ -1,6 +1,7 @@
 //! Hand-derived cases for `metrics::planning`.
 
 use opgp::metrics::planning::*;
+use opgp::eval::{ExactPlanning, PlanningRow};
 
 fn straight(v: f32, a: f32) -> [[f32; 3]; STEPS] {
     let mut p = [[0.0f32; 3]; STEPS];
@@ -156,23 +157,20 @@ fn accumulator_rates_and_merge() {
     };
     let (m_ok, m_off) = (sample(&gt), sample(&off));
     assert!(!m_ok.off_route && m_off.off_route && m_ok.red_light && m_ok.gt_red_light);
-    let mut a = PlanningAccumulator::default();
+    let mut a = ExactPlanning::default();
     a.add(&m_ok);
-    let mut b = PlanningAccumulator::default();
+    let mut b = ExactPlanning::default();
     b.add(&m_off);
     b.add(&m_off);
     let mut all = a;
     all.merge(&b);
-    let mut seq = PlanningAccumulator::default();
+    let mut seq = ExactPlanning::default();
     for m in [m_ok, m_off, m_off] {
         seq.add(&m);
     }
     assert_eq!(all, seq);
-    let r = all.report();
-    assert!(
-        (r.off_route_rate - 2.0 / 3.0).abs() < 1e-9
-            && (r.off_route_rate_vs_gt - 2.0 / 3.0).abs() < 1e-9
-    );
+    let r = PlanningRow::of(&all);
+    assert!((r.off_route_rate_all - 2.0 / 3.0).abs() < 1e-9 && (r.off_route_rate - 2.0 / 3.0).abs() < 1e-9);
     // Every ground truth runs the light, so the relative red-light rate has no denominator: 0.
-    assert_eq!((r.red_light_rate, r.red_light_rate_vs_gt), (1.0, 0.0));
+    assert_eq!((r.red_light_rate_all, r.red_light_rate), (1.0, 0.0));
 }

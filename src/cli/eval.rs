@@ -11,7 +11,6 @@ use opgp::eval::picture::plan_scene;
 use opgp::eval::run::evaluate_with_progress;
 use opgp::eval::{BUNDLED_MODEL, ConstantVelocity, NetworkStage1, EvalConfig, EvalInput, EvalOptions, EvalReport, ShardSpec, Stage1};
 use opgp::features::FeatureConfig;
-use opgp::gpu::burn_interop::burn_device;
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream, expand_paths};
 
@@ -159,11 +158,7 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
             bundled
         }
     };
-    let device = match compute {
-        Compute::Gpu(ctx) => burn_device(ctx)?,
-        #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
-        Compute::Cpu => burn::tensor::Device::ndarray(),
-    };
+    let device = compute.burn_device()?;
     let net = NetworkStage1::load(&run, device).with_context(|| format!("loading the network from {}", run.display()))?;
     Ok(Box::new(net))
 }

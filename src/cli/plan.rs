@@ -8,7 +8,6 @@ use opgp::compute::{Compute, DeviceChoice};
 use opgp::eval::picture::plan_scene;
 use opgp::eval::{EvalConfig, NetworkStage1, BUNDLED_MODEL};
 use opgp::features::FeatureConfig;
-use opgp::gpu::burn_interop::burn_device;
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
@@ -40,11 +39,7 @@ pub struct PlanArgs {
 /// Runs the subcommand.
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let compute = Compute::resolve(args.device)?;
-    let device = match &compute {
-        Compute::Gpu(ctx) => burn_device(ctx)?,
-        #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
-        Compute::Cpu => burn::tensor::Device::ndarray(),
-    };
+    let device = compute.burn_device()?;
     let net = NetworkStage1::load(&args.checkpoint, device)
         .with_context(|| format!("loading the network from {}", args.checkpoint.display()))?;
     let refiner = Refiner::new(RefinerConfig::default(), compute.gpu())?;

@@ -6,7 +6,6 @@ use anyhow::Context;
 use opgp::cache::folder_config;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::features::FeatureConfig;
-use opgp::gpu::burn_interop::burn_device;
 use opgp::model::OpgpConfig;
 use opgp::train::{train, TrainOptions};
 
@@ -60,11 +59,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let features = folder_config(&args.cache)?.unwrap_or_else(FeatureConfig::opgp);
     let compute = Compute::resolve(args.device)?;
-    let device = match &compute {
-        Compute::Gpu(ctx) => burn_device(ctx)?,
-        #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
-        Compute::Cpu => burn::tensor::Device::ndarray(),
-    };
+    let device = compute.burn_device()?;
     eprintln!("training on {}", compute.describe());
     let opts = TrainOptions {
         config,

@@ -11,9 +11,10 @@
 //! positions) projected on the plan's normal, which includes the centripetal part v²κ; the
 //! released formula (displacement heading) gives 0 by construction.
 //!
-//! [`PlanningAccumulator`] sums samples and is mergeable, so sharded evaluation gives the same
-//! numbers as one run. Off-route and red-light rates are reported both plainly and relative to
-//! the ground truth as the paper does: #(plan violates ∧ GT does not) / #(GT does not).
+//! Per-scene [`PlanningMetrics`] are summed exactly (integer and fixed-point sums, so sharded
+//! evaluation merges to the single run's numbers) by `eval::ExactPlanning`. Off-route and
+//! red-light rates are reported both plainly and relative to the ground truth as the paper
+//! does: #(plan violates ∧ GT does not) / #(GT does not).
 
 use serde::{Deserialize, Serialize};
 
@@ -299,131 +300,5 @@ pub fn evaluate(s: &PlanningSample<'_>) -> PlanningMetrics {
         accel,
         jerk,
         lat_accel,
-    }
-}
-
-/// Mergeable sums of [`PlanningMetrics`].
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct PlanningAccumulator {
-    /// Samples added.
-    pub n: u64,
-    /// Sums and counts of the L2 errors at 1/3/5 s (NaN skipped).
-    pub l2_sum: [f64; 3],
-    /// Valid counts of `l2_sum`.
-    pub l2_n: [u64; 3],
-    /// Sum and count of ADE.
-    pub ade_sum: f64,
-    /// Valid count of `ade_sum`.
-    pub ade_n: u64,
-    /// Collisions.
-    pub collisions: u64,
-    /// Plans off route.
-    pub off_route: u64,
-    /// Plans off route whose ground truth is on route.
-    pub off_route_gt_ok: u64,
-    /// Ground truths on route.
-    pub gt_on_route: u64,
-    /// Red-light violations.
-    pub red_light: u64,
-    /// Violations whose ground truth does not violate.
-    pub red_light_gt_ok: u64,
-    /// Ground truths without a violation.
-    pub gt_no_red_light: u64,
-    /// Sums of the comfort metrics.
-    pub comfort_sum: [f64; 3],
-}
-
-/// Final numbers of an accumulator.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct PlanningReport {
-    /// Samples.
-    pub n: u64,
-    /// Mean L2 at 1/3/5 s.
-    pub l2_m: [f64; 3],
-    /// Mean ADE.
-    pub ade_m: f64,
-    /// Collision rate.
-    pub collision_rate: f64,
-    /// Off-route rate.
-    pub off_route_rate: f64,
-    /// Off-route rate relative to the ground truth (paper).
-    pub off_route_rate_vs_gt: f64,
-    /// Red-light violation rate.
-    pub red_light_rate: f64,
-    /// Red-light rate relative to the ground truth (paper).
-    pub red_light_rate_vs_gt: f64,
-    /// Mean |acc|, |jerk|, |lat acc|.
-    pub accel: f64,
-    /// Mean |jerk|.
-    pub jerk: f64,
-    /// Mean |lateral acc|.
-    pub lat_accel: f64,
-}
-
-impl PlanningAccumulator {
-    /// Adds one sample.
-    pub fn add(&mut self, m: &PlanningMetrics) {
-        self.n += 1;
-        for i in 0..3 {
-            if m.l2_m[i].is_finite() {
-                self.l2_sum[i] += f64::from(m.l2_m[i]);
-                self.l2_n[i] += 1;
-            }
-        }
-        if m.ade_m.is_finite() {
-            self.ade_sum += f64::from(m.ade_m);
-            self.ade_n += 1;
-        }
-        self.collisions += u64::from(m.collision);
-        self.off_route += u64::from(m.off_route);
-        self.gt_on_route += u64::from(!m.gt_off_route);
-        self.off_route_gt_ok += u64::from(m.off_route && !m.gt_off_route);
-        self.red_light += u64::from(m.red_light);
-        self.gt_no_red_light += u64::from(!m.gt_red_light);
-        self.red_light_gt_ok += u64::from(m.red_light && !m.gt_red_light);
-        for (s, v) in self
-            .comfort_sum
-            .iter_mut()
-            .zip([m.accel, m.jerk, m.lat_accel])
-        {
-            *s += f64::from(v);
-        }
-    }
-
-    /// Adds another accumulator (shards).
-    pub fn merge(&mut self, o: &PlanningAccumulator) {
-        self.n += o.n;
-        for i in 0..3 {
-            self.l2_sum[i] += o.l2_sum[i];
-            self.l2_n[i] += o.l2_n[i];
-            self.comfort_sum[i] += o.comfort_sum[i];
-        }
-        self.ade_sum += o.ade_sum;
-        self.ade_n += o.ade_n;
-        self.collisions += o.collisions;
-        self.off_route += o.off_route;
-        self.off_route_gt_ok += o.off_route_gt_ok;
-        self.gt_on_route += o.gt_on_route;
-        self.red_light += o.red_light;
-        self.red_light_gt_ok += o.red_light_gt_ok;
-        self.gt_no_red_light += o.gt_no_red_light;
-    }
-
-    /// Means and rates (0 where a denominator is 0).
-    pub fn report(&self) -> PlanningReport {
-        let div = |a: f64, b: u64| if b == 0 { 0.0 } else { a / b as f64 };
-        PlanningReport {
-            n: self.n,
-            l2_m: [0, 1, 2].map(|i| div(self.l2_sum[i], self.l2_n[i])),
-            ade_m: div(self.ade_sum, self.ade_n),
-            collision_rate: div(self.collisions as f64, self.n),
-            off_route_rate: div(self.off_route as f64, self.n),
-            off_route_rate_vs_gt: div(self.off_route_gt_ok as f64, self.gt_on_route),
-            red_light_rate: div(self.red_light as f64, self.n),
-            red_light_rate_vs_gt: div(self.red_light_gt_ok as f64, self.gt_no_red_light),
-            accel: div(self.comfort_sum[0], self.n),
-            jerk: div(self.comfort_sum[1], self.n),
-            lat_accel: div(self.comfort_sum[2], self.n),
-        }
     }
 }
