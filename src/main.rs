@@ -14,30 +14,30 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Summarise the scenarios in WOMD TFRecord files.
-    Inspect(cli::inspect::InspectArgs),
-    /// Write realistic synthetic scenarios in the exact WOMD TFRecord format.
-    Synth(cli::synth::SynthArgs),
     /// Evaluate OPGP: Table I and Table II over a dataset (sharded, mergeable).
     Eval(cli::eval::EvalArgs),
-    /// Plan one scene and draw its occupancy, network plans, refined plan and logged future.
-    Plan(cli::plan::PlanArgs),
-    /// Merge partial results of sharded eval runs.
-    Merge(cli::merge::MergeArgs),
     /// Train the stage-1 network on a sample cache.
     Train(cli::train::TrainArgs),
+    /// Write realistic synthetic scenarios in the exact WOMD TFRecord format.
+    Synth(cli::synth::SynthArgs),
+    /// Turn scenarios into compact sample cache shards for training and evaluation.
+    Preprocess(cli::preprocess::PreprocessArgs),
+    /// Summarise the scenarios in WOMD TFRecord files.
+    Inspect(cli::inspect::InspectArgs),
+    /// Rasterise one scenario and dump its grids (Waymo-exact occupancy, flow, road graph).
+    Features(cli::features::FeaturesArgs),
+    /// Draw one scenario (map, agents, history, future occupancy, route) as a PNG.
+    Render(cli::render::RenderArgs),
+    /// Plan one scene and draw its occupancy, network plans, refined plan and logged future.
+    Plan(cli::plan::PlanArgs),
+    /// Score raw occupancy grids with Waymo's PR-AUC and soft-IoU.
+    ScoreOccupancy(cli::score_occupancy::ScoreOccupancyArgs),
+    /// Merge partial results of sharded eval runs.
+    Merge(cli::merge::MergeArgs),
     /// Measure throughput (e.g. `opgp bench refine --batch 1024 --iters 50`).
     Bench(cli::bench::BenchArgs),
     /// Show GPU adapters, the chosen device and backends.
     Info(cli::info::InfoArgs),
-    /// Rasterise one scenario and dump its grids (Waymo-exact occupancy, flow, road graph).
-    Features(cli::features::FeaturesArgs),
-    /// Score raw occupancy grids with Waymo's PR-AUC and soft-IoU.
-    ScoreOccupancy(cli::score_occupancy::ScoreOccupancyArgs),
-    /// Turn scenarios into compact sample cache shards for training and evaluation.
-    Preprocess(cli::preprocess::PreprocessArgs),
-    /// Draw one scenario (map, agents, history, future occupancy, route) as a PNG.
-    Render(cli::render::RenderArgs),
 }
 
 fn main() -> std::process::ExitCode {
