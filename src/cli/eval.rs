@@ -121,15 +121,7 @@ fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
         let p = Path::new(one);
         if p.is_dir() || p.extension().is_some_and(|e| e == opgp::cache::EXTENSION) {
             let dir = if p.is_dir() { p } else { p.parent().unwrap_or(Path::new(".")) };
-            let manifest = dir.join("features.json");
-            let features = match fs::read_to_string(&manifest) {
-                Ok(text) => {
-                    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", manifest.display()))?;
-                    serde_json::from_value(v["config"].clone())
-                        .with_context(|| format!("reading the feature config in {}", manifest.display()))?
-                }
-                Err(_) => FeatureConfig::opgp(),
-            };
+            let features = opgp::cache::folder_config(dir)?.unwrap_or_else(FeatureConfig::opgp);
             return Ok(EvalInput::Cache { path: p.to_path_buf(), features });
         }
     }

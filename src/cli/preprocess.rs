@@ -76,7 +76,7 @@ fn shard_of(args: &PreprocessArgs) -> anyhow::Result<(usize, usize)> {
 /// Checks (or writes) `DIR/features.json`, the config the folder is built with.
 fn check_folder(out: &Path, cfg: &FeatureConfig) -> anyhow::Result<()> {
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let manifest = out.join("features.json");
+    let manifest = out.join(opgp::cache::MANIFEST);
     let hash = format!("{:016x}", cfg.hash());
     if manifest.exists() {
         let text = fs::read_to_string(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
