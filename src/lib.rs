@@ -27,5 +27,6 @@ pub mod metrics;
 pub mod model;
 pub mod refine;
 pub mod render;
+pub mod rng;
 pub mod train;
 pub mod womd;

@@ -8,6 +8,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::ModelError;
+use crate::rng::SplitMix64;
 use super::config::OpgpConfig;
 
 /// Network inputs of a batch of B samples (ego frame: x forward, y left).
@@ -207,31 +208,16 @@ impl HostTargets {
     }
 }
 
-/// SplitMix64: a tiny seeded generator so synthetic batches are the same bytes for a seed.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    fn unit(&mut self) -> f32 {
-        (self.next() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn fill(&mut self, n: usize, f: impl Fn(f32) -> f32) -> Vec<f32> {
-        (0..n).map(|_| f(self.unit())).collect()
-    }
+/// `n` draws of `f(unit)`.
+fn fill(r: &mut SplitMix64, n: usize, f: impl Fn(f32) -> f32) -> Vec<f32> {
+    (0..n).map(|_| f(r.unit())).collect()
 }
 
 /// A random but fixed (per `seed`) batch of inputs and targets with the shapes of `cfg`:
 /// sparse 0/1 rasters, unit-scale vectors with ~90 % valid points, a smooth ego future
 /// starting at the current state. For tests, benchmarks and smoke runs, not for learning.
 pub fn synthetic_batch(cfg: &OpgpConfig, batch: usize, seed: u64) -> (HostInput, HostTargets) {
-    let mut r = SplitMix(seed);
+    let mut r = SplitMix64::new(seed);
     let (v, a, am, l, lm, c, cm, _) = input_shapes(cfg, batch);
     let n = |s: &[usize]| s.iter().product::<usize>();
     let bit = |p: f32| move |u: f32| if u < p { 1.0 } else { 0.0 };
@@ -252,22 +238,22 @@ pub fn synthetic_batch(cfg: &OpgpConfig, batch: usize, seed: u64) -> (HostInput,
     }
     let input = HostInput {
         batch,
-        visual: r.fill(n(&v), bit(0.05)),
-        agents: r.fill(n(&a), |u| 2.0 * u - 1.0),
-        agents_mask: r.fill(n(&am), bit(0.9)),
-        lanes: r.fill(n(&l), |u| 2.0 * u - 1.0),
-        lanes_mask: r.fill(n(&lm), bit(0.9)),
-        crosswalks: r.fill(n(&c), |u| 2.0 * u - 1.0),
-        crosswalks_mask: r.fill(n(&cm), bit(0.9)),
+        visual: fill(&mut r, n(&v), bit(0.05)),
+        agents: fill(&mut r, n(&a), |u| 2.0 * u - 1.0),
+        agents_mask: fill(&mut r, n(&am), bit(0.9)),
+        lanes: fill(&mut r, n(&l), |u| 2.0 * u - 1.0),
+        lanes_mask: fill(&mut r, n(&lm), bit(0.9)),
+        crosswalks: fill(&mut r, n(&c), |u| 2.0 * u - 1.0),
+        crosswalks_mask: fill(&mut r, n(&cm), bit(0.9)),
         ego_state,
     };
     let (t, g) = (i.occupancy_frames, i.output_grid);
     let targets = HostTargets {
         batch,
-        occupancy: r.fill(batch * i.occupancy_classes * t * g * g, bit(0.05)),
-        ego_mask: r.fill(batch * t * g * g, bit(0.01)),
+        occupancy: fill(&mut r, batch * i.occupancy_classes * t * g * g, bit(0.05)),
+        ego_mask: fill(&mut r, batch * t * g * g, bit(0.01)),
         flow: if cfg.occupancy.flow {
-            r.fill(batch * 2 * t * g * g, |u| {
+            fill(&mut r, batch * 2 * t * g * g, |u| {
                 if u < 0.05 { 40.0 * u - 1.0 } else { 0.0 }
             })
         } else {

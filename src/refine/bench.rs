@@ -9,6 +9,7 @@
 use std::time::Instant;
 
 use crate::gpu::GpuContext;
+use crate::rng::SplitMix64;
 use crate::refine::batch::RefineTimings;
 use crate::refine::{
     CURRENT_LEN, GRID_PIXELS, N_PRED_FRAMES, N_STEPS, OCCUPANCY_LEN, RefineBatch, RefineError,
@@ -76,24 +77,6 @@ pub struct BenchReport {
     pub mean_final_cost: f64,
 }
 
-/// splitmix64: a tiny deterministic generator, so the batch is the same everywhere.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [lo, hi).
-    fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * ((self.next() >> 40) as f32 / (1u64 << 24) as f32)
-    }
-    fn chance(&mut self, p: f32) -> bool {
-        self.uniform(0.0, 1.0) < p
-    }
-}
 
 /// Point and heading at arc length `l` of a circular arc of curvature `k` from the origin.
 fn arc(k: f32, l: f32) -> ([f32; 2], f32) {
@@ -133,7 +116,7 @@ fn paint_box(plane: &mut [f32], k: f32, s: f32, d: f32, len: f32, wid: f32, p: f
 
 /// A deterministic synthetic batch of `n` problems.
 pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
-    let mut rng = Rng(seed ^ 0x5EED_0F0B_1E55_0001);
+    let mut rng = SplitMix64::new(seed ^ 0x5EED_0F0B_1E55_0001);
     let mut batch = RefineBatch {
         problems: Vec::with_capacity(n),
         occupancy: vec![0.0; n * OCCUPANCY_LEN],
