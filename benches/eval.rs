@@ -1,20 +1,24 @@
-//! `opgp eval` throughput on the bundled 24-scene shard, by stage: stage 1 (constant-velocity
-//! baseline until the network plugs in), stage 2 (refine batch + refiner, CPU twins), metrics,
-//! and the whole pipeline (reading and featurising included). Scenes per second = elements/s.
+//! `opgp eval` throughput on the bundled 24-scene shard, by stage, as the default main job runs
+//! it on a CPU: stage 1 (the bundled tiny network on burn-ndarray, and the constant-velocity
+//! baseline for scale), stage 2 (flow warp, refine batch and the refiner's CPU twins on the
+//! network's output), metrics, and the whole pipeline (reading and featurising included).
+//! Scenes per second = elements/s.
 
 use std::path::PathBuf;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use opgp::eval::accumulate::EvalAccumulator;
-use opgp::eval::{ConstantVelocity, EvalConfig, EvalInput, EvalOptions, Stage1, build_refine_batch, evaluate};
+use opgp::eval::{BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, NetworkStage1, Stage1, build_refine_batch, evaluate};
 use opgp::features::{FeatureConfig, Sample, build_sample};
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::tfrecord::{ReaderOptions, read_scenarios};
 
+fn asset(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
 fn bundled() -> PathBuf {
-    let rel = "assets/data/val/synth-00000-of-00001.tfrecord";
-    let own = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
-    if own.is_file() { own } else { PathBuf::from("/work/main").join(rel) }
+    asset("assets/data/val/synth-00000-of-00001.tfrecord")
 }
 
 fn samples() -> Vec<Sample> {
@@ -28,10 +32,13 @@ fn bench(c: &mut Criterion) {
     let n = samples.len() as u64;
     let cfg = EvalConfig::default();
     let refiner = Refiner::new(RefinerConfig::default(), None).expect("refiner");
-    let out = ConstantVelocity.predict(&samples).expect("predict");
+    #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+    let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray()).expect("the bundled tiny model loads");
+    let out = net.predict(&samples).expect("predict");
     let mut g = c.benchmark_group("eval");
     g.sample_size(10);
     g.throughput(Throughput::Elements(n));
+    g.bench_function("stage1_tiny_network_24_scenes", |b| b.iter(|| net.predict(&samples).expect("predict")));
     g.bench_function("stage1_cv_24_scenes", |b| b.iter(|| ConstantVelocity.predict(&samples).expect("predict")));
     g.bench_function("stage2_cpu_24_scenes", |b| {
         b.iter(|| {
@@ -52,7 +59,7 @@ fn bench(c: &mut Criterion) {
     });
     let input = EvalInput::TfRecord { files: vec![bundled()], features: FeatureConfig::opgp() };
     g.bench_function("end_to_end_24_scenes", |b| {
-        b.iter(|| evaluate(&input, &ConstantVelocity, &refiner, &EvalOptions::default()).expect("evaluate"))
+        b.iter(|| evaluate(&input, &net, &refiner, &EvalOptions::default()).expect("evaluate"))
     });
     g.finish();
 }

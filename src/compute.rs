@@ -87,6 +87,27 @@ impl Compute {
         }
     }
 
+    /// `n` burn devices for data-parallel training ([`crate::train::train_on`]). One is
+    /// [`Self::burn_device`]. More on the GPU: burn's own wgpu devices on the first `n`
+    /// discrete GPUs (an error where fewer exist). More on the CPU: `n` handles of the one
+    /// ndarray device, whose replicas run in parallel threads on the same cores; that runs
+    /// the strategy (tests use it) but is no faster than one device.
+    pub fn burn_devices(&self, n: usize) -> Result<Vec<burn::tensor::Device>, crate::gpu::burn_interop::BurnInteropError> {
+        use crate::gpu::burn_interop::BurnInteropError;
+        match (self, n) {
+            (_, 0) => Err(BurnInteropError::Init("--devices must be at least 1".into())),
+            (_, 1) => Ok(vec![self.burn_device()?]),
+            (Self::Gpu(_), n) => {
+                let discrete = crate::gpu::context::enumerate(&GpuOptions::from_env()).iter().filter(|a| a.device_type == "DiscreteGpu").count();
+                if discrete < n {
+                    return Err(BurnInteropError::Init(format!("{n} devices asked for, this machine has {discrete} discrete GPU(s)")));
+                }
+                Ok((0..n).map(|i| burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i))).collect())
+            }
+            (Self::Cpu, n) => Ok(vec![self.burn_device()?; n]),
+        }
+    }
+
     /// One line for logs and reports: which backend runs the network and the refiner.
     pub fn describe(&self) -> String {
         match self {

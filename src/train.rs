@@ -9,6 +9,14 @@
 //! Determinism: the weights come from `seed`; epoch `e` shuffles with a ChaCha stream of
 //! (`seed`, `e`) and reseeds burn's generator (dropout) with `seed + e`, so the same seed on
 //! the same CPU backend gives the same loss curve, also across a resume.
+//!
+//! Several devices ([`train_on`]): data parallelism with the optimiser on the first device,
+//! the strategy burn-train calls `MultiDevice(OptimMainDevice)`, built here from the same
+//! burn-optim pieces ([`GradientsParams::to_device`], [`GradientsAccumulator`]) because this
+//! loop, not burn-train's `Learner`, owns checkpoints, resume and validation: each step forks
+//! the model onto every device, each replica runs forward and backward on its share of the
+//! batch in its own thread, and the gradients are summed on the first device, which steps
+//! the optimiser and validates. See [`batch_gradients`].
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -16,7 +24,7 @@ use std::time::Instant;
 
 use burn::grad_clipping::GradientClippingConfig;
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::Device;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -301,9 +309,71 @@ fn validate(model: &Opgp, cfg: &OpgpConfig, samples: &[Sample], device: &Device,
     Ok(())
 }
 
-/// Trains as the module docs describe; returns every epoch's metrics (including those of
-/// the epochs before a resume).
+/// Gradients (on the first device) and loss values (total, occupancy, flow, plan, score) of
+/// one training batch, data-parallel over `devices` (autodiff devices; `model` lives on the
+/// first). The batch is cut into contiguous parts, one per device (fewer devices are used
+/// for a smaller batch); replica d runs on its part with its loss scaled by its share
+/// n_d / n, so the summed gradient is Σ_d (n_d / n)·∇L_d: exactly the whole batch's gradient
+/// for the per-sample means (focal occupancy, plan, score) and a close one for the flow
+/// loss, whose normaliser counts the flow cells of each part. With one device this is
+/// plain forward and backward on `model`, in this thread.
+pub fn batch_gradients(model: &Opgp, cfg: &OpgpConfig, batch: &[&Sample], devices: &[Device]) -> Result<(GradientsParams, [f32; 5]), TrainError> {
+    let Some(main) = devices.first() else {
+        return Err(TrainError::Invalid("no training device".into()));
+    };
+    let step = |replica: &Opgp, part: &[&Sample], device: &Device, share: f32| -> Result<(GradientsParams, [f32; 5]), TrainError> {
+        let (hi, ht) = host_batch(part, &cfg.input)?;
+        let input = hi.to_tensors(cfg, device)?;
+        let targets = ht.to_tensors(cfg, device)?;
+        let terms = opgp_loss(&replica.forward(&input), &targets, &cfg.loss);
+        let values = terms.values().map(|v| v * share);
+        let total = if share == 1.0 { terms.total } else { terms.total.mul_scalar(share) };
+        Ok((GradientsParams::from_grads(total.backward(), replica), values))
+    };
+    let parts = devices.len().min(batch.len()).max(1);
+    if parts == 1 {
+        return step(model, batch, main, 1.0);
+    }
+    let per = batch.len().div_ceil(parts);
+    let results: Vec<Result<(GradientsParams, [f32; 5]), TrainError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = batch
+            .chunks(per)
+            .zip(devices)
+            .map(|(part, device)| {
+                let replica = model.clone().fork(device);
+                let share = part.len() as f32 / batch.len() as f32;
+                scope.spawn(move || step(&replica, part, device, share))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(TrainError::Invalid("a training replica panicked".into()))))
+            .collect()
+    });
+    let mut sum = GradientsAccumulator::<Opgp>::new();
+    let mut values = [0.0f32; 5];
+    for r in results {
+        let (grads, v) = r?;
+        sum.accumulate(model, grads.to_device(main, model));
+        for (a, b) in values.iter_mut().zip(v) {
+            *a += b;
+        }
+    }
+    Ok((sum.grads(), values))
+}
+
+/// Trains as the module docs describe on one device; returns every epoch's metrics
+/// (including those of the epochs before a resume).
 pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, TrainError> {
+    train_on(opts, std::slice::from_ref(device))
+}
+
+/// [`train`], data-parallel over `devices` (see the module docs); the first holds the
+/// optimiser and runs validation. One device is exactly [`train`].
+pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetrics>, TrainError> {
+    let Some(device) = devices.first() else {
+        return Err(TrainError::Invalid("no training device".into()));
+    };
     let cfg = &opts.config;
     cfg.validate()?;
     let tc = &cfg.train;
@@ -311,6 +381,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, 
     let config_path = opts.out.join("config.toml");
     let ckpt = opts.out.join("checkpoint");
     let ad = device.clone().autodiff();
+    let replicas: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
 
     let (train_set, val_set) = load_samples(opts)?;
     let mut model;
@@ -345,6 +416,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, 
     for epoch in state.epochs_done..tc.epochs {
         let started = Instant::now();
         ad.seed(tc.seed.wrapping_add(epoch as u64 + 1));
+        // Replicas on other devices draw their dropout from their own seeded streams.
+        for (d, r) in replicas.iter().enumerate().skip(1).filter(|(_, r)| **r != ad) {
+            r.seed(tc.seed.wrapping_add(epoch as u64 + 1).wrapping_add((d as u64) << 32));
+        }
         let mut order: Vec<usize> = (0..train_set.len()).collect();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed);
         rng.set_stream(epoch as u64 + 1);
@@ -354,12 +429,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, 
         let mut lr = tc.lr;
         for (i, idx) in order.chunks(tc.batch_size.max(1)).enumerate() {
             let refs: Vec<&Sample> = idx.iter().map(|&j| &train_set[j]).collect();
-            let (hi, ht) = host_batch(&refs, &cfg.input)?;
-            let input = hi.to_tensors(cfg, &ad)?;
-            let targets = ht.to_tensors(cfg, &ad)?;
-            let out = model.forward(&input);
-            let terms = opgp_loss(&out, &targets, &cfg.loss);
-            let values = terms.values();
+            let (grads, values) = batch_gradients(&model, cfg, &refs, &replicas)?;
             if !values[0].is_finite() {
                 return Err(TrainError::Invalid(format!("training loss is {} at epoch {} step {}; lower the learning rate", values[0], epoch + 1, i)));
             }
@@ -367,7 +437,6 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, 
                 *s += f64::from(v);
             }
             lr = learning_rate(tc, epoch as f64 + i as f64 / steps_per_epoch as f64);
-            let grads = GradientsParams::from_grads(terms.total.backward(), &model);
             model = opt.step(lr, model, grads);
             state.step += 1;
             bar.set_message(format!("loss {:.4}", values[0]));

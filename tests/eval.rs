@@ -9,9 +9,11 @@ use opgp::cache::build_shard;
 use opgp::eval::accumulate::{ExactPlanning, FrameScore, OccupancyTable, scene_metrics};
 use opgp::eval::report::{OccupancyRow, PlanningRow};
 use opgp::eval::run::merge_partials;
-use opgp::eval::stage2::{NO_ROUTE, build_refine_batch};
+use opgp::eval::stage1::current_occupancy;
+use opgp::eval::stage2::{NO_ROUTE, build_refine_batch, flow_warped};
 use opgp::eval::{
-    ConstantVelocity, EvalConfig, EvalError, EvalInput, EvalOptions, EvalReport, Partial, ShardSpec, Stage1, Stage1Output, evaluate,
+    BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalError, EvalInput, EvalOptions, EvalReport, Partial, ShardSpec, NetworkStage1, Stage1, Stage1Output,
+    evaluate, predict_checked,
 };
 use opgp::features::{BitPlanes, FeatureConfig, Sample, build_sample};
 use opgp::metrics::occupancy::{PrAuc, SoftIou};
@@ -331,4 +333,83 @@ fn a_sample_cache_gives_the_numbers_of_its_tfrecords() {
         .expect("tfrecord run");
     assert_eq!(from_cache.partial.accumulator.scenes, 8);
     assert_eq!(report_json(&from_cache.partial), report_json(&from_files.partial));
+}
+
+/// The flow warp on hand-derived cases: origins are the current occupancy (t = 1 s) and the
+/// previous unwarped frame (later), integer flows shift exactly, the occluded channel is left
+/// alone; stage 2 gets the warped occupancy only when configured and the model has flow.
+#[test]
+fn flow_warp_multiplies_by_the_traced_origin() {
+    let (_, s) = first_sample();
+    let samples = std::slice::from_ref(&s);
+    let (h, w) = (s.history.height, s.history.width);
+    let n = h * w;
+    let current = current_occupancy(&s);
+    assert!(current[..n].iter().sum::<f32>() > 10.0, "the scene has vehicles now");
+    // Frame t of class c holds the constant 0.9 − 0.1·t; the occluded class 0.5.
+    let occ: Vec<f32> = (0..4 * 5).flat_map(|ct| std::iter::repeat_n(if ct / 5 == 3 { 0.5 } else { 0.9 - 0.1 * (ct % 5) as f32 }, n)).collect();
+    // Flow: frame 0 points 3 columns right (dx = +3), later frames are still (0).
+    let mut flow = vec![0.0f32; 2 * 5 * n];
+    flow[..n].fill(3.0);
+    let warped = flow_warped(&s, &occ, &flow);
+    let at = |c: usize, t: usize, r: usize, col: usize| warped[(c * 5 + t) * n + r * w + col];
+    let mut shifted = 0;
+    for c in 0..3 {
+        for r in 0..h {
+            for col in 0..w {
+                let origin = if col + 3 < w { current[c * n + r * w + col + 3] } else { 0.0 };
+                assert!((at(c, 0, r, col) - 0.9 * origin).abs() < 1e-6, "class {c} t 1 s ({r}, {col})");
+                shifted += usize::from(origin > 0.0);
+                // Zero flow: times the previous frame's unwarped value.
+                for t in 1..5 {
+                    let want = (0.9 - 0.1 * t as f32) * (0.9 - 0.1 * (t - 1) as f32);
+                    assert!((at(c, t, r, col) - want).abs() < 1e-6, "class {c} frame {t}");
+                }
+            }
+        }
+    }
+    assert!(shifted > 10);
+    assert!(warped[15 * n..].iter().all(|&p| p == 0.5), "occluded untouched");
+    // Stage 2 sees the warped grid (threshold 0 keeps every value), unless switched off or
+    // the model has no flow; the ego's own cells are cleared either way.
+    let cfg = EvalConfig { occupancy_threshold: 0.0, ..EvalConfig::default() };
+    let ego = s.history_ego.plane_u8(s.history_ego.planes - 1);
+    let masked = |v: &[f32]| -> Vec<f32> { v.iter().enumerate().map(|(i, &p)| if ego[i % n] != 0 { 0.0 } else { p }).collect() };
+    let plain = Stage1Output::from_flat(1, h, w, occ.clone(), &[0.0; 150], vec![1.0]).expect("output");
+    let with_flow = plain.clone().with_flow(flow);
+    with_flow.validate(1, h, w).expect("shapes with flow");
+    let batch = |out: &Stage1Output, cfg: &EvalConfig| build_refine_batch(samples, out, cfg).expect("batch").batch.occupancy;
+    assert_eq!(batch(&with_flow, &cfg), masked(&warped));
+    assert_eq!(batch(&with_flow, &EvalConfig { flow_warp: false, ..cfg.clone() }), masked(&occ));
+    assert_eq!(batch(&plain, &cfg), masked(&occ));
+    // Table II scores the network's own output: the checked prediction is not warped.
+    assert_eq!(predict_checked(&Fixed(with_flow), samples).expect("predict").occupancy, occ);
+}
+
+/// A stage 1 that returns one fixed output.
+struct Fixed(Stage1Output);
+
+impl Stage1 for Fixed {
+    fn name(&self) -> String {
+        "fixed".into()
+    }
+    fn predict(&self, _: &[Sample]) -> Result<Stage1Output, EvalError> {
+        Ok(self.0.clone())
+    }
+}
+
+/// The paper's central claim on the bundled data with the bundled tiny model and the default
+/// configs: refinement collides less than the top-scoring network plan (measured 2 of 24
+/// scenes → 1) and keeps the 5 s error within 25 % of it (2.82 → 2.64 m).
+#[test]
+fn refinement_collides_less_than_vanilla_il_on_the_bundled_data() {
+    let model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL);
+    #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+    let net = NetworkStage1::load(&model, burn::tensor::Device::ndarray()).expect("the bundled model loads");
+    let run = evaluate(&input(vec![bundled()]), &net, &refiner(), &options(ShardSpec::default(), 8, None)).expect("evaluate");
+    let acc = &run.partial.accumulator;
+    assert_eq!(acc.scenes, 24);
+    let (il, op) = (PlanningRow::of(&acc.vanilla_il), PlanningRow::of(&acc.opgp));
+    assert!(op.collision_rate < il.collision_rate, "collisions: OPGP {} vs Vanilla-IL {}", op.collision_rate, il.collision_rate);
+    assert!(op.l2_5s <= 1.25 * il.l2_5s, "L2 at 5 s: OPGP {} vs Vanilla-IL {}", op.l2_5s, il.l2_5s);
 }

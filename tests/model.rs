@@ -4,8 +4,6 @@
 //! winner-take-all choice and the bilinear upsampling.
 #![allow(deprecated)] // Device::ndarray(): burn 0.22 deprecates ndarray for flex, which we do not build.
 
-use std::sync::{Mutex, MutexGuard};
-
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use opgp::model::layers::upsample_bilinear_2x;
@@ -14,13 +12,8 @@ use opgp::model::{
     synthetic_batch, winner_take_all,
 };
 
-/// burn-ndarray's RNG is one global: every test that draws from it (parameter init, dropout)
-/// holds this lock, so the determinism checks do not interleave with other tests.
-static RNG: Mutex<()> = Mutex::new(());
-
-fn rng_lock() -> MutexGuard<'static, ()> {
-    RNG.lock().unwrap_or_else(|e| e.into_inner())
-}
+mod common_rng;
+use common_rng::rng_lock;
 
 fn config(name: &str) -> OpgpConfig {
     let path = format!("{}/assets/configs/{name}", env!("CARGO_MANIFEST_DIR"));

@@ -407,9 +407,13 @@ fn free_road_should_follow_the_plan_and_approach_the_speed_limit() {
         .expect("refine");
     let p = &out.plans[0];
     let v_end = p.frenet[N_STEPS - 1][2];
+    // Progress pulls above the plan's 8 m/s, more with a larger weight, never past the limit.
+    let stronger = RefinerConfig { w_progress: 2.0 * RefinerConfig::default().w_progress, ..RefinerConfig::default() };
+    let v_stronger = Refiner::new(stronger, None).expect("refiner").refine(&batch_of(vec![scene.clone()])).expect("refine").plans[0].frenet
+        [N_STEPS - 1][2];
     assert!(
-        v_end > 8.2 && v_end <= scene.speed_limit_mps + 0.1,
-        "end speed {v_end} (plan 8, limit 12)"
+        8.05 < v_end && v_end + 0.1 < v_stronger && v_stronger <= scene.speed_limit_mps + 0.1,
+        "end speeds {v_end} and {v_stronger} with twice the progress weight (plan 8, limit 12)"
     );
     for (k, (r, q)) in p.plan.iter().zip(&scene.plan).enumerate() {
         let e = ((r[0] - q[0]).powi(2) + (r[1] - q[1]).powi(2)).sqrt();

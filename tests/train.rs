@@ -3,11 +3,18 @@
 
 use std::path::Path;
 
+mod common_rng;
+use common_rng::rng_lock;
+
 use opgp::cache::ShardWriter;
 use opgp::features::{build_sample, FeatureConfig, Sample};
 use opgp::model::batching::{ego_state, host_batch, POSITION_SCALE};
 use opgp::model::{OpgpConfig, TrainConfig};
-use opgp::train::{is_validation, learning_rate, load_run, train, TrainOptions};
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use opgp::model::Opgp;
+use opgp::train::{batch_gradients, is_validation, learning_rate, load_run, train, train_on, TrainOptions};
 use opgp::womd::synth::{generate, SynthConfig};
 
 fn samples(n: u64) -> Vec<Sample> {
@@ -90,6 +97,7 @@ fn samples_become_the_network_layout() {
 
 #[test]
 fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
+    let _rng = rng_lock();
     let dir = tempfile::tempdir().expect("tempdir");
     let cache = dir.path().join("cache");
     write_cache(&cache, &samples(6));
@@ -127,12 +135,77 @@ fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
     assert_eq!(cfg.train.seed, 3);
 }
 
+/// Every gradient value of `model`'s parameters, in visiting order.
+fn flat_grads(model: &Opgp, grads: &GradientsParams) -> Vec<f32> {
+    struct Flat<'a>(&'a GradientsParams, Vec<f32>);
+    impl ModuleVisitor for Flat<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.0.get::<D>(param.id) {
+                self.1.extend(g.into_data().try_to_vec::<f32>().expect("f32 gradient"));
+            }
+        }
+    }
+    let mut v = Flat(grads, Vec::new());
+    model.visit(&mut v);
+    v.1
+}
+
+/// Data parallelism: two replicas, each on half of a batch of four copies of one sample,
+/// give the single-device gradient and losses (each half's loss is the whole batch's, scaled
+/// by ½; an unscaled sum would double every gradient), and training on two devices follows
+/// the one-device loss curve.
+#[test]
+fn data_parallel_gradients_equal_the_single_device_gradients() {
+    let _rng = rng_lock();
+    let cfg = tiny();
+    let s = samples(1).remove(0);
+    let batch = vec![&s; 4];
+    #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+    let cpu = burn::tensor::Device::ndarray();
+    let ad = cpu.clone().autodiff();
+    ad.seed(7);
+    let model = Opgp::new(&cfg, &ad).expect("model");
+    let (g1, v1) = batch_gradients(&model, &cfg, &batch, std::slice::from_ref(&ad)).expect("one device");
+    let (g2, v2) = batch_gradients(&model, &cfg, &batch, &[ad.clone(), ad.clone()]).expect("two devices");
+    let (a, b) = (flat_grads(&model, &g1), flat_grads(&model, &g2));
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() > 10_000, "{} gradient values", a.len());
+    let scale = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let worst = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(scale > 0.0 && worst <= 1e-4 * scale, "max |Δgrad| {worst} vs max |grad| {scale}");
+    for (x, y) in v1.iter().zip(&v2) {
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "losses {v1:?} vs {v2:?}");
+    }
+    // `train_on` two devices: the same schedule, a falling loss, and deterministic. (Its
+    // curve is close to, not equal to, the one-device curve: batches of 3 split 2 + 1, and
+    // the flow loss is normalised per part.)
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    write_cache(&cache, &samples(6));
+    let opts = |out: &str| TrainOptions {
+        config: OpgpConfig { train: TrainConfig { epochs: 2, seed: 3, ..tiny().train }, ..tiny() },
+        cache: cache.clone(),
+        features: FeatureConfig::opgp(),
+        val_cache: None,
+        out: dir.path().join(out),
+        resume: false,
+        progress: false,
+    };
+    let one = train(&opts("one"), &cpu).expect("one device");
+    let two = train_on(&opts("two"), &[cpu.clone(), cpu.clone()]).expect("two devices");
+    let again = train_on(&opts("again"), &[cpu.clone(), cpu.clone()]).expect("two devices again");
+    assert_eq!(two.iter().map(|m| m.step).collect::<Vec<_>>(), one.iter().map(|m| m.step).collect::<Vec<_>>());
+    assert!(two[1].train_loss < two[0].train_loss, "{} then {}", two[0].train_loss, two[1].train_loss);
+    assert_eq!(two.iter().map(|m| m.train_loss).collect::<Vec<_>>(), again.iter().map(|m| m.train_loss).collect::<Vec<_>>());
+}
+
 /// The shipped tiny model (assets/models/tiny, trained on `opgp synth --seed 1` scenes) against
 /// simple baselines on the bundled validation shard (`--seed 20230505`, never trained on):
 /// Waymo's vehicle occupancy PR-AUC above "current occupancy stays where it is", and the
 /// top-scoring plan's error below a constant-velocity extrapolation of the ego.
 #[test]
 fn shipped_tiny_model_beats_the_constant_velocity_baseline() {
+    let _rng = rng_lock();
     use opgp::eval::{evaluate, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1, ShardSpec};
     use opgp::refine::{Refiner, RefinerConfig};
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));

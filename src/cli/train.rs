@@ -7,7 +7,7 @@ use opgp::cache::folder_config;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::features::FeatureConfig;
 use opgp::model::OpgpConfig;
-use opgp::train::{train, TrainOptions};
+use opgp::train::{train_on, TrainOptions};
 
 /// Train the OPGP network (AdamW, cosine warm restarts, gradient clipping) on cached samples.
 ///
@@ -41,6 +41,11 @@ pub struct TrainArgs {
     /// auto (wgpu on a hardware GPU, else ndarray), cpu (ndarray) or gpu (wgpu, any adapter).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
+    /// Train data-parallel on this many devices: the first N discrete GPUs with the gpu
+    /// backend, N replicas sharing the cores with cpu (no faster; for checking). Each batch
+    /// is split between them and the summed gradient steps the optimiser on the first.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    pub devices: usize,
 }
 
 /// Runs the subcommand.
@@ -59,8 +64,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let features = folder_config(&args.cache)?.unwrap_or_else(FeatureConfig::opgp);
     let compute = Compute::resolve(args.device)?;
-    let device = compute.burn_device()?;
-    eprintln!("training on {}", compute.describe());
+    let devices = compute.burn_devices(args.devices)?;
+    eprintln!("training on {}{}", compute.describe(), if devices.len() > 1 { format!(", data-parallel over {} devices", devices.len()) } else { String::new() });
     let opts = TrainOptions {
         config,
         cache: args.cache.clone(),
@@ -70,7 +75,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         resume: args.resume,
         progress: true,
     };
-    let history = train(&opts, &device).with_context(|| format!("training into {}", args.out.display()))?;
+    let history = train_on(&opts, &devices).with_context(|| format!("training into {}", args.out.display()))?;
     if let (Some(first), Some(last)) = (history.first(), history.last()) {
         println!(
             "trained {} epochs: train loss {:.4} -> {:.4}; run folder {}",

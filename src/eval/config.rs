@@ -30,6 +30,11 @@ pub struct EvalConfig {
     /// Default 0.3, the threshold the published planner applies to its cells (it then treats
     /// cells as occupied or free; we keep the probability above the threshold). 0 disables.
     pub occupancy_threshold: f32,
+    /// Flow-warp a network's occupancy before stage 2 ([`super::stage2::flow_warped`], the
+    /// released code's test-time `flow_warp`). Default true. Table II scores the network's
+    /// own output either way: the paper's Table II comes from the unwarped validation path
+    /// (OPGP-REFERENCE §7.2). A model without a flow head is never warped.
+    pub flow_warp: bool,
 }
 
 impl Default for EvalConfig {
@@ -41,6 +46,7 @@ impl Default for EvalConfig {
             fallback_speed_limit_factor: 1.0,
             keep_most_changed: 16,
             occupancy_threshold: 0.3,
+            flow_warp: true,
         }
     }
 }

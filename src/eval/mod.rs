@@ -35,7 +35,7 @@ pub use report::{EvalReport, PlanningRow};
 pub use run::{EvalInput, EvalOptions, EvalOutcome, evaluate};
 pub use shard::ShardSpec;
 pub use network::{BUNDLED_MODEL, NetworkStage1};
-pub use stage1::{ConstantVelocity, Stage1, Stage1Output};
+pub use stage1::{ConstantVelocity, Stage1, Stage1Output, predict_checked};
 pub use stage2::{Stage2Batch, Stage2Scene, build_refine_batch};
 
 use thiserror::Error;

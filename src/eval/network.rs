@@ -55,6 +55,10 @@ impl Stage1 for NetworkStage1 {
             .map_err(|e| EvalError::stage1(name.clone(), e))?;
         let out = self.model.forward(&input);
         let g = self.config.input.output_grid;
+        let flow = match out.flow {
+            Some(f) => host(&name, f)?,
+            None => Vec::new(),
+        };
         Stage1Output::from_flat(
             self.config.plan.modes,
             g,
@@ -63,5 +67,6 @@ impl Stage1 for NetworkStage1 {
             &host(&name, out.plans)?,
             host(&name, out.scores)?,
         )
+        .map(|o| o.with_flow(flow))
     }
 }

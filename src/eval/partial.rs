@@ -10,7 +10,7 @@ use super::{EvalAccumulator, EvalConfig, EvalError, ShardSpec};
 use crate::refine::RefinerConfig;
 
 /// Version of the partial-result file format.
-pub const PARTIAL_FORMAT: u32 = 1;
+pub const PARTIAL_FORMAT: u32 = 2;
 
 /// Wall-clock seconds by stage (summed over batches; merged parts add up).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -89,7 +89,10 @@ impl Partial {
         let text = fs::read(path).map_err(|e| err(e.to_string()))?;
         let p: Self = serde_json::from_slice(&text).map_err(|e| err(format!("not an opgp partial result: {e}")))?;
         if p.format != PARTIAL_FORMAT {
-            return Err(err(format!("format {}, this build reads {PARTIAL_FORMAT}", p.format)));
+            return Err(err(format!(
+                "format {}, this build reads {PARTIAL_FORMAT}: made by another opgp version, evaluate again (`opgp eval --fresh` replaces it)",
+                p.format
+            )));
         }
         Ok(p)
     }

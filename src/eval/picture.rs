@@ -87,7 +87,7 @@ pub fn plan_scene(
     let sample = crate::features::build_sample(scenario, features, anchor)
         .map_err(|e| super::EvalError::Shape(format!("featurising {}: {e}", scenario.scenario_id())))?;
     let samples = std::slice::from_ref(&sample);
-    let pred = stage1.predict(samples)?;
+    let pred = super::stage1::predict_checked(stage1, samples)?;
     let batch = super::build_refine_batch(samples, &pred, config)?.batch;
     let top = *pred.top_plan(0);
     // A scene without a usable route has nothing to refine: draw the network plan as refined.

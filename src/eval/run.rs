@@ -29,6 +29,7 @@ use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 pub use super::partial::{PARTIAL_FORMAT, Partial, Timings, merge_partials};
 pub use super::shard::ShardSpec;
+use super::stage1::predict_checked;
 use super::stage2::build_refine_batch;
 use super::{EvalAccumulator, EvalConfig, EvalError, Stage1};
 
@@ -282,9 +283,7 @@ impl Run<'_> {
         let cfg = &self.options.config;
         if !samples.is_empty() {
             let t0 = Instant::now();
-            let out = self.stage1.predict(samples)?;
-            let (h, w) = (samples[0].history.height, samples[0].history.width);
-            out.validate(samples.len(), h, w)?;
+            let out = predict_checked(self.stage1, samples)?;
             let t1 = Instant::now();
             let super::Stage2Batch { batch, scenes, skips } = build_refine_batch(samples, &out, cfg)?;
             let refined = if batch.is_empty() { None } else { Some(self.refiner.refine(&batch)?) };

@@ -35,6 +35,10 @@ pub struct Stage1Output {
     /// Scores, `[B][k]`; higher is better (logits or probabilities). The top-scoring plan is
     /// "Vanilla-IL" and the refiner's initial plan.
     pub scores: Vec<f32>,
+    /// Predicted backward flow, `[B][2][5][H][W]` in grid cells (dx along columns, dy along
+    /// rows: where the occupant of a cell was one frame earlier), the class sum as the
+    /// network is trained on it; empty when the model has no flow head.
+    pub flow: Vec<f32>,
 }
 
 impl Stage1Output {
@@ -54,7 +58,23 @@ impl Stage1Output {
             return Err(EvalError::Shape(format!("{} plan values are not a whole number of 50 x 3 plans", plans.len())));
         }
         let plans = plans.chunks_exact(PLAN).map(|c| std::array::from_fn(|k| [c[3 * k], c[3 * k + 1], c[3 * k + 2]])).collect();
-        Ok(Self { modes, height, width, occupancy, plans, scores })
+        Ok(Self { modes, height, width, occupancy, plans, scores, flow: Vec::new() })
+    }
+
+    /// The same output with predicted flow `[B][2][5][H][W]` (see [`Self::flow`]).
+    pub fn with_flow(self, flow: Vec<f32>) -> Self {
+        Self { flow, ..self }
+    }
+
+    /// Values of one sample's flow, `2·5·H·W`.
+    pub fn flow_len(&self) -> usize {
+        2 * N_PRED_FRAMES * self.height * self.width
+    }
+
+    /// Sample `b`'s flow `[2][5][H][W]`, if the model predicts flow.
+    pub fn flow_of(&self, b: usize) -> Option<&[f32]> {
+        let n = self.flow_len();
+        self.flow.get(b * n..(b + 1) * n)
     }
 
     /// Values of one sample's occupancy, `4·5·H·W`.
@@ -76,6 +96,13 @@ impl Stage1Output {
                 "occupancy has {} values, expected {batch}·4·5·{height}·{width} = {}",
                 self.occupancy.len(),
                 batch * self.occupancy_len()
+            ));
+        }
+        if !self.flow.is_empty() && self.flow.len() != batch * self.flow_len() {
+            return bad(format!(
+                "flow has {} values, expected none or {batch}·2·5·{height}·{width} = {}",
+                self.flow.len(),
+                batch * self.flow_len()
             ));
         }
         if self.plans.len() != batch * self.modes || self.scores.len() != batch * self.modes {
@@ -125,6 +152,14 @@ pub trait Stage1 {
     /// Predicts a batch. `samples` is never empty; the output must pass
     /// [`Stage1Output::validate`] for `samples.len()` and the samples' grid.
     fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError>;
+}
+
+/// `stage1`'s prediction for `samples`, checked against their count and grid.
+pub fn predict_checked(stage1: &dyn Stage1, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
+    let out = stage1.predict(samples)?;
+    let (h, w) = samples.first().map_or((0, 0), |s| (s.history.height, s.history.width));
+    out.validate(samples.len(), h, w)?;
+    Ok(out)
 }
 
 /// The ego's state at the anchor step from the agent vectors (agent 0 is the SDC):

@@ -6,8 +6,11 @@
 //! and the current observed occupancy `[3][128]²`. A sample whose route is unusable is left out
 //! with a reason (counted as a skip by the caller), never an error.
 
+use rayon::prelude::*;
+
 use crate::features::Sample;
-use crate::refine::{GRID_PIXELS, RefineBatch, RefineProblem};
+use crate::metrics::occupancy::flow_warp;
+use crate::refine::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES, RefineBatch, RefineProblem};
 
 use super::stage1::{Stage1Output, current_occupancy, ego_motion};
 use super::{EvalConfig, EvalError};
@@ -79,12 +82,55 @@ pub fn refine_problem(sample: &Sample, out: &Stage1Output, b: usize, cfg: &EvalC
     })
 }
 
-/// The predicted occupancy as stage 2 sees it: probabilities below
+/// The published test-time post-processing (OPGP-REFERENCE §6.1, `flow_warp`) of one
+/// sample's occupancy `[4][5][H][W]` with its predicted backward flow `[2][5][H][W]`: each
+/// observed class's probability at frame t is multiplied by the occupancy its flow traces
+/// back to, the current observed occupancy for t = 1 s and the (unwarped) prediction of
+/// frame t − 1 after. Mass the flow cannot explain (a moving car predicted where it stands
+/// now) is removed; nothing is added. Differences from the released code, on purpose: the
+/// origin is the 128 grid itself (its 256-grid 2:1 sampling is a bug), sampling is bilinear
+/// ([`flow_warp`], the Waymo metric's), and the occluded channel, whose agents have no
+/// observed origin, is kept as predicted instead of being merged into vehicles.
+pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32> {
+    let (h, w) = (sample.history.height, sample.history.width);
+    let n = h * w;
+    let mut out = occupancy.to_vec();
+    if occupancy.len() != N_CLASSES * N_PRED_FRAMES * n || flow.len() != 2 * N_PRED_FRAMES * n {
+        return out;
+    }
+    let current = current_occupancy(sample);
+    let mut xy = vec![0.0f32; 2 * n];
+    for t in 0..N_PRED_FRAMES {
+        for (i, v) in xy.chunks_exact_mut(2).enumerate() {
+            v[0] = flow[t * n + i];
+            v[1] = flow[(N_PRED_FRAMES + t) * n + i];
+        }
+        for c in 0..3 {
+            let at = |t: usize| (c * N_PRED_FRAMES + t) * n;
+            let origin = if t == 0 { &current[c * n..(c + 1) * n] } else { &occupancy[at(t - 1)..at(t - 1) + n] };
+            for (p, o) in out[at(t)..at(t) + n].iter_mut().zip(flow_warp(origin, &xy, h, w)) {
+                *p *= o.clamp(0.0, 1.0);
+            }
+        }
+    }
+    out
+}
+
+/// The predicted occupancy as stage 2 sees it: flow-warped ([`flow_warped`]) when
+/// [`EvalConfig::flow_warp`] is set and the model predicts flow, then probabilities below
 /// [`EvalConfig::occupancy_threshold`] are zeroed, and so is every cell under the SDC's own
 /// box at the current step. A network smears some probability over the ego's own footprint;
 /// no plan can move out of an obstacle it is standing on, so left in, such mass only makes
 /// the safety cost unsatisfiable and the refiner brakes for nothing.
-pub fn stage2_occupancy(sample: &Sample, pred: &[f32], cfg: &EvalConfig) -> Vec<f32> {
+pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, cfg: &EvalConfig) -> Vec<f32> {
+    let warped;
+    let pred = match flow {
+        Some(f) if cfg.flow_warp => {
+            warped = flow_warped(sample, pred, f);
+            &warped[..]
+        }
+        _ => pred,
+    };
     let n = sample.history_ego.plane_len();
     let t_last = sample.history_ego.planes.saturating_sub(1);
     let ego = sample.history_ego.plane_u8(t_last);
@@ -103,15 +149,23 @@ pub fn build_refine_batch(samples: &[Sample], out: &Stage1Output, cfg: &EvalConf
             out.height, out.width
         )));
     }
+    // Per-sample grids (the flow warp is most of the work) in parallel, then in batch order.
+    let prepared: Vec<_> = samples
+        .par_iter()
+        .enumerate()
+        .map(|(b, s)| {
+            refine_problem(s, out, b, cfg).map(|p| (p, stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), cfg), current_occupancy(s)))
+        })
+        .collect();
     let mut batch = RefineBatch::default();
     let mut scenes = Vec::new();
     let mut skips = Vec::new();
-    for (b, s) in samples.iter().enumerate() {
-        match refine_problem(s, out, b, cfg) {
-            Ok(problem) => {
+    for (b, r) in prepared.into_iter().enumerate() {
+        match r {
+            Ok((problem, occupancy, current)) => {
                 batch.problems.push(problem.clone());
-                batch.occupancy.extend(stage2_occupancy(s, out.occupancy_of(b), cfg));
-                batch.current_occupancy.extend(current_occupancy(s));
+                batch.occupancy.extend(occupancy);
+                batch.current_occupancy.extend(current);
                 scenes.push(Stage2Scene { sample: b, problem });
             }
             Err(reason) => skips.push((b, reason)),
