@@ -10,6 +10,7 @@ use std::io::BufWriter;
 use std::path::Path;
 
 use crate::features::frame::EgoFrame;
+use crate::features::vectors::{AGENT_FEATURES, AGENT_TYPES};
 use crate::features::{FeatureConfig, Sample};
 use crate::womd::proto::Scenario;
 
@@ -24,7 +25,8 @@ pub struct Image {
     pub rgb: Vec<u8>,
 }
 
-type Rgb = [u8; 3];
+/// An RGB colour.
+pub type Rgb = [u8; 3];
 const VEHICLE: Rgb = [60, 120, 255];
 const PEDESTRIAN: Rgb = [230, 60, 220];
 const CYCLIST: Rgb = [60, 220, 90];
@@ -113,9 +115,11 @@ fn glyph(c: char) -> [u8; 5] {
         'C' => [3, 4, 4, 4, 3],
         'D' => [6, 5, 5, 5, 6],
         'E' => [7, 4, 6, 4, 7],
+        'G' => [3, 4, 5, 5, 3],
         'H' => [5, 5, 7, 5, 5],
         'I' => [7, 2, 2, 2, 7],
         'L' => [4, 4, 4, 4, 7],
+        'M' => [5, 7, 7, 5, 5],
         'O' => [2, 5, 5, 5, 2],
         'P' => [6, 5, 6, 4, 4],
         'R' => [6, 5, 6, 5, 5],
@@ -145,8 +149,11 @@ fn text(img: &mut Image, x: i64, y: i64, s: &str, c: Rgb, px: i64) {
     }
 }
 
-/// Renders `sample` (built from `scenario` with `cfg`) at `scale` pixels per grid cell.
-pub fn render_scene(scenario: &Scenario, sample: &Sample, cfg: &FeatureConfig, scale: usize) -> Image {
+/// Renders `sample` (built with `cfg`) at `scale` pixels per grid cell. The current boxes
+/// come from `scenario` (every valid track) where it is given, else from the sample's agent
+/// vectors (the SDC and its nearest neighbours, what the network sees), e.g. for a sample
+/// read back from a cache.
+pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureConfig, scale: usize) -> Image {
     let g = &cfg.grid;
     let s = scale.max(1);
     let (w, h) = (g.width * s, g.height * s);
@@ -221,51 +228,75 @@ pub fn render_scene(scenario: &Scenario, sample: &Sample, cfg: &FeatureConfig, s
             }
         }
     }
-    // Current boxes of every valid agent (outline), SDC filled white.
+    // Current boxes (outline), SDC filled white.
+    let draw_box = |img: &mut Image, x: f64, y: f64, yaw: f64, len: f64, wid: f64, class: Option<usize>, is_sdc: bool| {
+        let (hl, hw) = (len / 2.0, wid / 2.0);
+        let (sn, cs) = yaw.sin_cos();
+        let corners: Vec<(f32, f32)> = [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)]
+            .iter()
+            .map(|&(u, v)| px((x + cs * u - sn * v) as f32, (y + sn * u + cs * v) as f32))
+            .collect();
+        let col = match class {
+            Some(0) => VEHICLE,
+            Some(1) => PEDESTRIAN,
+            Some(2) => CYCLIST,
+            _ => [160, 160, 160],
+        };
+        let (fill, alpha, edge) = if is_sdc { ([255, 255, 255], 1.0, [255, 40, 40]) } else { (col, 0.35, col) };
+        img.fill_convex(&corners, fill, alpha);
+        for i in 0..4 {
+            img.line(corners[i], corners[(i + 1) % 4], edge, 1.0);
+        }
+    };
     let anchor = sample.anchor_step as usize;
-    if let Ok(frame) = EgoFrame::of_scenario(scenario, anchor) {
-        let sdc = scenario.sdc_track_index() as usize;
-        for (ti, tr) in scenario.tracks.iter().enumerate() {
-            let Some(st) = tr.states.get(anchor).filter(|s| s.valid()) else { continue };
-            let (x, y) = frame.to_ego(st.center_x(), st.center_y());
-            let yaw = frame.heading_to_ego(f64::from(st.heading()));
-            let (hl, hw) = (f64::from(st.length()) / 2.0, f64::from(st.width()) / 2.0);
-            let (sn, cs) = yaw.sin_cos();
-            let corners: Vec<(f32, f32)> = [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)]
-                .iter()
-                .map(|&(u, v)| px((x + cs * u - sn * v) as f32, (y + sn * u + cs * v) as f32))
-                .collect();
-            let col = match crate::features::raster::class_of(tr.object_type()) {
-                Some(0) => VEHICLE,
-                Some(1) => PEDESTRIAN,
-                Some(2) => CYCLIST,
-                _ => [160, 160, 160],
-            };
-            if ti == sdc {
-                img.fill_convex(&corners, [255, 255, 255], 1.0);
-                for i in 0..4 {
-                    img.line(corners[i], corners[(i + 1) % 4], [255, 40, 40], 1.0);
-                }
-            } else {
-                img.fill_convex(&corners, col, 0.35);
-                for i in 0..4 {
-                    img.line(corners[i], corners[(i + 1) % 4], col, 1.0);
+    match scenario {
+        Some(scenario) => {
+            if let Ok(frame) = EgoFrame::of_scenario(scenario, anchor) {
+                let sdc = scenario.sdc_track_index() as usize;
+                for (ti, tr) in scenario.tracks.iter().enumerate() {
+                    let Some(st) = tr.states.get(anchor).filter(|s| s.valid()) else { continue };
+                    let (x, y) = frame.to_ego(st.center_x(), st.center_y());
+                    let yaw = frame.heading_to_ego(f64::from(st.heading()));
+                    let class = crate::features::raster::class_of(tr.object_type());
+                    draw_box(&mut img, x, y, yaw, f64::from(st.length()), f64::from(st.width()), class, ti == sdc);
                 }
             }
         }
+        None => {
+            // Agent 0 is the SDC; states are (x, y, vx, vy, heading) per step, the last the anchor.
+            for ag in 0..a.track.len() {
+                let o = (ag * t_n + t_n - 1) * AGENT_FEATURES;
+                if a.track[ag] < 0 || a.valid.get(ag * t_n + t_n - 1) != Some(&1) || a.states.len() < o + AGENT_FEATURES {
+                    continue;
+                }
+                let st = &a.states[o..o + AGENT_FEATURES];
+                let size = a.size.get(2 * ag..2 * ag + 2).unwrap_or(&[0.0, 0.0]);
+                let class = a.types.get(ag * AGENT_TYPES..(ag + 1) * AGENT_TYPES).and_then(|t| t.iter().position(|&v| v != 0)).filter(|&c| c < 3);
+                draw_box(&mut img, f64::from(st[0]), f64::from(st[1]), f64::from(st[4]), f64::from(size[0]), f64::from(size[1]), class, ag == 0);
+            }
+        }
     }
-    // Legend.
-    let u = (s as i64).clamp(1, 3);
     let items = [("VEH", VEHICLE), ("PED", PEDESTRIAN), ("CYC", CYCLIST), ("OCC", OCCLUDED), ("ROUTE", ROUTE), ("HIST", TRAIL)];
-    img.fill_convex(&[(0.0, 0.0), ((30 * u) as f32, 0.0), ((30 * u) as f32, (8 * u * 6 + 4) as f32), (0.0, (8 * u * 6 + 4) as f32)], [0, 0, 0], 0.6);
+    legend(&mut img, &items, s, false);
+    img
+}
+
+/// Draws a legend box of coloured squares and names in the top-left corner (top-right with
+/// `right`), sized for `scale` pixels per grid cell.
+pub fn legend(img: &mut Image, items: &[(&str, Rgb)], scale: usize, right: bool) {
+    let u = (scale as i64).clamp(1, 3);
+    let chars = items.iter().map(|(n, _)| n.len()).max().unwrap_or(0) as i64;
+    let (w, h) = (10 * u + 4 * u * chars, 8 * u * items.len() as i64 + 4);
+    let x0 = if right { img.width as i64 - w } else { 0 };
+    let (l, r) = (x0 as f32, (x0 + w) as f32);
+    img.fill_convex(&[(l, 0.0), (r, 0.0), (r, h as f32), (l, h as f32)], [0, 0, 0], 0.6);
     for (i, (name, col)) in items.iter().enumerate() {
         let y = 3 + i as i64 * 8 * u;
         for dy in 0..5 * u {
             for dx in 0..5 * u {
-                img.blend(3 + dx, y + dy, *col, 1.0);
+                img.blend(x0 + 3 + dx, y + dy, *col, 1.0);
             }
         }
-        text(&mut img, 3 + 7 * u, y, name, [235, 235, 235], u);
+        text(img, x0 + 3 + 7 * u, y, name, [235, 235, 235], u);
     }
-    img
 }

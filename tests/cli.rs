@@ -58,3 +58,57 @@ fn info_reports_adapters_and_backend() {
     assert!(ok, "{stderr}");
     assert!(stdout.contains("adapters found:") && stdout.contains("--device auto: network: burn-"), "{stdout}");
 }
+
+/// The bundled synthetic validation shard.
+fn bundled_shard() -> String {
+    format!("{}/assets/data/val/synth-00000-of-00001.tfrecord", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `eval --json` on a cache made by `preprocess`: the documented JSON contract, report files,
+/// and `--render-worst` pictures drawn from the cached samples; the same numbers as on the
+/// TFRecord it came from.
+#[test]
+fn eval_on_a_cache_prints_the_tables_and_draws_the_most_changed_scenes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    let (ok, _, err) = opgp(&["preprocess", "--input", &bundled_shard(), "--out", cache.to_str().expect("utf-8")]);
+    assert!(ok, "preprocess: {err}");
+    let out = dir.path().join("eval");
+    let (ok, json, err) = opgp(&["eval", "--data", cache.to_str().expect("utf-8"), "--out", out.to_str().expect("utf-8"), "--json", "--render-worst", "2"]);
+    assert!(ok, "eval: {err}");
+    let v: serde_json::Value = serde_json::from_str(json.trim().lines().last().expect("one JSON line")).expect("JSON");
+    for method in ["vanilla_il", "opgp"] {
+        for key in ["collision_rate", "off_route_rate", "red_light_rate", "jerk", "acc", "lat_acc", "l2_1s", "l2_3s", "l2_5s"] {
+            assert!(v["planning"][method][key].is_number(), "planning.{method}.{key} in {json}");
+        }
+    }
+    for class in ["vehicle", "pedestrian", "cyclist", "occluded"] {
+        assert!(v["occupancy"][class]["auc"].is_number() && v["occupancy"][class]["soft_iou"].is_number(), "occupancy.{class}");
+    }
+    assert_eq!(v["scenes"], 24);
+    assert!(out.join("report.md").is_file() && out.join("report.json").is_file());
+    let pictures: Vec<_> = std::fs::read_dir(&out).expect("out dir").filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("worst-")).collect();
+    assert_eq!(pictures.len(), 2, "two pictures; stderr: {err}");
+    for p in &pictures {
+        let bytes = std::fs::read(p.path()).expect("png");
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    }
+    let from_records = dir.path().join("eval-records");
+    let (ok, json2, err) = opgp(&["eval", "--data", &bundled_shard(), "--out", from_records.to_str().expect("utf-8"), "--json"]);
+    assert!(ok, "eval on records: {err}");
+    let w: serde_json::Value = serde_json::from_str(json2.trim().lines().last().expect("one JSON line")).expect("JSON");
+    assert_eq!(v["planning"], w["planning"]);
+    assert_eq!(v["occupancy"], w["occupancy"]);
+}
+
+/// A checkpoint that is not there is one clear line, not a panic.
+#[test]
+fn eval_with_a_missing_checkpoint_is_a_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let missing = dir.path().join("no-such-run");
+    let (ok, _, err) = opgp(&["eval", "--checkpoint", missing.to_str().expect("utf-8"), "--data", &bundled_shard(), "--out", dir.path().join("o").to_str().expect("utf-8")]);
+    assert!(!ok);
+    let line = err.lines().find(|l| l.starts_with("error")).unwrap_or_else(|| panic!("an error line in {err}"));
+    assert!(line.contains("no-such-run"), "{line}");
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -7,7 +7,8 @@ use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::eval::accumulate::{ChangedScene, EvalAccumulator};
-use opgp::eval::picture::plan_scene;
+use opgp::cache::CacheReader;
+use opgp::eval::picture::{plan_sample, plan_scene};
 use opgp::eval::run::evaluate_with_progress;
 use opgp::eval::{BUNDLED_MODEL, ConstantVelocity, NetworkStage1, EvalConfig, EvalInput, EvalOptions, EvalReport, ShardSpec, Stage1};
 use opgp::features::FeatureConfig;
@@ -81,8 +82,9 @@ pub struct EvalArgs {
     #[arg(long, value_name = "FILE")]
     pub refiner_config: Option<PathBuf>,
     /// Write OUT/worst-RR-ID.png for the N scenes where refinement moved the plan most (at most
-    /// the `keep_most_changed` of the eval config, 16 by default; TFRecord input only): network
-    /// plans grey, Vanilla-IL red, OPGP white, the log yellow.
+    /// the `keep_most_changed` of the eval config, 16 by default): network plans grey,
+    /// Vanilla-IL red, OPGP white, the log yellow. From a cache, the boxes drawn are those of
+    /// the agents the sample holds.
     #[arg(long, value_name = "N")]
     pub render_worst: Option<usize>,
     /// Worker threads for featurisation and the CPU refiner (default: all cores).
@@ -229,7 +231,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Pictures of the `n` most-changed scenes (re-read from the TFRecord input, re-planned).
+/// Pictures of the `n` most-changed scenes, re-read from the input and re-planned: from a
+/// TFRecord input with every track's box, from a cache with the boxes the sample holds.
 fn render_worst(
     n: usize,
     input: &EvalInput,
@@ -239,20 +242,37 @@ fn render_worst(
     options: &EvalOptions,
     out: &Path,
 ) -> anyhow::Result<usize> {
-    let EvalInput::TfRecord { files, features } = input else {
-        eprintln!("note: --render-worst needs TFRecord input (a cache holds no scenario to draw)");
-        return Ok(0);
-    };
     let wanted: Vec<&ChangedScene> = acc.most_changed.iter().take(n).collect();
+    let rank_of = |id: &str, anchor: u32| wanted.iter().position(|w| w.scenario_id == id && w.anchor_step == anchor);
+    let write = |rank: usize, img: opgp::render::Image| -> anyhow::Result<()> {
+        let path = out.join(format!("worst-{rank:02}-{}.png", wanted[rank].scenario_id));
+        img.write_png(&path).with_context(|| format!("writing {}", path.display()))
+    };
     let mut written = 0;
-    let reader = ReaderOptions { skip_corrupt: true, ..ReaderOptions::default() };
-    for item in ScenarioStream::new(files.clone(), reader) {
-        let (_, scenario) = item.context("re-reading scenes to draw")?;
-        for (rank, w) in wanted.iter().enumerate().filter(|(_, w)| w.scenario_id == scenario.scenario_id()) {
-            let img = plan_scene(&scenario, features, w.anchor_step as usize, stage1, refiner, &options.config, 4)?;
-            let path = out.join(format!("worst-{rank:02}-{}.png", w.scenario_id));
-            img.write_png(&path).with_context(|| format!("writing {}", path.display()))?;
-            written += 1;
+    match input {
+        EvalInput::TfRecord { files, features } => {
+            let reader = ReaderOptions { skip_corrupt: true, ..ReaderOptions::default() };
+            for item in ScenarioStream::new(files.clone(), reader) {
+                let (_, scenario) = item.context("re-reading scenes to draw")?;
+                for (rank, w) in wanted.iter().enumerate().filter(|(_, w)| w.scenario_id == scenario.scenario_id()) {
+                    write(rank, plan_scene(&scenario, features, w.anchor_step as usize, stage1, refiner, &options.config, 4)?)?;
+                    written += 1;
+                }
+            }
+        }
+        EvalInput::Cache { path, features } => {
+            let reader = CacheReader::open(path, features).with_context(|| format!("re-reading {} to draw", path.display()))?;
+            for i in 0..reader.len() {
+                if written == wanted.len() {
+                    break;
+                }
+                // A record that no longer decodes was counted as a skip by the run.
+                let Ok(sample) = reader.get(i) else { continue };
+                if let Some(rank) = rank_of(&sample.scenario_id, sample.anchor_step) {
+                    write(rank, plan_sample(None, &sample, features, stage1, refiner, &options.config, 4)?)?;
+                    written += 1;
+                }
+            }
         }
     }
     Ok(written)

@@ -2,7 +2,7 @@
 //! network plans thin, the top-scoring one and the refined one bold, the logged future dotted).
 
 use crate::features::{FeatureConfig, Sample};
-use crate::render::{Image, render_scene};
+use crate::render::{Image, legend, render_scene};
 use crate::womd::Scenario;
 
 use super::stage1::Plan;
@@ -48,9 +48,10 @@ pub fn draw_path(img: &mut Image, cfg: &FeatureConfig, scale: usize, pts: &[[f32
 }
 
 /// The scene with its plans: `modes` (all network plans), `top` (Vanilla-IL), `refined`
-/// (OPGP) and the logged future of `sample`.
+/// (OPGP) and the logged future of `sample`; boxes from `scenario` where given
+/// ([`render_scene`]).
 pub fn plan_picture(
-    scenario: &Scenario,
+    scenario: Option<&Scenario>,
     sample: &Sample,
     cfg: &FeatureConfig,
     scale: usize,
@@ -70,6 +71,7 @@ pub fn plan_picture(
     draw_path(&mut img, cfg, scale, &log, 0, LOG, 6.0);
     draw_path(&mut img, cfg, scale, &xy(top), 1, VANILLA_IL, 1.0);
     draw_path(&mut img, cfg, scale, &xy(refined), 1, OPGP, 1.0);
+    legend(&mut img, &[("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)], scale, true);
     img
 }
 
@@ -86,7 +88,21 @@ pub fn plan_scene(
 ) -> Result<Image, super::EvalError> {
     let sample = crate::features::build_sample(scenario, features, anchor)
         .map_err(|e| super::EvalError::Shape(format!("featurising {}: {e}", scenario.scenario_id())))?;
-    let samples = std::slice::from_ref(&sample);
+    plan_sample(Some(scenario), &sample, features, stage1, refiner, config, scale)
+}
+
+/// [`plan_scene`] for a sample (e.g. read from a cache), with boxes from `scenario` where
+/// given.
+pub fn plan_sample(
+    scenario: Option<&Scenario>,
+    sample: &Sample,
+    features: &FeatureConfig,
+    stage1: &dyn super::Stage1,
+    refiner: &crate::refine::Refiner<'_>,
+    config: &super::EvalConfig,
+    scale: usize,
+) -> Result<Image, super::EvalError> {
+    let samples = std::slice::from_ref(sample);
     let pred = super::stage1::predict_checked(stage1, samples)?;
     let batch = super::build_refine_batch(samples, &pred, config)?.batch;
     let top = *pred.top_plan(0);
@@ -96,5 +112,5 @@ pub fn plan_scene(
     } else {
         refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top)
     };
-    Ok(plan_picture(scenario, &sample, features, scale, pred.plans_of(0), &top, &refined))
+    Ok(plan_picture(scenario, sample, features, scale, pred.plans_of(0), &top, &refined))
 }
