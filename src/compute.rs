@@ -89,7 +89,8 @@ impl Compute {
 
     /// `n` burn devices for data-parallel training ([`crate::train::train_on`]). One is
     /// [`Self::burn_device`]. More on the GPU: burn's own wgpu devices on the first `n`
-    /// discrete GPUs (an error where fewer exist). More on the CPU: `n` handles of the one
+    /// discrete GPUs in burn's order (an error where fewer exist; `WGPU_ADAPTER_NAME` does not
+    /// apply to them). More on the CPU: `n` handles of the one
     /// ndarray device, whose replicas run in parallel threads on the same cores; that runs
     /// the strategy (tests use it) but is no faster than one device.
     pub fn burn_devices(&self, n: usize) -> Result<Vec<burn::tensor::Device>, crate::gpu::burn_interop::BurnInteropError> {
@@ -98,7 +99,13 @@ impl Compute {
             (_, 0) => Err(BurnInteropError::Init("--devices must be at least 1".into())),
             (_, 1) => Ok(vec![self.burn_device()?]),
             (Self::Gpu(_), n) => {
-                let discrete = crate::gpu::context::enumerate(&GpuOptions::from_env()).iter().filter(|a| a.device_type == "DiscreteGpu").count();
+                // One GPU may show up on several backends (Vulkan, GL): count per backend.
+                let adapters = crate::gpu::context::enumerate(&GpuOptions::from_env());
+                let mut per_backend = std::collections::BTreeMap::<&str, usize>::new();
+                for a in adapters.iter().filter(|a| a.device_type == "DiscreteGpu") {
+                    *per_backend.entry(a.backend.as_str()).or_default() += 1;
+                }
+                let discrete = per_backend.values().copied().max().unwrap_or(0);
                 if discrete < n {
                     return Err(BurnInteropError::Init(format!("{n} devices asked for, this machine has {discrete} discrete GPU(s)")));
                 }

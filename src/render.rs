@@ -96,6 +96,28 @@ impl Image {
         }
     }
 
+    /// `self` and `other` side by side with a `gap` of background between (heights may differ).
+    pub fn beside(&self, other: &Image, gap: usize) -> Image {
+        let mut out = Image::new(self.width + gap + other.width, self.height.max(other.height), [0, 0, 0]);
+        for (img, x0) in [(self, 0), (other, self.width + gap)] {
+            for y in 0..img.height {
+                let src = &img.rgb[y * img.width * 3..(y + 1) * img.width * 3];
+                let d = (y * out.width + x0) * 3;
+                out.rgb[d..d + src.len()].copy_from_slice(src);
+            }
+        }
+        out
+    }
+
+    /// Writes `label` in the bottom-left corner on a dark box, sized for `scale`.
+    pub fn label(&mut self, label: &str, scale: usize) {
+        let u = (scale as i64).clamp(1, 3);
+        let (w, h) = ((6 + 4 * label.len() as i64) * u, 9 * u);
+        let y0 = self.height as i64 - h;
+        self.fill_convex(&[(0.0, y0 as f32), (w as f32, y0 as f32), (w as f32, self.height as f32), (0.0, self.height as f32)], [0, 0, 0], 0.6);
+        text(self, 3 * u, y0 + 2 * u, label, [235, 235, 235], u);
+    }
+
     /// Writes the image as an 8-bit RGB PNG.
     pub fn write_png(&self, path: &Path) -> std::io::Result<()> {
         let file = std::fs::File::create(path)?;
@@ -115,11 +137,14 @@ fn glyph(c: char) -> [u8; 5] {
         'C' => [3, 4, 4, 4, 3],
         'D' => [6, 5, 5, 5, 6],
         'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
         'G' => [3, 4, 5, 5, 3],
         'H' => [5, 5, 7, 5, 5],
         'I' => [7, 2, 2, 2, 7],
+        'K' => [5, 5, 6, 5, 5],
         'L' => [4, 4, 4, 4, 7],
         'M' => [5, 7, 7, 5, 5],
+        'N' => [5, 7, 7, 7, 5],
         'O' => [2, 5, 5, 5, 2],
         'P' => [6, 5, 6, 4, 4],
         'R' => [6, 5, 6, 5, 5],
@@ -127,7 +152,9 @@ fn glyph(c: char) -> [u8; 5] {
         'T' => [7, 2, 2, 2, 2],
         'U' => [5, 5, 5, 5, 7],
         'V' => [5, 5, 5, 5, 2],
+        'W' => [5, 5, 7, 7, 5],
         'Y' => [5, 5, 2, 2, 2],
+        '2' => [6, 1, 2, 4, 7],
         _ => [0; 5],
     }
 }
@@ -149,11 +176,22 @@ fn text(img: &mut Image, x: i64, y: i64, s: &str, c: Rgb, px: i64) {
     }
 }
 
-/// Renders `sample` (built with `cfg`) at `scale` pixels per grid cell. The current boxes
+/// Which future occupancy a picture shows.
+#[derive(Clone, Copy, Debug)]
+pub enum Future<'a> {
+    /// The logged future: the sample's targets (SDC cells left out).
+    Logged,
+    /// Probabilities `[4][K][H][W]` (vehicle, pedestrian, cyclist, occluded; K frames on the
+    /// sample's grid), drawn with opacity = probability, later frames fainter.
+    Predicted(&'a [f32]),
+}
+
+/// Renders `sample` (built with `cfg`) at `scale` pixels per grid cell, with the `future`
+/// occupancy. The current boxes
 /// come from `scenario` (every valid track) where it is given, else from the sample's agent
 /// vectors (the SDC and its nearest neighbours, what the network sees), e.g. for a sample
 /// read back from a cache.
-pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureConfig, scale: usize) -> Image {
+pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureConfig, scale: usize, future: Future<'_>) -> Image {
     let g = &cfg.grid;
     let s = scale.max(1);
     let (w, h) = (g.width * s, g.height * s);
@@ -191,16 +229,19 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
     }
     // Future occupancy, later waypoints fainter; occluded on top.
     let k_n = sample.observed.planes / 3;
+    let n = g.height * g.width;
     for k in (0..k_n).rev() {
-        let a = 0.75 - 0.5 * k as f32 / k_n.max(1) as f32;
-        for (c, col) in [VEHICLE, PEDESTRIAN, CYCLIST].iter().enumerate() {
+        let fade = 0.75 - 0.5 * k as f32 / k_n.max(1) as f32;
+        for (c, col) in [VEHICLE, PEDESTRIAN, CYCLIST, OCCLUDED].iter().enumerate() {
             for r in 0..g.height {
                 for cc in 0..g.width {
-                    if sample.observed.get(k * 3 + c, r, cc) && !sample.ego_future_mask.get(k, r, cc) {
-                        cell(&mut img, r, cc, *col, a);
-                    }
-                    if sample.occluded.get(k * 3 + c, r, cc) {
-                        cell(&mut img, r, cc, OCCLUDED, a);
+                    let a = match future {
+                        Future::Logged if c < 3 => f32::from(u8::from(sample.observed.get(k * 3 + c, r, cc) && !sample.ego_future_mask.get(k, r, cc))),
+                        Future::Logged => f32::from(u8::from((0..3).any(|o| sample.occluded.get(k * 3 + o, r, cc)))),
+                        Future::Predicted(p) => p.get((c * k_n + k) * n + r * g.width + cc).copied().unwrap_or(0.0).clamp(0.0, 1.0),
+                    };
+                    if a > 0.0 {
+                        cell(&mut img, r, cc, *col, fade * a);
                     }
                 }
             }

@@ -16,7 +16,9 @@
 //! loop, not burn-train's `Learner`, owns checkpoints, resume and validation: each step forks
 //! the model onto every device, each replica runs forward and backward on its share of the
 //! batch in its own thread, and the gradients are summed on the first device, which steps
-//! the optimiser and validates. See [`batch_gradients`].
+//! the optimiser and validates. burn's generator is reseeded per step and replica before
+//! each forward pass, so such runs are as reproducible as one-device runs. See
+//! [`batch_gradients`].
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -313,36 +315,56 @@ fn validate(model: &Opgp, cfg: &OpgpConfig, samples: &[Sample], device: &Device,
 /// one training batch, data-parallel over `devices` (autodiff devices; `model` lives on the
 /// first). The batch is cut into contiguous parts, one per device (fewer devices are used
 /// for a smaller batch); replica d runs on its part with its loss scaled by its share
-/// n_d / n, so the summed gradient is Σ_d (n_d / n)·∇L_d: exactly the whole batch's gradient
-/// for the per-sample means (focal occupancy, plan, score) and a close one for the flow
-/// loss, whose normaliser counts the flow cells of each part. With one device this is
-/// plain forward and backward on `model`, in this thread.
-pub fn batch_gradients(model: &Opgp, cfg: &OpgpConfig, batch: &[&Sample], devices: &[Device]) -> Result<(GradientsParams, [f32; 5]), TrainError> {
+/// n_d / n, so the summed gradient is Σ_d (n_d / n)·∇L_d. That is exactly the whole batch's
+/// gradient for the terms normalised per sample (focal occupancy over every cell, mode
+/// score) and for the plan term when every sample has the same number of valid future steps
+/// (its normaliser); the flow term, normalised by the flow cells of each part, gets a close
+/// one. With one device this is plain forward and backward on `model`, in this thread.
+///
+/// burn keeps one random generator per process, so replicas take turns for the forward
+/// pass (where dropout draws), each reseeding it with `step_seed` and its index first:
+/// the masks do not depend on thread timing. The backward passes run in parallel.
+pub fn batch_gradients(
+    model: &Opgp,
+    cfg: &OpgpConfig,
+    batch: &[&Sample],
+    devices: &[Device],
+    step_seed: u64,
+) -> Result<(GradientsParams, [f32; 5]), TrainError> {
     let Some(main) = devices.first() else {
         return Err(TrainError::Invalid("no training device".into()));
     };
-    let step = |replica: &Opgp, part: &[&Sample], device: &Device, share: f32| -> Result<(GradientsParams, [f32; 5]), TrainError> {
+    let forward_turn = std::sync::Mutex::new(());
+    let step = |replica: &Opgp, part: &[&Sample], device: &Device, share: f32, reseed: Option<u64>| -> Result<(GradientsParams, [f32; 5]), TrainError> {
         let (hi, ht) = host_batch(part, &cfg.input)?;
         let input = hi.to_tensors(cfg, device)?;
         let targets = ht.to_tensors(cfg, device)?;
-        let terms = opgp_loss(&replica.forward(&input), &targets, &cfg.loss);
+        let terms = {
+            let _turn = forward_turn.lock().unwrap_or_else(|e| e.into_inner());
+            if let Some(seed) = reseed {
+                device.seed(seed);
+            }
+            opgp_loss(&replica.forward(&input), &targets, &cfg.loss)
+        };
         let values = terms.values().map(|v| v * share);
         let total = if share == 1.0 { terms.total } else { terms.total.mul_scalar(share) };
         Ok((GradientsParams::from_grads(total.backward(), replica), values))
     };
     let parts = devices.len().min(batch.len()).max(1);
     if parts == 1 {
-        return step(model, batch, main, 1.0);
+        return step(model, batch, main, 1.0, None);
     }
     let per = batch.len().div_ceil(parts);
     let results: Vec<Result<(GradientsParams, [f32; 5]), TrainError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = batch
             .chunks(per)
             .zip(devices)
-            .map(|(part, device)| {
+            .enumerate()
+            .map(|(d, (part, device))| {
                 let replica = model.clone().fork(device);
                 let share = part.len() as f32 / batch.len() as f32;
-                scope.spawn(move || step(&replica, part, device, share))
+                let seed = step_seed.wrapping_add((d as u64) << 32);
+                scope.spawn(move || step(&replica, part, device, share, Some(seed)))
             })
             .collect();
         handles
@@ -416,10 +438,6 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
     for epoch in state.epochs_done..tc.epochs {
         let started = Instant::now();
         ad.seed(tc.seed.wrapping_add(epoch as u64 + 1));
-        // Replicas on other devices draw their dropout from their own seeded streams.
-        for (d, r) in replicas.iter().enumerate().skip(1).filter(|(_, r)| **r != ad) {
-            r.seed(tc.seed.wrapping_add(epoch as u64 + 1).wrapping_add((d as u64) << 32));
-        }
         let mut order: Vec<usize> = (0..train_set.len()).collect();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed);
         rng.set_stream(epoch as u64 + 1);
@@ -429,7 +447,9 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
         let mut lr = tc.lr;
         for (i, idx) in order.chunks(tc.batch_size.max(1)).enumerate() {
             let refs: Vec<&Sample> = idx.iter().map(|&j| &train_set[j]).collect();
-            let (grads, values) = batch_gradients(&model, cfg, &refs, &replicas)?;
+            // Several devices reseed burn's generator per step and replica (see batch_gradients).
+            let step_seed = tc.seed.wrapping_add(epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(state.step);
+            let (grads, values) = batch_gradients(&model, cfg, &refs, &replicas, step_seed)?;
             if !values[0].is_finite() {
                 return Err(TrainError::Invalid(format!("training loss is {} at epoch {} step {}; lower the learning rate", values[0], epoch + 1, i)));
             }

@@ -336,8 +336,8 @@ fn a_sample_cache_gives_the_numbers_of_its_tfrecords() {
 }
 
 /// The flow warp on hand-derived cases: origins are the current occupancy (t = 1 s) and the
-/// previous unwarped frame (later), integer flows shift exactly, the occluded channel is left
-/// alone; stage 2 gets the warped occupancy only when configured and the model has flow.
+/// previous unwarped frame (later), integer flows shift exactly (dx along columns, dy along
+/// rows, `[2][5][H][W]`), the occluded channel is left alone; stage 2 gets the warped occupancy only when configured and the model has flow.
 #[test]
 fn flow_warp_multiplies_by_the_traced_origin() {
     let (_, s) = first_sample();
@@ -348,9 +348,11 @@ fn flow_warp_multiplies_by_the_traced_origin() {
     assert!(current[..n].iter().sum::<f32>() > 10.0, "the scene has vehicles now");
     // Frame t of class c holds the constant 0.9 − 0.1·t; the occluded class 0.5.
     let occ: Vec<f32> = (0..4 * 5).flat_map(|ct| std::iter::repeat_n(if ct / 5 == 3 { 0.5 } else { 0.9 - 0.1 * (ct % 5) as f32 }, n)).collect();
-    // Flow: frame 0 points 3 columns right (dx = +3), later frames are still (0).
+    // Flow `[2][5][H][W]`: frame 0 points 3 columns right (dx = +3), frame 2 two rows down
+    // (dy = +2), the others are still.
     let mut flow = vec![0.0f32; 2 * 5 * n];
     flow[..n].fill(3.0);
+    flow[(5 + 2) * n..(5 + 3) * n].fill(2.0);
     let warped = flow_warped(&s, &occ, &flow);
     let at = |c: usize, t: usize, r: usize, col: usize| warped[(c * 5 + t) * n + r * w + col];
     let mut shifted = 0;
@@ -360,10 +362,11 @@ fn flow_warp_multiplies_by_the_traced_origin() {
                 let origin = if col + 3 < w { current[c * n + r * w + col + 3] } else { 0.0 };
                 assert!((at(c, 0, r, col) - 0.9 * origin).abs() < 1e-6, "class {c} t 1 s ({r}, {col})");
                 shifted += usize::from(origin > 0.0);
-                // Zero flow: times the previous frame's unwarped value.
+                // Times the previous frame's unwarped value where the flow traces, zero off the grid.
                 for t in 1..5 {
-                    let want = (0.9 - 0.1 * t as f32) * (0.9 - 0.1 * (t - 1) as f32);
-                    assert!((at(c, t, r, col) - want).abs() < 1e-6, "class {c} frame {t}");
+                    let inside = t != 2 || r + 2 < h;
+                    let want = if inside { (0.9 - 0.1 * t as f32) * (0.9 - 0.1 * (t - 1) as f32) } else { 0.0 };
+                    assert!((at(c, t, r, col) - want).abs() < 1e-6, "class {c} frame {t} ({r}, {col})");
                 }
             }
         }

@@ -150,23 +150,26 @@ fn flat_grads(model: &Opgp, grads: &GradientsParams) -> Vec<f32> {
     v.1
 }
 
-/// Data parallelism: two replicas, each on half of a batch of four copies of one sample,
-/// give the single-device gradient and losses (each half's loss is the whole batch's, scaled
-/// by ½; an unscaled sum would double every gradient), and training on two devices follows
-/// the one-device loss curve.
+/// Data parallelism: two replicas on a batch of three different samples (split 2 + 1) give
+/// the single-device gradient and losses (each part's loss scaled by its share; an unscaled
+/// sum, a wrong split or a replica fed the whole batch would not), with the flow term off,
+/// the one loss whose normaliser is per part.
 #[test]
 fn data_parallel_gradients_equal_the_single_device_gradients() {
     let _rng = rng_lock();
-    let cfg = tiny();
-    let s = samples(1).remove(0);
-    let batch = vec![&s; 4];
+    let mut cfg = tiny();
+    cfg.loss.flow_weight = 0.0;
+    let all = samples(3);
+    assert_eq!(all.len(), 3);
+    assert!(all.iter().all(|s| s.ego_future_valid.iter().all(|&v| v != 0)), "equal plan normalisers");
+    let batch: Vec<&Sample> = all.iter().collect();
     #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
     let cpu = burn::tensor::Device::ndarray();
     let ad = cpu.clone().autodiff();
     ad.seed(7);
     let model = Opgp::new(&cfg, &ad).expect("model");
-    let (g1, v1) = batch_gradients(&model, &cfg, &batch, std::slice::from_ref(&ad)).expect("one device");
-    let (g2, v2) = batch_gradients(&model, &cfg, &batch, &[ad.clone(), ad.clone()]).expect("two devices");
+    let (g1, v1) = batch_gradients(&model, &cfg, &batch, std::slice::from_ref(&ad), 0).expect("one device");
+    let (g2, v2) = batch_gradients(&model, &cfg, &batch, &[ad.clone(), ad.clone()], 0).expect("two devices");
     let (a, b) = (flat_grads(&model, &g1), flat_grads(&model, &g2));
     assert_eq!(a.len(), b.len());
     assert!(a.len() > 10_000, "{} gradient values", a.len());
@@ -174,16 +177,17 @@ fn data_parallel_gradients_equal_the_single_device_gradients() {
     let worst = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
     assert!(scale > 0.0 && worst <= 1e-4 * scale, "max |Δgrad| {worst} vs max |grad| {scale}");
     for (x, y) in v1.iter().zip(&v2) {
-        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "losses {v1:?} vs {v2:?}");
+        assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "losses {v1:?} vs {v2:?}");
     }
-    // `train_on` two devices: the same schedule, a falling loss, and deterministic. (Its
-    // curve is close to, not equal to, the one-device curve: batches of 3 split 2 + 1, and
-    // the flow loss is normalised per part.)
+    // `train_on` two devices: the same schedule, a falling loss, and deterministic even with
+    // dropout. (Its curve is close to, not equal to, the one-device curve: the flow loss is
+    // normalised per part, and dropout draws other masks.)
     let dir = tempfile::tempdir().expect("tempdir");
     let cache = dir.path().join("cache");
     write_cache(&cache, &samples(6));
+    // Dropout on: its masks come from burn's one generator, reseeded per step and replica.
     let opts = |out: &str| TrainOptions {
-        config: OpgpConfig { train: TrainConfig { epochs: 2, seed: 3, ..tiny().train }, ..tiny() },
+        config: OpgpConfig { dropout: 0.1, train: TrainConfig { epochs: 2, seed: 3, ..tiny().train }, ..tiny() },
         cache: cache.clone(),
         features: FeatureConfig::opgp(),
         val_cache: None,

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use opgp::features::build_sample;
-use opgp::render::render_scene;
+use opgp::render::{Future, render_scene};
 use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 /// Draw one scenario: road graph, agents with history trails, future occupancy per class in
@@ -44,7 +44,7 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let (_, scenario) = item?;
     let anchor = args.anchor.unwrap_or(scenario.current_time_index().max(0) as usize);
     let sample = build_sample(&scenario, &cfg, anchor).with_context(|| format!("scenario {}", scenario.scenario_id()))?;
-    let img = render_scene(Some(&scenario), &sample, &cfg, args.scale);
+    let img = render_scene(Some(&scenario), &sample, &cfg, args.scale, Future::Logged);
     img.write_png(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {} ({}x{})", args.out.display(), img.width, img.height);
     Ok(())

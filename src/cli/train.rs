@@ -42,8 +42,9 @@ pub struct TrainArgs {
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
     /// Train data-parallel on this many devices: the first N discrete GPUs with the gpu
-    /// backend, N replicas sharing the cores with cpu (no faster; for checking). Each batch
-    /// is split between them and the summed gradient steps the optimiser on the first.
+    /// backend (WGPU_ADAPTER_NAME does not pick them), N replicas sharing the cores with cpu
+    /// (no faster; for checking). Each batch is split between them and the summed gradient
+    /// steps the optimiser on the first.
     #[arg(long, default_value_t = 1, value_name = "N")]
     pub devices: usize,
 }

@@ -1,8 +1,10 @@
-//! Pictures of evaluated scenes: [`crate::render::render_scene`] plus the plans on top (the k
-//! network plans thin, the top-scoring one and the refined one bold, the logged future dotted).
+//! Pictures of evaluated scenes: [`crate::render::render_scene`] three times, with the logged,
+//! the network's and stage 2's occupancy (flow-warped, thresholded, the SDC's own cells
+//! cleared), and the plans on top of each (the k network plans thin, the
+//! top-scoring one and the refined one bold, the logged future dotted).
 
 use crate::features::{FeatureConfig, Sample};
-use crate::render::{Image, legend, render_scene};
+use crate::render::{Future, Image, legend, render_scene};
 use crate::womd::Scenario;
 
 use super::stage1::Plan;
@@ -47,32 +49,43 @@ pub fn draw_path(img: &mut Image, cfg: &FeatureConfig, scale: usize, pts: &[[f32
     }
 }
 
-/// The scene with its plans: `modes` (all network plans), `top` (Vanilla-IL), `refined`
-/// (OPGP) and the logged future of `sample`; boxes from `scenario` where given
+/// The scene with its plans, three panels side by side: the logged future occupancy, the
+/// network's `predicted` occupancy and `refiner_input`, what stage 2 refined against (both
+/// `[4][5][H][W]`); on each `modes` (all network plans), `top` (Vanilla-IL), `refined`
+/// (OPGP) and the logged future of `sample`. Boxes from `scenario` where given
 /// ([`render_scene`]).
+#[allow(clippy::too_many_arguments, reason = "one picture of one scene: every input is drawn")]
 pub fn plan_picture(
     scenario: Option<&Scenario>,
     sample: &Sample,
     cfg: &FeatureConfig,
     scale: usize,
+    predicted: &[f32],
+    refiner_input: &[f32],
     modes: &[Plan],
     top: &Plan,
     refined: &Plan,
 ) -> Image {
-    let mut img = render_scene(scenario, sample, cfg, scale);
     let xy = |p: &Plan| p.iter().map(|q| [q[0], q[1]]).collect::<Vec<_>>();
-    for m in modes {
-        draw_path(&mut img, cfg, scale, &xy(m), 0, MODES, 1.0);
-    }
     let log: Vec<[f32; 2]> = (0..sample.ego_future_valid.len())
         .filter(|&k| sample.ego_future_valid[k] != 0)
         .map(|k| [sample.ego_future[k * 5], sample.ego_future[k * 5 + 1]])
         .collect();
-    draw_path(&mut img, cfg, scale, &log, 0, LOG, 6.0);
-    draw_path(&mut img, cfg, scale, &xy(top), 1, VANILLA_IL, 1.0);
-    draw_path(&mut img, cfg, scale, &xy(refined), 1, OPGP, 1.0);
-    legend(&mut img, &[("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)], scale, true);
-    img
+    let panel = |future: Future<'_>, label: &str| {
+        let mut img = render_scene(scenario, sample, cfg, scale, future);
+        for m in modes {
+            draw_path(&mut img, cfg, scale, &xy(m), 0, MODES, 1.0);
+        }
+        draw_path(&mut img, cfg, scale, &log, 0, LOG, 6.0);
+        draw_path(&mut img, cfg, scale, &xy(top), 1, VANILLA_IL, 1.0);
+        draw_path(&mut img, cfg, scale, &xy(refined), 1, OPGP, 1.0);
+        legend(&mut img, &[("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)], scale, true);
+        img.label(label, scale);
+        img
+    };
+    panel(Future::Logged, "LOGGED")
+        .beside(&panel(Future::Predicted(predicted), "NETWORK"), 4)
+        .beside(&panel(Future::Predicted(refiner_input), "STAGE 2 INPUT"), 4)
 }
 
 /// Runs stage 1 and stage 2 on one scenario at `anchor` and draws it: the scene, the k
@@ -106,11 +119,12 @@ pub fn plan_sample(
     let pred = super::stage1::predict_checked(stage1, samples)?;
     let batch = super::build_refine_batch(samples, &pred, config)?.batch;
     let top = *pred.top_plan(0);
-    // A scene without a usable route has nothing to refine: draw the network plan as refined.
-    let refined = if batch.is_empty() {
-        top
+    // A scene without a usable route has nothing to refine: draw the network plan as refined
+    // and the network's own occupancy.
+    let (refined, predicted) = if batch.is_empty() {
+        (top, pred.occupancy_of(0))
     } else {
-        refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top)
+        (refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top), &batch.occupancy[..])
     };
-    Ok(plan_picture(scenario, sample, features, scale, pred.plans_of(0), &top, &refined))
+    Ok(plan_picture(scenario, sample, features, scale, pred.occupancy_of(0), predicted, pred.plans_of(0), &top, &refined))
 }

@@ -27,8 +27,8 @@ pub struct Stage1Output {
     pub width: usize,
     /// Occupancy probabilities in [0, 1], `[B][4][5][H][W]`: class-major (vehicle, pedestrian,
     /// cyclist, occluded), then frame (t = 1..5 s), row, column, in the sample's grid
-    /// convention (SDC at row 96, col 64 facing row 0). After any post-processing the model
-    /// wants evaluated (sigmoid, flow warping).
+    /// convention (SDC at row 96, col 64 facing row 0), after the sigmoid. Not flow-warped:
+    /// stage 2 warps its own copy ([`super::stage2::flow_warped`]) and Table II scores this.
     pub occupancy: Vec<f32>,
     /// Plans, `[B][k]`.
     pub plans: Vec<Plan>,

@@ -89,8 +89,12 @@ pub fn refine_problem(sample: &Sample, out: &Stage1Output, b: usize, cfg: &EvalC
 /// frame t − 1 after. Mass the flow cannot explain (a moving car predicted where it stands
 /// now) is removed; nothing is added. Differences from the released code, on purpose: the
 /// origin is the 128 grid itself (its 256-grid 2:1 sampling is a bug), sampling is bilinear
-/// ([`flow_warp`], the Waymo metric's), and the occluded channel, whose agents have no
-/// observed origin, is kept as predicted instead of being merged into vehicles.
+/// ([`flow_warp`], the Waymo metric's; it halves the edge cells of a traced box, which the
+/// 0.3 threshold then drops, so obstacles come out a cell thinner than with the released
+/// nearest sampling), and the occluded channel, whose agents have no observed origin, is
+/// kept as predicted instead of being merged into vehicles. Grids of another shape than
+/// `[4][5][H][W]` / `[2][5][H][W]` on the sample's grid are returned unwarped (stage 2
+/// refuses them anyway).
 pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32> {
     let (h, w) = (sample.history.height, sample.history.width);
     let n = h * w;
