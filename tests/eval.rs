@@ -385,6 +385,10 @@ fn flow_warp_multiplies_by_the_traced_origin() {
     assert_eq!(batch(&with_flow, &cfg), masked(&warped));
     assert_eq!(batch(&with_flow, &EvalConfig { flow_warp: false, ..cfg.clone() }), masked(&occ));
     assert_eq!(batch(&plain, &cfg), masked(&occ));
+    // With the default threshold: the warped values at or above 0.3, the rest 0.
+    let thresholded: Vec<f32> = masked(&warped).into_iter().map(|p| if p >= 0.3 { p } else { 0.0 }).collect();
+    assert!(thresholded.iter().any(|&p| p > 0.0) && thresholded.iter().any(|&p| p == 0.0));
+    assert_eq!(batch(&with_flow, &EvalConfig::default()), thresholded);
     // Table II scores the network's own output: the checked prediction is not warped.
     assert_eq!(predict_checked(&Fixed(with_flow), samples).expect("predict").occupancy, occ);
 }

@@ -9,7 +9,7 @@
 use rayon::prelude::*;
 
 use crate::features::Sample;
-use crate::metrics::occupancy::flow_warp;
+use crate::metrics::occupancy::flow_warp_at;
 use crate::refine::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES, RefineBatch, RefineProblem};
 
 use super::stage1::{Stage1Output, current_occupancy, ego_motion};
@@ -89,13 +89,19 @@ pub fn refine_problem(sample: &Sample, out: &Stage1Output, b: usize, cfg: &EvalC
 /// frame t − 1 after. Mass the flow cannot explain (a moving car predicted where it stands
 /// now) is removed; nothing is added. Differences from the released code, on purpose: the
 /// origin is the 128 grid itself (its 256-grid 2:1 sampling is a bug), sampling is bilinear
-/// ([`flow_warp`], the Waymo metric's; it halves the edge cells of a traced box, which the
+/// ([`crate::metrics::occupancy::flow_warp`], the Waymo metric's; it halves the edge cells of a traced box, which the
 /// 0.3 threshold then drops, so obstacles come out a cell thinner than with the released
 /// nearest sampling), and the occluded channel, whose agents have no observed origin, is
 /// kept as predicted instead of being merged into vehicles. Grids of another shape than
 /// `[4][5][H][W]` / `[2][5][H][W]` on the sample's grid are returned unwarped (stage 2
 /// refuses them anyway).
 pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32> {
+    warp_where(sample, occupancy, flow, |_, _| true)
+}
+
+/// [`flow_warped`] at the cells where `wanted(plane, cell)` (plane = class·5 + frame); the
+/// others keep their value. Stage 2 skips the cells its threshold zeroes anyway.
+fn warp_where(sample: &Sample, occupancy: &[f32], flow: &[f32], wanted: impl Fn(usize, usize) -> bool) -> Vec<f32> {
     let (h, w) = (sample.history.height, sample.history.width);
     let n = h * w;
     let mut out = occupancy.to_vec();
@@ -103,17 +109,15 @@ pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32>
         return out;
     }
     let current = current_occupancy(sample);
-    let mut xy = vec![0.0f32; 2 * n];
     for t in 0..N_PRED_FRAMES {
-        for (i, v) in xy.chunks_exact_mut(2).enumerate() {
-            v[0] = flow[t * n + i];
-            v[1] = flow[(N_PRED_FRAMES + t) * n + i];
-        }
         for c in 0..3 {
-            let at = |t: usize| (c * N_PRED_FRAMES + t) * n;
-            let origin = if t == 0 { &current[c * n..(c + 1) * n] } else { &occupancy[at(t - 1)..at(t - 1) + n] };
-            for (p, o) in out[at(t)..at(t) + n].iter_mut().zip(flow_warp(origin, &xy, h, w)) {
-                *p *= o.clamp(0.0, 1.0);
+            let plane = c * N_PRED_FRAMES + t;
+            let origin = if t == 0 { &current[c * n..(c + 1) * n] } else { &occupancy[(plane - 1) * n..plane * n] };
+            for (i, p) in out[plane * n..(plane + 1) * n].iter_mut().enumerate() {
+                if *p != 0.0 && wanted(plane, i) {
+                    let d = [flow[t * n + i], flow[(N_PRED_FRAMES + t) * n + i]];
+                    *p *= flow_warp_at(origin, h, w, i / w, i % w, d).clamp(0.0, 1.0);
+                }
             }
         }
     }
@@ -127,22 +131,22 @@ pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32>
 /// no plan can move out of an obstacle it is standing on, so left in, such mass only makes
 /// the safety cost unsatisfiable and the refiner brakes for nothing.
 pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, cfg: &EvalConfig) -> Vec<f32> {
-    let warped;
-    let pred = match flow {
-        Some(f) if cfg.flow_warp => {
-            warped = flow_warped(sample, pred, f);
-            &warped[..]
-        }
-        _ => pred,
-    };
     let n = sample.history_ego.plane_len();
     let t_last = sample.history_ego.planes.saturating_sub(1);
     let ego = sample.history_ego.plane_u8(t_last);
     let thr = cfg.occupancy_threshold;
-    pred.iter()
-        .enumerate()
-        .map(|(i, &p)| if p < thr || ego.get(i % n).is_some_and(|&e| e != 0) { 0.0 } else { p })
-        .collect()
+    // Warping only lowers a value, so cells below the threshold or under the SDC stay 0 and
+    // need no warp.
+    let kept = |p: f32, cell: usize| p >= thr && ego.get(cell).is_none_or(|&e| e == 0);
+    let warped;
+    let pred = match flow {
+        Some(f) if cfg.flow_warp => {
+            warped = warp_where(sample, pred, f, |plane, cell| kept(pred[plane * n + cell], cell));
+            &warped[..]
+        }
+        _ => pred,
+    };
+    pred.iter().enumerate().map(|(i, &p)| if kept(p, i % n) { p } else { 0.0 }).collect()
 }
 
 /// Builds the refine batch of `samples` (stage-1 output `out`, already validated).

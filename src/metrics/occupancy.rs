@@ -203,28 +203,31 @@ impl FlowEpe {
 /// reproducing `tensorflow_graphics` `sample` + `tfa.image.interpolate_bilinear` on the
 /// twice zero-padded origin (floor clamped to [0, size − 2], weights clamped to [0, 1]).
 pub fn flow_warp(origin: &[f32], flow: &[f32], h: usize, w: usize) -> Vec<f32> {
+    (0..h * w)
+        .map(|i| {
+            // Missing flow (a short slice) counts as zero motion.
+            let d = [flow.get(2 * i).copied().unwrap_or(0.0), flow.get(2 * i + 1).copied().unwrap_or(0.0)];
+            flow_warp_at(origin, h, w, i / w, i % w, d)
+        })
+        .collect()
+}
+
+/// [`flow_warp`] at one cell (`row`, `col`) with flow `d` = (dx, dy) in cells.
+pub fn flow_warp_at(origin: &[f32], h: usize, w: usize, row: usize, col: usize, d: [f32; 2]) -> f32 {
     let (ph, pw) = (h + 4, w + 4);
     let at = |r: usize, c: usize| -> f32 {
         if r < 2 || c < 2 || r >= h + 2 || c >= w + 2 { 0.0 } else { origin.get((r - 2) * w + (c - 2)).copied().unwrap_or(0.0) }
     };
-    let mut out = vec![0.0; h * w];
-    for r in 0..h {
-        for c in 0..w {
-            let i = r * w + c;
-            // Missing flow (a short slice) counts as zero motion.
-            let qx = c as f32 + flow.get(2 * i).copied().unwrap_or(0.0) + 2.0;
-            let qy = r as f32 + flow.get(2 * i + 1).copied().unwrap_or(0.0) + 2.0;
-            let fx = qx.floor().clamp(0.0, (pw - 2) as f32);
-            let fy = qy.floor().clamp(0.0, (ph - 2) as f32);
-            let ax = (qx - fx).clamp(0.0, 1.0);
-            let ay = (qy - fy).clamp(0.0, 1.0);
-            let (x0, y0) = (fx as usize, fy as usize);
-            let top = at(y0, x0) + ax * (at(y0, x0 + 1) - at(y0, x0));
-            let bot = at(y0 + 1, x0) + ax * (at(y0 + 1, x0 + 1) - at(y0 + 1, x0));
-            out[i] = top + ay * (bot - top);
-        }
-    }
-    out
+    let qx = col as f32 + d[0] + 2.0;
+    let qy = row as f32 + d[1] + 2.0;
+    let fx = qx.floor().clamp(0.0, (pw - 2) as f32);
+    let fy = qy.floor().clamp(0.0, (ph - 2) as f32);
+    let ax = (qx - fx).clamp(0.0, 1.0);
+    let ay = (qy - fy).clamp(0.0, 1.0);
+    let (x0, y0) = (fx as usize, fy as usize);
+    let top = at(y0, x0) + ax * (at(y0, x0 + 1) - at(y0, x0));
+    let bot = at(y0 + 1, x0) + ax * (at(y0 + 1, x0 + 1) - at(y0 + 1, x0));
+    top + ay * (bot - top)
 }
 
 /// One waypoint's grids (`[H][W]` occupancy, `[H][W][2]` flow). For predictions
