@@ -402,8 +402,8 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
     fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
     let config_path = opts.out.join("config.toml");
     let ckpt = opts.out.join("checkpoint");
-    let ad = device.clone().autodiff();
     let replicas: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
+    let ad = replicas[0].clone();
 
     let (train_set, val_set) = load_samples(opts)?;
     let mut model;

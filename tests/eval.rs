@@ -22,11 +22,9 @@ use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::Scenario;
 use opgp::womd::tfrecord::{ReaderOptions, RecordWriter, read_scenarios};
 
-/// The bundled 24-scene synthetic shard (the crate's own, else the main checkout's).
+/// The bundled 24-scene synthetic shard.
 fn bundled() -> PathBuf {
-    let rel = "assets/data/val/synth-00000-of-00001.tfrecord";
-    let own = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
-    if own.is_file() { own } else { PathBuf::from("/work/main").join(rel) }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/data/val/synth-00000-of-00001.tfrecord")
 }
 
 fn input(files: Vec<PathBuf>) -> EvalInput {

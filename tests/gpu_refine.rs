@@ -13,8 +13,11 @@
 //!   last bits, and Gauss-Newton amplifies them only mildly, so costs agree to 1e-2 relative,
 //!   (ṡ, ḋ) to 0.05 + 1e-2·|u| and the plans to 0.1 m; terminations are equal.
 
+mod common_refine;
+
 use std::sync::{LazyLock, OnceLock};
 
+use common_refine::straight_scene;
 use opgp::gpu::GpuContext;
 use opgp::gpu::kernels::RefineKernels;
 use opgp::gpu::layout::{FrenetParams, GnParams, GnProblem, GnSummary};
@@ -22,7 +25,7 @@ use opgp::gpu::shaders::ShaderId;
 use opgp::refine::batch::{Prepared, prepare};
 use opgp::refine::bench::synthetic_batch;
 use opgp::refine::{
-    CURRENT_LEN, N_FRAMES, N_STEPS, N_VARS, OCCUPANCY_LEN, RefineBatch, Refiner, RefinerConfig,
+    CURRENT_LEN, N_FRAMES, N_VARS, OCCUPANCY_LEN, RefineBatch, Refiner, RefinerConfig,
     Termination, cpu,
 };
 
@@ -288,40 +291,23 @@ fn gauss_newton_matches_cpu() {
     }
 }
 
-/// Straight-road scene helper for the edge cases.
-fn straight(v: f32) -> opgp::refine::RefineProblem {
-    let mut plan = [[0.0f32; 3]; N_STEPS];
-    for (k, p) in plan.iter_mut().enumerate() {
-        *p = [v * (k + 1) as f32 * 0.1, 0.0, 0.0];
-    }
-    opgp::refine::RefineProblem {
-        route: vec![[-10.0, 0.0], [150.0, 0.0]],
-        plan,
-        speed_mps: v,
-        accel_mps2: 0.0,
-        speed_limit_mps: 12.0,
-        red_light_station_m: None,
-        ego_length_m: 4.8,
-    }
-}
-
 #[test]
 fn refine_gpu_matches_cpu_on_edge_cases() {
     let Some((gpu, _)) = gpu_or_skip("refine_gpu_matches_cpu_on_edge_cases") else {
         return;
     };
-    let mut problems = vec![straight(8.0)]; // empty occupancy
-    problems.push(straight(0.0)); // fully blocked corridor, standstill
-    let mut red0 = straight(5.0);
+    let mut problems = vec![straight_scene(8.0)]; // empty occupancy
+    problems.push(straight_scene(0.0)); // fully blocked corridor, standstill
+    let mut red0 = straight_scene(5.0);
     red0.red_light_station_m = Some(0.0);
     problems.push(red0);
-    let mut short = straight(10.0);
+    let mut short = straight_scene(10.0);
     short.route = vec![[-2.0, 0.0], [20.0, 0.0]];
     problems.push(short);
-    let mut nan = straight(3.0);
+    let mut nan = straight_scene(3.0);
     nan.plan[3][1] = f32::NAN;
     problems.push(nan);
-    problems.push(straight(8.0)); // NaN occupancy in the corridor
+    problems.push(straight_scene(8.0)); // NaN occupancy in the corridor
     let n = problems.len();
     let mut batch = RefineBatch {
         problems,

@@ -2,6 +2,9 @@
 //! differences, the suffix-sum normal equations against dense JᵀJ, Frenet geometry, behaviour
 //! on constructed scenes, and edge cases. No GPU needed.
 
+mod common_refine;
+
+use common_refine::straight_scene;
 use opgp::gpu::layout::{GnParams, GnProblem};
 use opgp::refine::cpu::gauss_newton::{block_costs, linearize_d, linearize_s};
 use opgp::refine::problem::{self, ProblemView};
@@ -296,23 +299,6 @@ fn config_defaults_validate_and_roundtrip_toml() {
 }
 
 // ---- constructed scenes -------------------------------------------------------------------
-
-/// A straight route along +x, a plan at constant speed `v` (no acceleration), no occupancy.
-fn straight_scene(v: f32) -> RefineProblem {
-    let mut plan = [[0.0f32; 3]; N_STEPS];
-    for (k, p) in plan.iter_mut().enumerate() {
-        *p = [v * (k + 1) as f32 * 0.1, 0.0, 0.0];
-    }
-    RefineProblem {
-        route: vec![[-10.0, 0.0], [150.0, 0.0]],
-        plan,
-        speed_mps: v,
-        accel_mps2: 0.0,
-        speed_limit_mps: 12.0,
-        red_light_station_m: None,
-        ego_length_m: 4.8,
-    }
-}
 
 fn batch_of(problems: Vec<RefineProblem>) -> RefineBatch {
     let n = problems.len();

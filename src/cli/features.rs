@@ -3,11 +3,10 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use opgp::features::raster::{CLASSES, rasterise};
 use opgp::features::roadgraph::{ROADGRAPH_PLANES, render_roadgraph};
 use opgp::features::{FeatureConfig, build_sample};
-use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 use serde_json::json;
 
 /// Rasterise one scenario (Waymo-exact occupancy, flow, road graph) and dump the grids.
@@ -56,11 +55,7 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 /// Runs the subcommand.
 pub fn run(args: FeaturesArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref(), &args.grid)?;
-    let mut stream = ScenarioStream::open(&[&args.input], ReaderOptions::default())?;
-    let Some(item) = stream.nth(args.index) else {
-        bail!("{} has no scenario at index {}", args.input, args.index);
-    };
-    let (_, scenario) = item?;
+    let scenario = super::scenario_at(&args.input, args.index)?;
     let anchor = scenario.current_time_index() as usize;
     let (frame, _, r) = rasterise(&scenario, &cfg, anchor).with_context(|| format!("scenario {}", scenario.scenario_id()))?;
     let rg = render_roadgraph(&scenario, &frame, &cfg.grid, anchor);

@@ -9,7 +9,6 @@ use opgp::eval::picture::plan_scene;
 use opgp::eval::{EvalConfig, NetworkStage1, BUNDLED_MODEL};
 use opgp::features::FeatureConfig;
 use opgp::refine::{Refiner, RefinerConfig};
-use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 /// Plan one scene and draw it: network plans (grey), the top-scoring one (red, Vanilla-IL),
 /// the refined one (white, OPGP), the logged future (yellow), over the map, agents and
@@ -43,11 +42,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let net = NetworkStage1::load(&args.checkpoint, device)
         .with_context(|| format!("loading the network from {}", args.checkpoint.display()))?;
     let refiner = Refiner::new(RefinerConfig::default(), compute.gpu())?;
-    let mut stream = ScenarioStream::open(&[&args.input], ReaderOptions::default())?;
-    let scenario = match stream.nth(args.index) {
-        Some(item) => item?.1,
-        None => anyhow::bail!("{}: has no scenario at index {}", args.input, args.index),
-    };
+    let scenario = super::scenario_at(&args.input, args.index)?;
     let anchor = usize::try_from(scenario.current_time_index()).context("negative current_time_index")?;
     let img = plan_scene(&scenario, &FeatureConfig::opgp(), anchor, &net, &refiner, &EvalConfig::default(), args.scale)?;
     img.write_png(&args.out).with_context(|| format!("writing {}", args.out.display()))?;

@@ -2,10 +2,9 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use opgp::features::build_sample;
 use opgp::render::{Future, render_scene};
-use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 /// Draw one scenario: road graph, agents with history trails, future occupancy per class in
 /// colour (fainter = later), the SDC and its reference route.
@@ -37,11 +36,7 @@ pub struct RenderArgs {
 /// Runs the subcommand.
 pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let cfg = super::features::load_config(args.config.as_deref(), &args.grid)?;
-    let mut stream = ScenarioStream::open(&[&args.input], ReaderOptions::default())?;
-    let Some(item) = stream.nth(args.index) else {
-        bail!("{} has no scenario at index {}", args.input, args.index);
-    };
-    let (_, scenario) = item?;
+    let scenario = super::scenario_at(&args.input, args.index)?;
     let anchor = args.anchor.unwrap_or(scenario.current_time_index().max(0) as usize);
     let sample = build_sample(&scenario, &cfg, anchor).with_context(|| format!("scenario {}", scenario.scenario_id()))?;
     let img = render_scene(Some(&scenario), &sample, &cfg, args.scale, Future::Logged);

@@ -96,19 +96,19 @@ pub fn refine_problem(sample: &Sample, out: &Stage1Output, b: usize, cfg: &EvalC
 /// `[4][5][H][W]` / `[2][5][H][W]` on the sample's grid are returned unwarped (stage 2
 /// refuses them anyway).
 pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32> {
-    warp_where(sample, occupancy, flow, |_, _| true)
+    warp_where(sample, &current_occupancy(sample), occupancy, flow, |_, _| true)
 }
 
 /// [`flow_warped`] at the cells where `wanted(plane, cell)` (plane = class·5 + frame); the
-/// others keep their value. Stage 2 skips the cells its threshold zeroes anyway.
-fn warp_where(sample: &Sample, occupancy: &[f32], flow: &[f32], wanted: impl Fn(usize, usize) -> bool) -> Vec<f32> {
+/// others keep their value. `current` is the sample's [`current_occupancy`]. Stage 2 skips
+/// the cells its threshold zeroes anyway.
+fn warp_where(sample: &Sample, current: &[f32], occupancy: &[f32], flow: &[f32], wanted: impl Fn(usize, usize) -> bool) -> Vec<f32> {
     let (h, w) = (sample.history.height, sample.history.width);
     let n = h * w;
     let mut out = occupancy.to_vec();
-    if occupancy.len() != N_CLASSES * N_PRED_FRAMES * n || flow.len() != 2 * N_PRED_FRAMES * n {
+    if occupancy.len() != N_CLASSES * N_PRED_FRAMES * n || flow.len() != 2 * N_PRED_FRAMES * n || current.len() != 3 * n {
         return out;
     }
-    let current = current_occupancy(sample);
     for t in 0..N_PRED_FRAMES {
         for c in 0..3 {
             let plane = c * N_PRED_FRAMES + t;
@@ -124,13 +124,14 @@ fn warp_where(sample: &Sample, occupancy: &[f32], flow: &[f32], wanted: impl Fn(
     out
 }
 
-/// The predicted occupancy as stage 2 sees it: flow-warped ([`flow_warped`]) when
+/// The predicted occupancy as stage 2 sees it (`current` is the sample's
+/// [`current_occupancy`], the warp's first origin): flow-warped ([`flow_warped`]) when
 /// [`EvalConfig::flow_warp`] is set and the model predicts flow, then probabilities below
 /// [`EvalConfig::occupancy_threshold`] are zeroed, and so is every cell under the SDC's own
 /// box at the current step. A network smears some probability over the ego's own footprint;
 /// no plan can move out of an obstacle it is standing on, so left in, such mass only makes
 /// the safety cost unsatisfiable and the refiner brakes for nothing.
-pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, cfg: &EvalConfig) -> Vec<f32> {
+pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, current: &[f32], cfg: &EvalConfig) -> Vec<f32> {
     let n = sample.history_ego.plane_len();
     let t_last = sample.history_ego.planes.saturating_sub(1);
     let ego = sample.history_ego.plane_u8(t_last);
@@ -141,7 +142,7 @@ pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, cfg
     let warped;
     let pred = match flow {
         Some(f) if cfg.flow_warp => {
-            warped = warp_where(sample, pred, f, |plane, cell| kept(pred[plane * n + cell], cell));
+            warped = warp_where(sample, current, pred, f, |plane, cell| kept(pred[plane * n + cell], cell));
             &warped[..]
         }
         _ => pred,
@@ -162,7 +163,10 @@ pub fn build_refine_batch(samples: &[Sample], out: &Stage1Output, cfg: &EvalConf
         .par_iter()
         .enumerate()
         .map(|(b, s)| {
-            refine_problem(s, out, b, cfg).map(|p| (p, stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), cfg), current_occupancy(s)))
+            refine_problem(s, out, b, cfg).map(|p| {
+                let current = current_occupancy(s);
+                (p, stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), &current, cfg), current)
+            })
         })
         .collect();
     let mut batch = RefineBatch::default();

@@ -41,6 +41,11 @@ pub struct Box2 {
 }
 
 impl Box2 {
+    /// The box of `size` (length, width) at a plan pose (x, y, heading).
+    pub fn at_pose(pose: [f32; 3], size: [f32; 2]) -> Self {
+        Self { x: pose[0], y: pose[1], heading: pose[2], length: size[0], width: size[1] }
+    }
+
     fn corners(&self) -> [[f32; 2]; 4] {
         let (c, s) = (self.heading.cos(), self.heading.sin());
         let (l, w) = (0.5 * self.length, 0.5 * self.width);
@@ -240,13 +245,7 @@ pub fn collides_with_occupancy(
 ) -> bool {
     (0..5).any(|f| {
         let p = plan[10 * f + 9];
-        let ego = Box2 {
-            x: p[0],
-            y: p[1],
-            heading: p[2],
-            length: size[0],
-            width: size[1],
-        };
+        let ego = Box2::at_pose(p, size);
         let plane = &occ.grid[f * 128 * 128..(f + 1) * 128 * 128];
         let r = 0.5 * size[0].hypot(size[1]) * 1.6 + 1.0;
         let (row_c, col_c) = (96.0 - 1.6 * p[0], 64.0 - 1.6 * p[1]);
@@ -269,13 +268,7 @@ pub fn collides_with_occupancy(
 /// Whether the ego box overlaps any ground-truth box at the same step.
 pub fn collides_with_boxes(plan: &[[f32; 3]; STEPS], size: [f32; 2], boxes: &[Vec<Box2>]) -> bool {
     plan.iter().zip(boxes).any(|(p, others)| {
-        let ego = Box2 {
-            x: p[0],
-            y: p[1],
-            heading: p[2],
-            length: size[0],
-            width: size[1],
-        };
+        let ego = Box2::at_pose(*p, size);
         others.iter().any(|o| ego.overlaps(o))
     })
 }
