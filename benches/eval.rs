@@ -8,7 +8,10 @@ use std::path::PathBuf;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use opgp::eval::accumulate::EvalAccumulator;
-use opgp::eval::{BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, NetworkStage1, Stage1, build_refine_batch, evaluate};
+use opgp::eval::{
+    BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, NetworkStage1, Stage1,
+    build_refine_batch, evaluate,
+};
 use opgp::features::{FeatureConfig, Sample, build_sample};
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::tfrecord::{ReaderOptions, read_scenarios};
@@ -32,14 +35,22 @@ fn bench(c: &mut Criterion) {
     let n = samples.len() as u64;
     let cfg = EvalConfig::default();
     let refiner = Refiner::new(RefinerConfig::default(), None).expect("refiner");
-    #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
-    let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray()).expect("the bundled tiny model loads");
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray())
+        .expect("the bundled tiny model loads");
     let out = net.predict(&samples).expect("predict");
     let mut g = c.benchmark_group("eval");
     g.sample_size(10);
     g.throughput(Throughput::Elements(n));
-    g.bench_function("stage1_tiny_network_24_scenes", |b| b.iter(|| net.predict(&samples).expect("predict")));
-    g.bench_function("stage1_cv_24_scenes", |b| b.iter(|| ConstantVelocity.predict(&samples).expect("predict")));
+    g.bench_function("stage1_tiny_network_24_scenes", |b| {
+        b.iter(|| net.predict(&samples).expect("predict"))
+    });
+    g.bench_function("stage1_cv_24_scenes", |b| {
+        b.iter(|| ConstantVelocity.predict(&samples).expect("predict"))
+    });
     g.bench_function("stage2_cpu_24_scenes", |b| {
         b.iter(|| {
             let b = build_refine_batch(&samples, &out, &cfg).expect("batch");

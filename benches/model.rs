@@ -43,13 +43,7 @@ fn bench_config(c: &mut Criterion, label: &str, cfg: &OpgpConfig, batch: usize) 
         b.iter(|| {
             let out = model.forward(&input);
             // Reading the data waits for the work (into_data is lazy).
-            black_box(
-                out.plans
-                    .into_data()
-                    .as_slice::<f32>()
-                    .map(|s| s[0])
-                    .unwrap_or(0.0),
-            )
+            black_box(out.plans.into_data().as_slice::<f32>().map(|s| s[0]).unwrap_or(0.0))
         })
     });
 
@@ -75,11 +69,9 @@ fn main() {
     let smoke = std::env::var_os("OPGP_BENCH_SMOKE").is_some();
     let mut c = Criterion::default().configure_from_args().sample_size(10);
     c = if smoke {
-        c.warm_up_time(Duration::from_millis(100))
-            .measurement_time(Duration::from_millis(500))
+        c.warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_millis(500))
     } else {
-        c.warm_up_time(Duration::from_secs(2))
-            .measurement_time(Duration::from_secs(20))
+        c.warm_up_time(Duration::from_secs(2)).measurement_time(Duration::from_secs(20))
     };
     let tiny = config("tiny.toml");
     let paper = config("paper.toml");

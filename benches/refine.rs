@@ -17,22 +17,16 @@ use opgp::gpu::layout::{GnProblem, GnSummary};
 use opgp::gpu::{GpuContext, GpuOptions};
 use opgp::refine::batch::prepare;
 use opgp::refine::bench::synthetic_batch;
-use opgp::refine::{N_FRAMES, N_VARS, RefineBatch, Refiner, RefinerConfig, cpu};
+use opgp::refine::{N_VARS, RefineBatch, Refiner, RefinerConfig, cpu};
+use opgp::shapes::N_FRAMES;
 
 fn sizes() -> Vec<usize> {
-    if std::env::var_os("OPGP_BENCH_SMOKE").is_some() {
-        vec![8]
-    } else {
-        vec![1, 64, 1024]
-    }
+    if std::env::var_os("OPGP_BENCH_SMOKE").is_some() { vec![8] } else { vec![1, 64, 1024] }
 }
 
 fn gpu_sizes(gpu: &GpuContext) -> Vec<usize> {
     let full = std::env::var_os("OPGP_BENCH_FULL").is_some();
-    sizes()
-        .into_iter()
-        .filter(|&n| full || !gpu.is_software() || n <= 64)
-        .collect()
+    sizes().into_iter().filter(|&n| full || !gpu.is_software() || n <= 64).collect()
 }
 
 /// A batch with every kernel's inputs precomputed by the CPU twins.
@@ -50,19 +44,11 @@ struct Fixture {
 fn fixture(cfg: &RefinerConfig, n: usize) -> Fixture {
     let batch = synthetic_batch(n, 3);
     let prepared: Vec<_> = batch.problems.iter().map(|p| prepare(cfg, p)).collect();
-    let geometry: Vec<[f32; 4]> = prepared
-        .iter()
-        .flat_map(|p| p.line.as_ref().expect("valid").geometry())
-        .collect();
+    let geometry: Vec<[f32; 4]> =
+        prepared.iter().flat_map(|p| p.line.as_ref().expect("valid").geometry()).collect();
     let fp = cfg.frenet_params(n as u32, 0);
     let mut c_ogm = vec![0.0; n * N_FRAMES * (cfg.n_stations * cfg.n_lateral) as usize];
-    cpu::frenet_gather(
-        &fp,
-        &geometry,
-        &batch.occupancy,
-        &batch.current_occupancy,
-        &mut c_ogm,
-    );
+    cpu::frenet_gather(&fp, &geometry, &batch.occupancy, &batch.current_occupancy, &mut c_ogm);
     let mut pq = vec![[0.0; 2]; n * N_FRAMES * (cfg.n_stations as usize + 1)];
     let (mut i_safe, mut flags) = (vec![0; n * N_FRAMES], vec![0; n * N_FRAMES]);
     cpu::occupancy_cost(&fp, &c_ogm, &mut pq, &mut i_safe, &mut flags);
@@ -103,8 +89,7 @@ fn kernels(c: &mut Criterion) {
         let on_gpu = g.as_ref().filter(|(ctx, _)| gpu_sizes(ctx).contains(&n));
 
         let mut grp = c.benchmark_group("frenet_gather");
-        grp.throughput(Throughput::Elements(n as u64))
-            .sample_size(10);
+        grp.throughput(Throughput::Elements(n as u64)).sample_size(10);
         let mut out = vec![0.0; fx.c_ogm.len()];
         grp.bench_function(BenchmarkId::new("cpu", n), |b| {
             b.iter(|| {
@@ -135,8 +120,7 @@ fn kernels(c: &mut Criterion) {
         grp.finish();
 
         let mut grp = c.benchmark_group("occupancy_cost");
-        grp.throughput(Throughput::Elements(n as u64))
-            .sample_size(10);
+        grp.throughput(Throughput::Elements(n as u64)).sample_size(10);
         let mut pq = fx.pq.clone();
         let (mut is, mut fl) = (vec![0; n * N_FRAMES], vec![0; n * N_FRAMES]);
         grp.bench_function(BenchmarkId::new("cpu", n), |b| {
@@ -150,8 +134,7 @@ fn kernels(c: &mut Criterion) {
         grp.finish();
 
         let mut grp = c.benchmark_group("gauss_newton");
-        grp.throughput(Throughput::Elements(n as u64))
-            .sample_size(10);
+        grp.throughput(Throughput::Elements(n as u64)).sample_size(10);
         let mut u = vec![0.0; n * N_VARS];
         let mut s = vec![GnSummary::default(); n];
         grp.bench_function(BenchmarkId::new("cpu", n), |b| {
@@ -172,15 +155,7 @@ fn kernels(c: &mut Criterion) {
             grp.bench_function(BenchmarkId::new("gpu", n), |b| {
                 b.iter_custom(|it| {
                     time_gpu(it, || {
-                        k.gn.run(
-                            ctx,
-                            &gp,
-                            &fx.problems,
-                            &fx.targets,
-                            &fx.u_init,
-                            &fx.pq,
-                            &fx.flags,
-                        )
+                        k.gn.run(ctx, &gp, &fx.problems, &fx.targets, &fx.u_init, &fx.pq, &fx.flags)
                     })
                 })
             });
@@ -188,8 +163,7 @@ fn kernels(c: &mut Criterion) {
         grp.finish();
 
         let mut grp = c.benchmark_group("refine");
-        grp.throughput(Throughput::Elements(n as u64))
-            .sample_size(10);
+        grp.throughput(Throughput::Elements(n as u64)).sample_size(10);
         let cpu_refiner = Refiner::new(cfg.clone(), None).expect("cpu refiner");
         grp.bench_function(BenchmarkId::new("cpu", n), |b| {
             b.iter(|| cpu_refiner.refine(&fx.batch).expect("refine"))

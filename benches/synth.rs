@@ -1,7 +1,7 @@
 //! Generation speed of `opgp synth`, scenes per second, per family (one thread).
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use opgp::womd::synth::{generate, Family, SynthConfig};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use opgp::synth::{Family, SynthConfig, generate};
 use prost::Message;
 
 fn bench(c: &mut Criterion) {

@@ -57,7 +57,9 @@ pub enum CacheError {
         reason: String,
     },
     /// Built with another format version.
-    #[error("{path}: cache format version {found}, this build reads version {expected}; rebuild the cache with `opgp preprocess`")]
+    #[error(
+        "{path}: cache format version {found}, this build reads version {expected}; rebuild the cache with `opgp preprocess`"
+    )]
     Version {
         /// File.
         path: PathBuf,
@@ -67,7 +69,9 @@ pub enum CacheError {
         expected: u32,
     },
     /// Built with another feature config.
-    #[error("{path}: cache was built with feature config hash {found:016x}, this run uses {expected:016x}; use the config it was built with, or rebuild into another --out folder")]
+    #[error(
+        "{path}: cache was built with feature config hash {found:016x}, this run uses {expected:016x}; use the config it was built with, or rebuild into another --out folder"
+    )]
     ConfigMismatch {
         /// File.
         path: PathBuf,
@@ -107,16 +111,22 @@ pub struct ShardWriter {
 impl ShardWriter {
     /// Starts `path` (written to `path.tmp` until finished).
     pub fn create(path: &Path, cfg: &FeatureConfig) -> Result<Self, CacheError> {
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = PathBuf::from(tmp);
+        let tmp = crate::atomic_file::temp_path(path);
         let file = File::create(&tmp).map_err(io(&tmp))?;
         let mut out = BufWriter::new(file);
         let json = serde_json::to_vec(cfg).unwrap_or_default();
         out.write_all(&[0u8; HEADER]).map_err(io(&tmp))?;
         out.write_all(&json).map_err(io(&tmp))?;
         let pos = (HEADER + json.len()) as u64;
-        Ok(Self { path: path.to_path_buf(), tmp, out, index: Vec::new(), pos, hash: cfg.hash(), json_len: json.len() as u64 })
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            out,
+            index: Vec::new(),
+            pos,
+            hash: cfg.hash(),
+            json_len: json.len() as u64,
+        })
     }
 
     /// Appends one sample.
@@ -157,7 +167,10 @@ impl ShardWriter {
         h[40..48].copy_from_slice(&self.json_len.to_le_bytes());
         self.out.seek(SeekFrom::Start(0)).map_err(io(&self.tmp))?;
         self.out.write_all(&h).map_err(io(&self.tmp))?;
-        let file = self.out.into_inner().map_err(|e| CacheError::Io { path: self.tmp.clone(), source: e.into_error() })?;
+        let file = self
+            .out
+            .into_inner()
+            .map_err(|e| CacheError::Io { path: self.tmp.clone(), source: e.into_error() })?;
         file.sync_all().map_err(io(&self.tmp))?;
         drop(file);
         fs::rename(&self.tmp, &self.path).map_err(io(&self.path))?;
@@ -183,7 +196,10 @@ pub fn shard_header(path: &Path) -> Result<(u64, u64), CacheError> {
     use std::io::Read;
     let mut b = [0u8; HEADER];
     let mut f = File::open(path).map_err(io(path))?;
-    f.read_exact(&mut b).map_err(|_| CacheError::Corrupt { path: path.to_path_buf(), reason: "shorter than the header".into() })?;
+    f.read_exact(&mut b).map_err(|_| CacheError::Corrupt {
+        path: path.to_path_buf(),
+        reason: "shorter than the header".into(),
+    })?;
     parse_header(path, &b).map(|(h, n, _, _)| (h, n))
 }
 
@@ -194,7 +210,11 @@ fn parse_header(path: &Path, b: &[u8]) -> Result<(u64, u64, u64, u64), CacheErro
     }
     let version = u32::from_le_bytes([b[8], b[9], b[10], b[11]]);
     if version != VERSION {
-        return Err(CacheError::Version { path: path.to_path_buf(), found: version, expected: VERSION });
+        return Err(CacheError::Version {
+            path: path.to_path_buf(),
+            found: version,
+            expected: VERSION,
+        });
     }
     Ok((u64_at(b, 16), u64_at(b, 24), u64_at(b, 32), u64_at(b, 40)))
 }
@@ -207,12 +227,19 @@ impl Shard {
         let map = unsafe { Mmap::map(&file) }.map_err(io(path))?;
         let (hash, n, index_offset, _) = parse_header(path, &map)?;
         if hash != expected_hash {
-            return Err(CacheError::ConfigMismatch { path: path.to_path_buf(), found: hash, expected: expected_hash });
+            return Err(CacheError::ConfigMismatch {
+                path: path.to_path_buf(),
+                found: hash,
+                expected: expected_hash,
+            });
         }
         let bad = |r: &str| CacheError::Corrupt { path: path.to_path_buf(), reason: r.to_string() };
         let start = usize::try_from(index_offset).map_err(|_| bad("index offset"))?;
         let n = usize::try_from(n).map_err(|_| bad("sample count"))?;
-        let end = n.checked_mul(INDEX_ENTRY).and_then(|l| l.checked_add(start)).ok_or_else(|| bad("index size"))?;
+        let end = n
+            .checked_mul(INDEX_ENTRY)
+            .and_then(|l| l.checked_add(start))
+            .ok_or_else(|| bad("index size"))?;
         if end > map.len() {
             return Err(bad("index runs past the end of the file (truncated?)"));
         }
@@ -278,7 +305,8 @@ impl CacheReader {
 
     /// Decodes sample `index` (CRC-checked).
     pub fn get(&self, index: usize) -> Result<Sample, CacheError> {
-        let &(si, r) = self.order.get(index).ok_or(CacheError::OutOfRange { index, len: self.order.len() })?;
+        let &(si, r) =
+            self.order.get(index).ok_or(CacheError::OutOfRange { index, len: self.order.len() })?;
         let s = &self.shards[si];
         let (off, len, crc) = s.index[r];
         let bytes = &s.map[off as usize..(off + len) as usize];
@@ -304,5 +332,7 @@ pub fn folder_config(dir: &Path) -> Result<Option<FeatureConfig>, CacheError> {
     };
     let corrupt = |reason: String| CacheError::Corrupt { path: path.clone(), reason };
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| corrupt(e.to_string()))?;
-    serde_json::from_value(v["config"].clone()).map(Some).map_err(|e| corrupt(format!("its feature config: {e}")))
+    serde_json::from_value(v["config"].clone())
+        .map(Some)
+        .map_err(|e| corrupt(format!("its feature config: {e}")))
 }

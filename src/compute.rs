@@ -11,7 +11,8 @@ use std::str::FromStr;
 
 use crate::gpu::{GpuContext, GpuError, GpuOptions};
 
-/// What the user asked for (`--device`).
+/// A compute device: what the user asked for (`--device`), and, as `Cpu` or `Gpu`, which
+/// path a stage ran on (e.g. [`crate::refine::RefinedBatch::device`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
@@ -48,6 +49,7 @@ impl fmt::Display for DeviceChoice {
 
 /// The resolved device: a wgpu context, or the CPU.
 #[derive(Clone, Debug)]
+#[allow(clippy::large_enum_variant, reason = "one per process; boxing would only add a deref")]
 pub enum Compute {
     /// Our kernels (and burn-wgpu) on this device.
     Gpu(GpuContext),
@@ -79,10 +81,15 @@ impl Compute {
 
     /// The burn device the network runs on: burn-wgpu on our shared wgpu device, or
     /// burn-ndarray on the CPU. Call once per process (burn registers a wgpu setup once).
-    pub fn burn_device(&self) -> Result<burn::tensor::Device, crate::gpu::burn_interop::BurnInteropError> {
+    pub fn burn_device(
+        &self,
+    ) -> Result<burn::tensor::Device, crate::gpu::burn_interop::BurnInteropError> {
         match self {
             Self::Gpu(ctx) => crate::gpu::burn_interop::burn_device(ctx),
-            #[allow(deprecated, reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build")]
+            #[allow(
+                deprecated,
+                reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+            )]
             Self::Cpu => Ok(burn::tensor::Device::ndarray()),
         }
     }
@@ -93,7 +100,10 @@ impl Compute {
     /// apply to them). More on the CPU: `n` handles of the one
     /// ndarray device, whose replicas run in parallel threads on the same cores; that runs
     /// the strategy (tests use it) but is no faster than one device.
-    pub fn burn_devices(&self, n: usize) -> Result<Vec<burn::tensor::Device>, crate::gpu::burn_interop::BurnInteropError> {
+    pub fn burn_devices(
+        &self,
+        n: usize,
+    ) -> Result<Vec<burn::tensor::Device>, crate::gpu::burn_interop::BurnInteropError> {
         use crate::gpu::burn_interop::BurnInteropError;
         match (self, n) {
             (_, 0) => Err(BurnInteropError::Init("--devices must be at least 1".into())),
@@ -107,9 +117,13 @@ impl Compute {
                 }
                 let discrete = per_backend.values().copied().max().unwrap_or(0);
                 if discrete < n {
-                    return Err(BurnInteropError::Init(format!("{n} devices asked for, this machine has {discrete} discrete GPU(s)")));
+                    return Err(BurnInteropError::Init(format!(
+                        "{n} devices asked for, this machine has {discrete} discrete GPU(s)"
+                    )));
                 }
-                Ok((0..n).map(|i| burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i))).collect())
+                Ok((0..n)
+                    .map(|i| burn::tensor::Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)))
+                    .collect())
             }
             (Self::Cpu, n) => Ok(vec![self.burn_device()?; n]),
         }
@@ -118,7 +132,9 @@ impl Compute {
     /// One line for logs and reports: which backend runs the network and the refiner.
     pub fn describe(&self) -> String {
         match self {
-            Self::Gpu(g) => format!("network: burn-wgpu, refiner: WGSL kernels, on {}", g.summary()),
+            Self::Gpu(g) => {
+                format!("network: burn-wgpu, refiner: WGSL kernels, on {}", g.summary())
+            }
             Self::Cpu => "network: burn-ndarray (CPU), refiner: CPU twins (rayon)".to_string(),
         }
     }

@@ -10,14 +10,18 @@
 //! - [`features`]: ego frame, Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
 //! - [`model`]: stage 1, the occupancy-prediction and planning network (burn).
 //! - [`metrics`]: Waymo's occupancy metrics (mergeable across shards) and planning metrics.
+//! - [`atomic_file`]: files that appear whole or not at all (temp file, sync, rename).
 //! - [`cache`]: compact sample shards on disk (`opgp preprocess`), read back with mmap.
 //! - [`refine`]: stage 2, the occupancy-guided Frenet refiner (batched Gauss-Newton; WGSL
 //!   kernels with CPU twins).
 //! - [`render`]: PNG pictures of scenes.
+//! - [`shapes`]: the grid, plan and class constants every stage agrees on.
+//! - [`synth`]: the synthetic WOMD-format scenario generator (`opgp synth`).
 //! - [`train`]: `opgp train` (AdamW, cosine warm restarts, checkpoints, resume).
 //!
 //! See `DESIGN.md` in the repository for the data flow and the stage-2 math.
 
+pub mod atomic_file;
 pub mod cache;
 pub mod compute;
 pub mod eval;
@@ -28,5 +32,7 @@ pub mod model;
 pub mod refine;
 pub mod render;
 pub mod rng;
+pub mod shapes;
+pub mod synth;
 pub mod train;
 pub mod womd;

@@ -98,7 +98,8 @@ impl Image {
 
     /// `self` and `other` side by side with a `gap` of background between (heights may differ).
     pub fn beside(&self, other: &Image, gap: usize) -> Image {
-        let mut out = Image::new(self.width + gap + other.width, self.height.max(other.height), [0, 0, 0]);
+        let mut out =
+            Image::new(self.width + gap + other.width, self.height.max(other.height), [0, 0, 0]);
         for (img, x0) in [(self, 0), (other, self.width + gap)] {
             for y in 0..img.height {
                 let src = &img.rgb[y * img.width * 3..(y + 1) * img.width * 3];
@@ -114,14 +115,24 @@ impl Image {
         let u = (scale as i64).clamp(1, 3);
         let (w, h) = ((6 + 4 * label.len() as i64) * u, 9 * u);
         let y0 = self.height as i64 - h;
-        self.fill_convex(&[(0.0, y0 as f32), (w as f32, y0 as f32), (w as f32, self.height as f32), (0.0, self.height as f32)], [0, 0, 0], 0.6);
+        self.fill_convex(
+            &[
+                (0.0, y0 as f32),
+                (w as f32, y0 as f32),
+                (w as f32, self.height as f32),
+                (0.0, self.height as f32),
+            ],
+            [0, 0, 0],
+            0.6,
+        );
         text(self, 3 * u, y0 + 2 * u, label, [235, 235, 235], u);
     }
 
     /// Writes the image as an 8-bit RGB PNG.
     pub fn write_png(&self, path: &Path) -> std::io::Result<()> {
         let file = std::fs::File::create(path)?;
-        let mut enc = png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
+        let mut enc =
+            png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut w = enc.write_header().map_err(std::io::Error::other)?;
@@ -167,7 +178,12 @@ fn text(img: &mut Image, x: i64, y: i64, s: &str, c: Rgb, px: i64) {
                 if bits >> (2 - col) & 1 == 1 {
                     for dy in 0..px {
                         for dx in 0..px {
-                            img.blend(x + (i as i64 * 4 + col) * px + dx, y + r as i64 * px + dy, c, 1.0);
+                            img.blend(
+                                x + (i as i64 * 4 + col) * px + dx,
+                                y + r as i64 * px + dy,
+                                c,
+                                1.0,
+                            );
                         }
                     }
                 }
@@ -191,14 +207,25 @@ pub enum Future<'a> {
 /// come from `scenario` (every valid track) where it is given, else from the sample's agent
 /// vectors (the SDC and its nearest neighbours, what the network sees), e.g. for a sample
 /// read back from a cache.
-pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureConfig, scale: usize, future: Future<'_>) -> Image {
+pub fn render_scene(
+    scenario: Option<&Scenario>,
+    sample: &Sample,
+    cfg: &FeatureConfig,
+    scale: usize,
+    future: Future<'_>,
+) -> Image {
     let g = &cfg.grid;
     let s = scale.max(1);
     let (w, h) = (g.width * s, g.height * s);
     let mut img = Image::new(w, h, [24, 24, 28]);
     let ppm = g.pixels_per_meter;
     // Ego metric (x forward, y left) → image pixel.
-    let px = |x: f32, y: f32| ((g.sdc_col as f32 - y * ppm + 0.5) * s as f32, (g.sdc_row as f32 - x * ppm + 0.5) * s as f32);
+    let px = |x: f32, y: f32| {
+        (
+            (g.sdc_col as f32 - y * ppm + 0.5) * s as f32,
+            (g.sdc_row as f32 - x * ppm + 0.5) * s as f32,
+        )
+    };
     let cell = |img: &mut Image, r: usize, c: usize, col: Rgb, a: f32| {
         for dy in 0..s {
             for dx in 0..s {
@@ -236,9 +263,18 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
             for r in 0..g.height {
                 for cc in 0..g.width {
                     let a = match future {
-                        Future::Logged if c < 3 => f32::from(u8::from(sample.observed.get(k * 3 + c, r, cc) && !sample.ego_future_mask.get(k, r, cc))),
-                        Future::Logged => f32::from(u8::from((0..3).any(|o| sample.occluded.get(k * 3 + o, r, cc)))),
-                        Future::Predicted(p) => p.get((c * k_n + k) * n + r * g.width + cc).copied().unwrap_or(0.0).clamp(0.0, 1.0),
+                        Future::Logged if c < 3 => f32::from(u8::from(
+                            sample.observed.get(k * 3 + c, r, cc)
+                                && !sample.ego_future_mask.get(k, r, cc),
+                        )),
+                        Future::Logged => f32::from(u8::from(
+                            (0..3).any(|o| sample.occluded.get(k * 3 + o, r, cc)),
+                        )),
+                        Future::Predicted(p) => p
+                            .get((c * k_n + k) * n + r * g.width + cc)
+                            .copied()
+                            .unwrap_or(0.0)
+                            .clamp(0.0, 1.0),
                     };
                     if a > 0.0 {
                         cell(&mut img, r, cc, *col, fade * a);
@@ -250,7 +286,12 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
     // Reference route and red-light stop.
     let rt = &sample.route;
     for i in 1..rt.len() {
-        img.line(px(rt.x[i - 1], rt.y[i - 1]), px(rt.x[i], rt.y[i]), ROUTE, (s as f32 * 0.6).max(2.0));
+        img.line(
+            px(rt.x[i - 1], rt.y[i - 1]),
+            px(rt.x[i], rt.y[i]),
+            ROUTE,
+            (s as f32 * 0.6).max(2.0),
+        );
     }
     if let Some(i) = rt.red_light_station.map(|i| i as usize).filter(|&i| i < rt.len()) {
         let (x, y, yaw) = (rt.x[i], rt.y[i], rt.yaw[i]);
@@ -265,12 +306,24 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
             if a.valid[ag * t_n + t - 1] == 1 && a.valid[ag * t_n + t] == 1 {
                 let p0 = (ag * t_n + t - 1) * 5;
                 let p1 = (ag * t_n + t) * 5;
-                img.line(px(a.states[p0], a.states[p0 + 1]), px(a.states[p1], a.states[p1 + 1]), TRAIL, (s as f32 * 0.3).max(1.0));
+                img.line(
+                    px(a.states[p0], a.states[p0 + 1]),
+                    px(a.states[p1], a.states[p1 + 1]),
+                    TRAIL,
+                    (s as f32 * 0.3).max(1.0),
+                );
             }
         }
     }
     // Current boxes (outline), SDC filled white.
-    let draw_box = |img: &mut Image, x: f64, y: f64, yaw: f64, len: f64, wid: f64, class: Option<usize>, is_sdc: bool| {
+    let draw_box = |img: &mut Image,
+                    x: f64,
+                    y: f64,
+                    yaw: f64,
+                    len: f64,
+                    wid: f64,
+                    class: Option<usize>,
+                    is_sdc: bool| {
         let (hl, hw) = (len / 2.0, wid / 2.0);
         let (sn, cs) = yaw.sin_cos();
         let corners: Vec<(f32, f32)> = [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)]
@@ -283,7 +336,8 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
             Some(2) => CYCLIST,
             _ => [160, 160, 160],
         };
-        let (fill, alpha, edge) = if is_sdc { ([255, 255, 255], 1.0, [255, 40, 40]) } else { (col, 0.35, col) };
+        let (fill, alpha, edge) =
+            if is_sdc { ([255, 255, 255], 1.0, [255, 40, 40]) } else { (col, 0.35, col) };
         img.fill_convex(&corners, fill, alpha);
         for i in 0..4 {
             img.line(corners[i], corners[(i + 1) % 4], edge, 1.0);
@@ -299,7 +353,16 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
                     let (x, y) = frame.to_ego(st.center_x(), st.center_y());
                     let yaw = frame.heading_to_ego(f64::from(st.heading()));
                     let class = crate::features::raster::class_of(tr.object_type());
-                    draw_box(&mut img, x, y, yaw, f64::from(st.length()), f64::from(st.width()), class, ti == sdc);
+                    draw_box(
+                        &mut img,
+                        x,
+                        y,
+                        yaw,
+                        f64::from(st.length()),
+                        f64::from(st.width()),
+                        class,
+                        ti == sdc,
+                    );
                 }
             }
         }
@@ -307,17 +370,40 @@ pub fn render_scene(scenario: Option<&Scenario>, sample: &Sample, cfg: &FeatureC
             // Agent 0 is the SDC; states are (x, y, vx, vy, heading) per step, the last the anchor.
             for ag in 0..a.track.len() {
                 let o = (ag * t_n + t_n - 1) * AGENT_FEATURES;
-                if a.track[ag] < 0 || a.valid.get(ag * t_n + t_n - 1) != Some(&1) || a.states.len() < o + AGENT_FEATURES {
+                if a.track[ag] < 0
+                    || a.valid.get(ag * t_n + t_n - 1) != Some(&1)
+                    || a.states.len() < o + AGENT_FEATURES
+                {
                     continue;
                 }
                 let st = &a.states[o..o + AGENT_FEATURES];
                 let size = a.size.get(2 * ag..2 * ag + 2).unwrap_or(&[0.0, 0.0]);
-                let class = a.types.get(ag * AGENT_TYPES..(ag + 1) * AGENT_TYPES).and_then(|t| t.iter().position(|&v| v != 0)).filter(|&c| c < 3);
-                draw_box(&mut img, f64::from(st[0]), f64::from(st[1]), f64::from(st[4]), f64::from(size[0]), f64::from(size[1]), class, ag == 0);
+                let class = a
+                    .types
+                    .get(ag * AGENT_TYPES..(ag + 1) * AGENT_TYPES)
+                    .and_then(|t| t.iter().position(|&v| v != 0))
+                    .filter(|&c| c < 3);
+                draw_box(
+                    &mut img,
+                    f64::from(st[0]),
+                    f64::from(st[1]),
+                    f64::from(st[4]),
+                    f64::from(size[0]),
+                    f64::from(size[1]),
+                    class,
+                    ag == 0,
+                );
             }
         }
     }
-    let items = [("VEH", VEHICLE), ("PED", PEDESTRIAN), ("CYC", CYCLIST), ("OCC", OCCLUDED), ("ROUTE", ROUTE), ("HIST", TRAIL)];
+    let items = [
+        ("VEH", VEHICLE),
+        ("PED", PEDESTRIAN),
+        ("CYC", CYCLIST),
+        ("OCC", OCCLUDED),
+        ("ROUTE", ROUTE),
+        ("HIST", TRAIL),
+    ];
     legend(&mut img, &items, s, false);
     img
 }

@@ -28,15 +28,15 @@ use burn::grad_clipping::GradientClippingConfig;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
 use burn::tensor::Device;
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::cache::{CacheError, CacheReader};
 use crate::features::{FeatureConfig, Sample};
 use crate::metrics::occupancy::{PrAuc, SoftIou};
 use crate::model::batching::host_batch;
-use crate::model::{opgp_loss, ModelError, Opgp, OpgpConfig, TrainConfig};
+use crate::model::{ModelError, Opgp, OpgpConfig, TrainConfig, opgp_loss};
 
 /// Why training stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -48,13 +48,22 @@ pub enum TrainError {
     #[error(transparent)]
     Cache(#[from] CacheError),
     /// A file of the run folder.
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         /// File.
         path: PathBuf,
         /// OS error.
         #[source]
         source: std::io::Error,
+    },
+    /// A JSON file of the run folder (state, metrics) could not be written or read.
+    #[error("{}", path.display())]
+    Json {
+        /// File.
+        path: PathBuf,
+        /// serde's error.
+        #[source]
+        source: serde_json::Error,
     },
     /// Something about the inputs makes training impossible.
     #[error("{0}")]
@@ -75,7 +84,9 @@ pub fn learning_rate(cfg: &TrainConfig, epoch: f64) -> f64 {
 /// True when a sample belongs to the validation split (a stable hash of its scenario id).
 pub fn is_validation(scenario_id: &str, fraction: f64) -> bool {
     // FNV-1a: stable across platforms and Rust versions, unlike `DefaultHasher`.
-    let h = scenario_id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+    let h = scenario_id
+        .bytes()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
     (h % 10_000) as f64 / 10_000.0 < fraction
 }
 
@@ -137,10 +148,22 @@ val_iou_occluded,val_min_ade,val_min_fde,train_samples_per_s,seconds";
 
     fn csv_row(&self) -> String {
         let mut v = vec![self.epoch.to_string(), self.step.to_string()];
-        let f = [self.lr, self.train_loss, self.train_occupancy, self.train_flow, self.train_plan, self.train_score, self.val_loss];
+        let f = [
+            self.lr,
+            self.train_loss,
+            self.train_occupancy,
+            self.train_flow,
+            self.train_plan,
+            self.train_score,
+            self.val_loss,
+        ];
         v.extend(f.iter().map(|x| format!("{x}")));
         v.extend(self.val_auc.iter().chain(&self.val_iou).map(|x| format!("{x}")));
-        v.extend([self.val_min_ade, self.val_min_fde, self.train_samples_per_s, self.seconds].iter().map(|x| format!("{x}")));
+        v.extend(
+            [self.val_min_ade, self.val_min_fde, self.train_samples_per_s, self.seconds]
+                .iter()
+                .map(|x| format!("{x}")),
+        );
         v.join(",")
     }
 }
@@ -186,22 +209,30 @@ fn load_samples(opts: &TrainOptions) -> Result<(Vec<Sample>, Vec<Sample>), Train
     let all = read(&opts.cache)?;
     let (train, val) = match &opts.val_cache {
         Some(v) => (all, read(v)?),
-        None => all.into_iter().partition(|s| !is_validation(&s.scenario_id, opts.config.train.val_fraction)),
+        None => all
+            .into_iter()
+            .partition(|s| !is_validation(&s.scenario_id, opts.config.train.val_fraction)),
     };
     if train.is_empty() {
-        return Err(TrainError::Invalid(format!("no training samples in {}", opts.cache.display())));
+        return Err(TrainError::Invalid(format!(
+            "no training samples in {}",
+            opts.cache.display()
+        )));
     }
     Ok((train, val))
 }
 
 fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
-    let tmp = path.with_extension("tmp");
-    fs::write(&tmp, text).map_err(io(&tmp))?;
-    fs::rename(&tmp, path).map_err(io(path))
+    crate::atomic_file::write(path, text.as_bytes()).map_err(io(path))
 }
 
 /// Writes `checkpoint.tmp/` and renames it over `checkpoint/`.
-fn save_checkpoint(out: &Path, model: &Opgp, opt: &ModuleOptimizer, state: &TrainState) -> Result<(), TrainError> {
+fn save_checkpoint(
+    out: &Path,
+    model: &Opgp,
+    opt: &ModuleOptimizer,
+    state: &TrainState,
+) -> Result<(), TrainError> {
     let tmp = out.join("checkpoint.tmp");
     let dst = out.join("checkpoint");
     if tmp.exists() {
@@ -211,7 +242,8 @@ fn save_checkpoint(out: &Path, model: &Opgp, opt: &ModuleOptimizer, state: &Trai
     model.save(tmp.join("model.bpk"))?;
     opt.save(tmp.join("optimizer.bpk"))
         .map_err(|e| TrainError::Invalid(format!("saving the optimiser state: {e}")))?;
-    let json = serde_json::to_string_pretty(state).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    let json = serde_json::to_string_pretty(state)
+        .map_err(|source| TrainError::Json { path: tmp.join("state.json"), source })?;
     fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
     if dst.exists() {
         let old = out.join("checkpoint.old");
@@ -233,7 +265,10 @@ fn write_logs(out: &Path, history: &[EpochMetrics]) -> Result<(), TrainError> {
     for m in history {
         csv.push('\n');
         csv.push_str(&m.csv_row());
-        jsonl.push_str(&serde_json::to_string(m).map_err(|e| TrainError::Invalid(e.to_string()))?);
+        jsonl.push_str(
+            &serde_json::to_string(m)
+                .map_err(|source| TrainError::Json { path: out.join("metrics.jsonl"), source })?,
+        );
         jsonl.push('\n');
     }
     csv.push('\n');
@@ -242,7 +277,13 @@ fn write_logs(out: &Path, history: &[EpochMetrics]) -> Result<(), TrainError> {
 }
 
 /// Losses, occupancy PR-AUC / soft-IoU per class and minADE / minFDE on `samples`.
-fn validate(model: &Opgp, cfg: &OpgpConfig, samples: &[Sample], device: &Device, m: &mut EpochMetrics) -> Result<(), TrainError> {
+fn validate(
+    model: &Opgp,
+    cfg: &OpgpConfig,
+    samples: &[Sample],
+    device: &Device,
+    m: &mut EpochMetrics,
+) -> Result<(), TrainError> {
     if samples.is_empty() {
         m.val_loss = f64::NAN;
         return Ok(());
@@ -261,7 +302,9 @@ fn validate(model: &Opgp, cfg: &OpgpConfig, samples: &[Sample], device: &Device,
         let out = model.forward(&input);
         loss_sum += f64::from(opgp_loss(&out, &targets, &cfg.loss).total.into_scalar::<f32>());
         batches += 1;
-        let probs = burn::tensor::activation::sigmoid(out.occupancy).into_data().try_to_vec::<f32>()
+        let probs = burn::tensor::activation::sigmoid(out.occupancy)
+            .into_data()
+            .try_to_vec::<f32>()
             .map_err(|e| TrainError::Invalid(format!("reading predictions: {e:?}")))?;
         for (b, _) in chunk.iter().enumerate() {
             for c in 0..4 {
@@ -271,7 +314,11 @@ fn validate(model: &Opgp, cfg: &OpgpConfig, samples: &[Sample], device: &Device,
                 iou[c].add(t, p);
             }
         }
-        let plans = out.plans.into_data().try_to_vec::<f32>().map_err(|e| TrainError::Invalid(format!("reading plans: {e:?}")))?;
+        let plans = out
+            .plans
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| TrainError::Invalid(format!("reading plans: {e:?}")))?;
         let k = cfg.plan.modes;
         let steps = cfg.input.future_steps;
         for (b, s) in chunk.iter().enumerate() {
@@ -335,7 +382,12 @@ pub fn batch_gradients(
         return Err(TrainError::Invalid("no training device".into()));
     };
     let forward_turn = std::sync::Mutex::new(());
-    let step = |replica: &Opgp, part: &[&Sample], device: &Device, share: f32, reseed: Option<u64>| -> Result<(GradientsParams, [f32; 5]), TrainError> {
+    let step = |replica: &Opgp,
+                part: &[&Sample],
+                device: &Device,
+                share: f32,
+                reseed: Option<u64>|
+     -> Result<(GradientsParams, [f32; 5]), TrainError> {
         let (hi, ht) = host_batch(part, &cfg.input)?;
         let input = hi.to_tensors(cfg, device)?;
         let targets = ht.to_tensors(cfg, device)?;
@@ -355,23 +407,28 @@ pub fn batch_gradients(
         return step(model, batch, main, 1.0, None);
     }
     let per = batch.len().div_ceil(parts);
-    let results: Vec<Result<(GradientsParams, [f32; 5]), TrainError>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = batch
-            .chunks(per)
-            .zip(devices)
-            .enumerate()
-            .map(|(d, (part, device))| {
-                let replica = model.clone().fork(device);
-                let share = part.len() as f32 / batch.len() as f32;
-                let seed = step_seed.wrapping_add((d as u64) << 32);
-                scope.spawn(move || step(&replica, part, device, share, Some(seed)))
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(TrainError::Invalid("a training replica panicked".into()))))
-            .collect()
-    });
+    let results: Vec<Result<(GradientsParams, [f32; 5]), TrainError>> =
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = batch
+                .chunks(per)
+                .zip(devices)
+                .enumerate()
+                .map(|(d, (part, device))| {
+                    let replica = model.clone().fork(device);
+                    let share = part.len() as f32 / batch.len() as f32;
+                    let seed = step_seed.wrapping_add((d as u64) << 32);
+                    scope.spawn(move || step(&replica, part, device, share, Some(seed)))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(TrainError::Invalid("a training replica panicked".into()))
+                    })
+                })
+                .collect()
+        });
     let mut sum = GradientsAccumulator::<Opgp>::new();
     let mut values = [0.0f32; 5];
     for r in results {
@@ -415,9 +472,12 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
     if opts.resume && ckpt.join("state.json").is_file() {
         let text = fs::read_to_string(ckpt.join("state.json")).map_err(io(&ckpt))?;
         state = serde_json::from_str::<TrainState>(&text)
-            .map_err(|e| TrainError::Invalid(format!("{}: {e}", ckpt.join("state.json").display())))?;
+            .map_err(|source| TrainError::Json { path: ckpt.join("state.json"), source })?;
         if state.seed != tc.seed {
-            return Err(TrainError::Invalid(format!("--resume with seed {} but the run was started with seed {}", tc.seed, state.seed)));
+            return Err(TrainError::Invalid(format!(
+                "--resume with seed {} but the run was started with seed {}",
+                tc.seed, state.seed
+            )));
         }
         ad.seed(tc.seed);
         model = Opgp::new(cfg, &ad)?.load(ckpt.join("model.bpk"))?;
@@ -448,10 +508,19 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
         for (i, idx) in order.chunks(tc.batch_size.max(1)).enumerate() {
             let refs: Vec<&Sample> = idx.iter().map(|&j| &train_set[j]).collect();
             // Several devices reseed burn's generator per step and replica (see batch_gradients).
-            let step_seed = tc.seed.wrapping_add(epoch as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(state.step);
+            let step_seed = tc
+                .seed
+                .wrapping_add(epoch as u64 + 1)
+                .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                .wrapping_add(state.step);
             let (grads, values) = batch_gradients(&model, cfg, &refs, &replicas, step_seed)?;
             if !values[0].is_finite() {
-                return Err(TrainError::Invalid(format!("training loss is {} at epoch {} step {}; lower the learning rate", values[0], epoch + 1, i)));
+                return Err(TrainError::Invalid(format!(
+                    "training loss is {} at epoch {} step {}; lower the learning rate",
+                    values[0],
+                    epoch + 1,
+                    i
+                )));
             }
             for (s, v) in sums.iter_mut().zip(values) {
                 *s += f64::from(v);
@@ -481,7 +550,16 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
         m.seconds = started.elapsed().as_secs_f64();
         eprintln!(
             "epoch {}/{}: train loss {:.4}, val loss {:.4}, val AUC veh/ped/cyc/occ {:.3}/{:.3}/{:.3}/{:.3}, minADE {:.2} m, {:.2} samples/s",
-            m.epoch, tc.epochs, m.train_loss, m.val_loss, m.val_auc[0], m.val_auc[1], m.val_auc[2], m.val_auc[3], m.val_min_ade, m.train_samples_per_s
+            m.epoch,
+            tc.epochs,
+            m.train_loss,
+            m.val_loss,
+            m.val_auc[0],
+            m.val_auc[1],
+            m.val_auc[2],
+            m.val_auc[3],
+            m.val_min_ade,
+            m.train_samples_per_s
         );
         state.history.push(m);
         state.epochs_done = epoch + 1;
@@ -496,8 +574,10 @@ fn progress_bar(show: bool, len: u64, epoch: usize, epochs: usize) -> indicatif:
         return indicatif::ProgressBar::hidden();
     }
     let bar = indicatif::ProgressBar::new(len);
-    let style = indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}")
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    let style = indicatif::ProgressStyle::with_template(
+        "epoch {prefix} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}",
+    )
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
     bar.set_style(style);
     bar.set_prefix(format!("{epoch}/{epochs}"));
     bar

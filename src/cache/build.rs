@@ -56,7 +56,10 @@ impl ShardReport {
 
 /// The shard path of an input file inside `out`: `<file name>.opgc`.
 pub fn shard_path(out: &Path, input: &Path) -> PathBuf {
-    let name = input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "input".into());
+    let name = input
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "input".into());
     out.join(format!("{name}.{}", super::EXTENSION))
 }
 
@@ -64,12 +67,30 @@ pub fn shard_path(out: &Path, input: &Path) -> PathBuf {
 /// config is kept (resume); one with another config is refused; a damaged one is rebuilt.
 /// Scenarios are decoded in order and featurised in parallel batches on the current rayon
 /// pool; `progress` is called with the scenarios done so far.
-pub fn build_shard(input: &Path, dest: &Path, cfg: &FeatureConfig, options: ReaderOptions, mut progress: impl FnMut(usize)) -> Result<ShardReport, CacheError> {
+pub fn build_shard(
+    input: &Path,
+    dest: &Path,
+    cfg: &FeatureConfig,
+    options: ReaderOptions,
+    mut progress: impl FnMut(usize),
+) -> Result<ShardReport, CacheError> {
     let hash = cfg.hash();
     if dest.exists() {
         match shard_header(dest) {
-            Ok((h, n)) if h == hash => return Ok(ShardReport { resumed: true, samples: n as usize, ..Default::default() }),
-            Ok((h, _)) => return Err(CacheError::ConfigMismatch { path: dest.to_path_buf(), found: h, expected: hash }),
+            Ok((h, n)) if h == hash => {
+                return Ok(ShardReport {
+                    resumed: true,
+                    samples: n as usize,
+                    ..Default::default()
+                });
+            }
+            Ok((h, _)) => {
+                return Err(CacheError::ConfigMismatch {
+                    path: dest.to_path_buf(),
+                    found: h,
+                    expected: hash,
+                });
+            }
             Err(_) => {} // damaged or old: rebuilt below
         }
     }
@@ -89,13 +110,23 @@ pub fn build_shard(input: &Path, dest: &Path, cfg: &FeatureConfig, options: Read
         }
         let results: Vec<_> = batch
             .par_iter()
-            .map(|s| anchor_steps(s, cfg).into_iter().map(|a| (s.scenario_id().to_string(), a, build_sample(s, cfg, a))).collect::<Vec<_>>())
+            .map(|s| {
+                anchor_steps(s, cfg)
+                    .into_iter()
+                    .map(|a| (s.scenario_id().to_string(), a, build_sample(s, cfg, a)))
+                    .collect::<Vec<_>>()
+            })
             .collect();
         report.scenarios += batch.len();
         for (scenario_id, anchor_step, r) in results.into_iter().flatten() {
             match r {
                 Ok(sample) => writer.push(&sample)?,
-                Err(e) => report.failures.push(Failure { scenario_id, anchor_step, reason: e.reason().to_string(), error: e.to_string() }),
+                Err(e) => report.failures.push(Failure {
+                    scenario_id,
+                    anchor_step,
+                    reason: e.reason().to_string(),
+                    error: e.to_string(),
+                }),
             }
         }
         progress(report.scenarios);

@@ -84,7 +84,11 @@ type R<T> = Result<T, String>;
 
 impl Dec<'_> {
     fn take(&mut self, n: usize) -> R<&[u8]> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.b.len()).ok_or_else(|| format!("record truncated at byte {}", self.pos))?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.b.len())
+            .ok_or_else(|| format!("record truncated at byte {}", self.pos))?;
         let s = &self.b[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -118,19 +122,35 @@ impl Dec<'_> {
     }
     fn f32s(&mut self) -> R<Vec<f32>> {
         let n = self.len()?;
-        Ok(self.take(n * 4)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(self
+            .take(n * 4)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
     fn i32s(&mut self) -> R<Vec<i32>> {
         let n = self.len()?;
-        Ok(self.take(n * 4)?.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(self
+            .take(n * 4)?
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
     fn bits(&mut self) -> R<BitPlanes> {
         let (planes, height, width) = (self.len()?, self.len()?, self.len()?);
-        let n = planes.checked_mul(height).and_then(|v| v.checked_mul(width)).ok_or("grid size overflow")?.div_ceil(8);
+        let n = planes
+            .checked_mul(height)
+            .and_then(|v| v.checked_mul(width))
+            .ok_or("grid size overflow")?
+            .div_ceil(8);
         let mask = self.bytes()?;
         let nz = self.bytes()?;
         if mask.len() != n.div_ceil(8) {
-            return Err(format!("bit-plane mask has {} bytes, expected {}", mask.len(), n.div_ceil(8)));
+            return Err(format!(
+                "bit-plane mask has {} bytes, expected {}",
+                mask.len(),
+                n.div_ceil(8)
+            ));
         }
         let mut bits = vec![0u8; n];
         let mut it = nz.iter();
@@ -143,7 +163,13 @@ impl Dec<'_> {
     }
     fn flow(&mut self) -> R<FlowPlanes> {
         let (planes, height, width, n) = (self.len()?, self.len()?, self.len()?, self.len()?);
-        let mut f = FlowPlanes { planes, height, width, cells: Vec::with_capacity(n), dxdy: Vec::with_capacity(n) };
+        let mut f = FlowPlanes {
+            planes,
+            height,
+            width,
+            cells: Vec::with_capacity(n),
+            dxdy: Vec::with_capacity(n),
+        };
         let mut prev = 0u32;
         for _ in 0..n {
             prev = prev.wrapping_add(self.varint()?);
@@ -160,7 +186,15 @@ pub fn encode_sample(s: &Sample) -> Vec<u8> {
     let mut e = Enc::default();
     e.bytes(s.scenario_id.as_bytes());
     e.u32(s.anchor_step);
-    for b in [&s.history, &s.history_ego, &s.roadgraph, &s.observed, &s.occluded, &s.flow_origin, &s.ego_future_mask] {
+    for b in [
+        &s.history,
+        &s.history_ego,
+        &s.roadgraph,
+        &s.observed,
+        &s.occluded,
+        &s.flow_origin,
+        &s.ego_future_mask,
+    ] {
         e.bits(b);
     }
     e.flow(&s.history_flow);
@@ -194,9 +228,16 @@ pub fn decode_sample(bytes: &[u8]) -> Result<Sample, String> {
     let scenario_id = String::from_utf8(d.bytes()?).map_err(|_| "scenario id is not UTF-8")?;
     let anchor_step = d.u32()?;
     let (history, history_ego, roadgraph) = (d.bits()?, d.bits()?, d.bits()?);
-    let (observed, occluded, flow_origin, ego_future_mask) = (d.bits()?, d.bits()?, d.bits()?, d.bits()?);
+    let (observed, occluded, flow_origin, ego_future_mask) =
+        (d.bits()?, d.bits()?, d.bits()?, d.bits()?);
     let (history_flow, flow) = (d.flow()?, d.flow()?);
-    let agents = AgentVectors { states: d.f32s()?, valid: d.bytes()?, types: d.bytes()?, size: d.f32s()?, track: d.i32s()? };
+    let agents = AgentVectors {
+        states: d.f32s()?,
+        valid: d.bytes()?,
+        types: d.bytes()?,
+        size: d.f32s()?,
+        track: d.i32s()?,
+    };
     let lanes = LaneVectors { points: d.f32s()?, valid: d.bytes()? };
     let crosswalks = CrosswalkVectors { points: d.f32s()?, valid: d.bytes()? };
     let (ego_future, ego_future_valid) = (d.f32s()?, d.bytes()?);

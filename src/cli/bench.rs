@@ -1,8 +1,7 @@
 //! `opgp bench`: the tool's own throughput measurements.
 
-use opgp::compute::DeviceChoice;
-use opgp::gpu::{GpuContext, GpuOptions};
-use opgp::refine::bench::{bench_refine, BenchOptions};
+use opgp::compute::{Compute, DeviceChoice};
+use opgp::refine::bench::{BenchOptions, bench_refine};
 
 /// Measure throughput of a pipeline stage on synthetic inputs.
 #[derive(clap::Args, Debug)]
@@ -55,13 +54,16 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
 fn refine(a: RefineBenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.batch > 0, "--batch must be at least 1");
     anyhow::ensure!(a.repeats > 0, "--repeats must be at least 1");
-    let gpu = match a.device {
-        DeviceChoice::Cpu => None,
-        DeviceChoice::Gpu => Some(GpuContext::new(&GpuOptions::from_env())?),
-        DeviceChoice::Auto => GpuContext::new(&GpuOptions { allow_software: false, ..GpuOptions::from_env() }).ok(),
+    let compute = Compute::resolve(a.device)?;
+    let gpu = compute.gpu();
+    let opts = BenchOptions {
+        batch: a.batch,
+        iters: a.iters,
+        seed: a.seed,
+        repeats: a.repeats,
+        no_early_stop: a.no_early_stop,
     };
-    let opts = BenchOptions { batch: a.batch, iters: a.iters, seed: a.seed, repeats: a.repeats, no_early_stop: a.no_early_stop };
-    let report = bench_refine(&opts, gpu.as_ref())?;
+    let report = bench_refine(&opts, gpu)?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

@@ -5,12 +5,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
+use opgp::cache::CacheReader;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::eval::accumulate::{ChangedScene, EvalAccumulator};
-use opgp::cache::CacheReader;
 use opgp::eval::picture::{plan_sample, plan_scene};
 use opgp::eval::run::evaluate_with_progress;
-use opgp::eval::{BUNDLED_MODEL, ConstantVelocity, NetworkStage1, EvalConfig, EvalInput, EvalOptions, EvalReport, ShardSpec, Stage1};
+use opgp::eval::{
+    BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1,
+    ShardSpec, Stage1,
+};
 use opgp::features::FeatureConfig;
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream, expand_paths};
@@ -18,7 +21,8 @@ use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream, expand_paths};
 /// The bundled synthetic validation shard (relative to the project root).
 pub const DEFAULT_DATA: &str = "assets/data/val/*.tfrecord";
 /// The one real WOMD scenario, used too when present (never bundled).
-pub const REAL_SCENARIO: &str = "../shared/womd/waymo-open-dataset/motion_data_one_scenario.tfrecord";
+pub const REAL_SCENARIO: &str =
+    "../shared/womd/waymo-open-dataset/motion_data_one_scenario.tfrecord";
 
 /// A network-free stage 1.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -93,7 +97,10 @@ pub struct EvalArgs {
 }
 
 /// Reads a TOML config, or the default.
-fn toml_or_default<T: serde::de::DeserializeOwned + Default>(path: Option<&Path>, what: &str) -> anyhow::Result<T> {
+fn toml_or_default<T: serde::de::DeserializeOwned + Default>(
+    path: Option<&Path>,
+    what: &str,
+) -> anyhow::Result<T> {
     match path {
         None => Ok(T::default()),
         Some(p) => {
@@ -107,7 +114,8 @@ fn toml_or_default<T: serde::de::DeserializeOwned + Default>(path: Option<&Path>
 /// scenario when present.
 fn default_data() -> Vec<String> {
     let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let base = if Path::new("assets/data/val").is_dir() { PathBuf::new() } else { manifest.to_path_buf() };
+    let base =
+        if Path::new("assets/data/val").is_dir() { PathBuf::new() } else { manifest.to_path_buf() };
     let mut v = vec![base.join(DEFAULT_DATA).to_string_lossy().into_owned()];
     let real = base.join(REAL_SCENARIO);
     if real.is_file() {
@@ -136,24 +144,34 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
     let run = match (&args.checkpoint, args.baseline) {
         (Some(ckpt), _) => {
             if !ckpt.exists() {
-                bail!("checkpoint {} does not exist (give a training run folder from `opgp train`, or --baseline cv)", ckpt.display());
+                bail!(
+                    "checkpoint {} does not exist (give a training run folder from `opgp train`, or --baseline cv)",
+                    ckpt.display()
+                );
             }
             // A checkpoint file inside a run folder's checkpoint/ names the run folder.
-            let run = if ckpt.is_file() { ckpt.parent().and_then(Path::parent).unwrap_or(Path::new(".")) } else { ckpt.as_path() };
+            let run = if ckpt.is_file() {
+                ckpt.parent().and_then(Path::parent).unwrap_or(Path::new("."))
+            } else {
+                ckpt.as_path()
+            };
             run.to_path_buf()
         }
         (None, Some(Baseline::Cv)) => return Ok(Box::new(ConstantVelocity)),
         (None, None) => {
             let bundled = PathBuf::from(BUNDLED_MODEL);
             if !bundled.join("config.toml").is_file() {
-                eprintln!("note: no --checkpoint and no bundled model at {BUNDLED_MODEL}: stage 1 is the constant-velocity baseline");
+                eprintln!(
+                    "note: no --checkpoint and no bundled model at {BUNDLED_MODEL}: stage 1 is the constant-velocity baseline"
+                );
                 return Ok(Box::new(ConstantVelocity));
             }
             bundled
         }
     };
     let device = compute.burn_device()?;
-    let net = NetworkStage1::load(&run, device).with_context(|| format!("loading the network from {}", run.display()))?;
+    let net = NetworkStage1::load(&run, device)
+        .with_context(|| format!("loading the network from {}", run.display()))?;
     Ok(Box::new(net))
 }
 
@@ -161,7 +179,8 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let cfg: EvalConfig = toml_or_default(args.eval_config.as_deref(), "eval config")?;
     let rcfg: RefinerConfig = toml_or_default(args.refiner_config.as_deref(), "refiner config")?;
-    let shard = ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;
+    let shard =
+        ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;
     let input = input_of(&args.data)?;
     let compute = Compute::resolve(args.device).context("choosing the device")?;
     let stage1 = stage1_of(&args, &compute)?;
@@ -181,7 +200,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     };
     // The global pool (not `install`): a stage 1 need not be `Send`.
     if let Some(n) = args.jobs {
-        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting worker threads")?;
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("starting worker threads")?;
     }
     let bar = ProgressBar::new_spinner();
     bar.set_style(
@@ -189,8 +211,17 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_spinner()),
     );
     bar.set_message(format!("shard {}/{} on {device}", shard.index, shard.count));
-    let outcome = evaluate_with_progress(&input, stage1.as_ref(), &refiner, &options, &mut |n| bar.set_position(n))
-        .with_context(|| format!("evaluating shard {}/{} (partial results in {})", shard.index, shard.count, args.out.display()))?;
+    let outcome = evaluate_with_progress(&input, stage1.as_ref(), &refiner, &options, &mut |n| {
+        bar.set_position(n)
+    })
+    .with_context(|| {
+        format!(
+            "evaluating shard {}/{} (partial results in {})",
+            shard.index,
+            shard.count,
+            args.out.display()
+        )
+    })?;
     bar.finish_and_clear();
     let p = &outcome.partial;
     let report = EvalReport::new(&p.accumulator, &p.device, &p.stage1);
@@ -213,15 +244,33 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     if shard.count == 1 {
         let json = args.out.join("report.json");
-        fs::write(&json, report.to_json()).with_context(|| format!("writing {}", json.display()))?;
+        fs::write(&json, report.to_json())
+            .with_context(|| format!("writing {}", json.display()))?;
         let md = args.out.join("report.md");
-        fs::write(&md, report.to_markdown()).with_context(|| format!("writing {}", md.display()))?;
+        fs::write(&md, report.to_markdown())
+            .with_context(|| format!("writing {}", md.display()))?;
     } else {
-        eprintln!("this is shard {}/{}: combine all shards with `opgp merge {}`", shard.index, shard.count, args.out.display());
+        eprintln!(
+            "this is shard {}/{}: combine all shards with `opgp merge {}`",
+            shard.index,
+            shard.count,
+            args.out.display()
+        );
     }
     if let Some(n) = args.render_worst {
-        let written = render_worst(n, &input, &p.accumulator, stage1.as_ref(), &refiner, &options, &args.out)?;
-        eprintln!("wrote {written} pictures of the scenes refinement changed most to {}", args.out.display());
+        let written = render_worst(
+            n,
+            &input,
+            &p.accumulator,
+            stage1.as_ref(),
+            &refiner,
+            &options,
+            &args.out,
+        )?;
+        eprintln!(
+            "wrote {written} pictures of the scenes refinement changed most to {}",
+            args.out.display()
+        );
     }
     if args.json {
         println!("{}", report.to_json());
@@ -243,7 +292,9 @@ fn render_worst(
     out: &Path,
 ) -> anyhow::Result<usize> {
     let wanted: Vec<&ChangedScene> = acc.most_changed.iter().take(n).collect();
-    let rank_of = |id: &str, anchor: u32| wanted.iter().position(|w| w.scenario_id == id && w.anchor_step == anchor);
+    let rank_of = |id: &str, anchor: u32| {
+        wanted.iter().position(|w| w.scenario_id == id && w.anchor_step == anchor)
+    };
     let write = |rank: usize, img: opgp::render::Image| -> anyhow::Result<()> {
         let path = out.join(format!("worst-{rank:02}-{}.png", wanted[rank].scenario_id));
         img.write_png(&path).with_context(|| format!("writing {}", path.display()))
@@ -254,14 +305,30 @@ fn render_worst(
             let reader = ReaderOptions { skip_corrupt: true, ..ReaderOptions::default() };
             for item in ScenarioStream::new(files.clone(), reader) {
                 let (_, scenario) = item.context("re-reading scenes to draw")?;
-                for (rank, w) in wanted.iter().enumerate().filter(|(_, w)| w.scenario_id == scenario.scenario_id()) {
-                    write(rank, plan_scene(&scenario, features, w.anchor_step as usize, stage1, refiner, &options.config, 4)?)?;
+                for (rank, w) in wanted
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, w)| w.scenario_id == scenario.scenario_id())
+                {
+                    write(
+                        rank,
+                        plan_scene(
+                            &scenario,
+                            features,
+                            w.anchor_step as usize,
+                            stage1,
+                            refiner,
+                            &options.config,
+                            4,
+                        )?,
+                    )?;
                     written += 1;
                 }
             }
         }
         EvalInput::Cache { path, features } => {
-            let reader = CacheReader::open(path, features).with_context(|| format!("re-reading {} to draw", path.display()))?;
+            let reader = CacheReader::open(path, features)
+                .with_context(|| format!("re-reading {} to draw", path.display()))?;
             for i in 0..reader.len() {
                 if written == wanted.len() {
                     break;
@@ -269,7 +336,10 @@ fn render_worst(
                 // A record that no longer decodes was counted as a skip by the run.
                 let Ok(sample) = reader.get(i) else { continue };
                 if let Some(rank) = rank_of(&sample.scenario_id, sample.anchor_step) {
-                    write(rank, plan_sample(None, &sample, features, stage1, refiner, &options.config, 4)?)?;
+                    write(
+                        rank,
+                        plan_sample(None, &sample, features, stage1, refiner, &options.config, 4)?,
+                    )?;
                     written += 1;
                 }
             }

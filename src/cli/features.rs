@@ -44,7 +44,9 @@ pub fn load_config(config: Option<&Path>, preset: &str) -> anyhow::Result<Featur
             let text = fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             toml::from_str(&text).with_context(|| format!("parsing feature config {}", p.display()))
         }
-        None => FeatureConfig::preset(preset).with_context(|| format!("unknown grid preset {preset:?}")),
+        None => {
+            FeatureConfig::preset(preset).with_context(|| format!("unknown grid preset {preset:?}"))
+        }
     }
 }
 
@@ -57,7 +59,8 @@ pub fn run(args: FeaturesArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref(), &args.grid)?;
     let scenario = super::scenario_at(&args.input, args.index)?;
     let anchor = scenario.current_time_index() as usize;
-    let (frame, _, r) = rasterise(&scenario, &cfg, anchor).with_context(|| format!("scenario {}", scenario.scenario_id()))?;
+    let (frame, _, r) = rasterise(&scenario, &cfg, anchor)
+        .with_context(|| format!("scenario {}", scenario.scenario_id()))?;
     let rg = render_roadgraph(&scenario, &frame, &cfg.grid, anchor);
     // The vector side and the route, summarised (a failure here does not stop the dump).
     let vectors = match build_sample(&scenario, &cfg, anchor) {
@@ -116,7 +119,8 @@ pub fn run(args: FeaturesArgs) -> anyhow::Result<()> {
         write(&format!("{name}_flow_origin_u8.bin"), &origin)?;
         write(&format!("{name}_flow_f32.bin"), &f32_bytes(&flow))?;
         let current = r.history.count((cfg.history_steps - 1) * 3 + c);
-        classes.insert((*name).to_string(), json!({ "current_cells": current, "waypoints": per_k }));
+        classes
+            .insert((*name).to_string(), json!({ "current_cells": current, "waypoints": per_k }));
     }
     write("history_u8.bin", &r.history.to_u8())?;
     write("history_ego_u8.bin", &r.history_ego.to_u8())?;
@@ -135,6 +139,11 @@ pub fn run(args: FeaturesArgs) -> anyhow::Result<()> {
         "vectors": vectors,
     });
     write("summary.json", serde_json::to_string_pretty(&summary)?.as_bytes())?;
-    eprintln!("wrote {} grids of scenario {} to {}", cfg.grid.height, scenario.scenario_id(), args.dump.display());
+    eprintln!(
+        "wrote {} grids of scenario {} to {}",
+        cfg.grid.height,
+        scenario.scenario_id(),
+        args.dump.display()
+    );
     Ok(())
 }

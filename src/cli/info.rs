@@ -1,7 +1,7 @@
 //! `opgp info`: adapters, the chosen one, its limits, and which backends would run.
 
 use opgp::compute::{Compute, DeviceChoice};
-use opgp::gpu::{context, GpuContext, GpuOptions};
+use opgp::gpu::{GpuContext, GpuOptions, context};
 
 /// Show the wgpu adapters, the one opgp would use, its limits, and the network backend.
 #[derive(clap::Args, Debug)]
@@ -15,7 +15,11 @@ pub struct InfoArgs {
 pub fn run(args: InfoArgs) -> anyhow::Result<()> {
     let options = GpuOptions::from_env();
     println!("opgp {}", env!("CARGO_PKG_VERSION"));
-    println!("env: WGPU_BACKEND={:?} WGPU_ADAPTER_NAME={:?}", std::env::var("WGPU_BACKEND").ok(), std::env::var("WGPU_ADAPTER_NAME").ok());
+    println!(
+        "env: WGPU_BACKEND={:?} WGPU_ADAPTER_NAME={:?}",
+        std::env::var("WGPU_BACKEND").ok(),
+        std::env::var("WGPU_ADAPTER_NAME").ok()
+    );
     let adapters = context::enumerate(&options);
     println!("adapters found: {}", adapters.len());
     for a in &adapters {
@@ -28,11 +32,26 @@ pub fn run(args: InfoArgs) -> anyhow::Result<()> {
             println!("  software adapter: {}", ctx.is_software());
             println!("  max_storage_buffer_binding_size: {}", l.max_storage_buffer_binding_size);
             println!("  max_buffer_size: {}", l.max_buffer_size);
-            println!("  max_compute_workgroups_per_dimension: {}", l.max_compute_workgroups_per_dimension);
-            println!("  max_compute_invocations_per_workgroup: {}", l.max_compute_invocations_per_workgroup);
-            println!("  max_compute_workgroup_storage_size: {}", l.max_compute_workgroup_storage_size);
-            println!("  max_storage_buffers_per_shader_stage: {}", l.max_storage_buffers_per_shader_stage);
-            println!("  timestamp queries: {}", ctx.device.features().contains(wgpu::Features::TIMESTAMP_QUERY));
+            println!(
+                "  max_compute_workgroups_per_dimension: {}",
+                l.max_compute_workgroups_per_dimension
+            );
+            println!(
+                "  max_compute_invocations_per_workgroup: {}",
+                l.max_compute_invocations_per_workgroup
+            );
+            println!(
+                "  max_compute_workgroup_storage_size: {}",
+                l.max_compute_workgroup_storage_size
+            );
+            println!(
+                "  max_storage_buffers_per_shader_stage: {}",
+                l.max_storage_buffers_per_shader_stage
+            );
+            println!(
+                "  timestamp queries: {}",
+                ctx.device.features().contains(wgpu::Features::TIMESTAMP_QUERY)
+            );
         }
         Err(e) => println!("chosen adapter: none ({e})"),
     }

@@ -3,8 +3,8 @@
 use std::io::Write;
 
 use anyhow::Context;
-use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 use opgp::womd::ScenarioSummary;
+use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 /// Summarise every scenario in WOMD TFRecord files.
 #[derive(clap::Args, Debug)]

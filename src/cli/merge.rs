@@ -38,7 +38,11 @@ fn part_files(p: &Path) -> anyhow::Result<Vec<PathBuf>> {
         .with_context(|| format!("listing {}", p.display()))?
         .filter_map(Result::ok)
         .map(|e| e.path())
-        .filter(|f| f.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("part-") && n.ends_with(".json")))
+        .filter(|f| {
+            f.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("part-") && n.ends_with(".json"))
+        })
         .collect();
     v.sort();
     if v.is_empty() {
@@ -56,9 +60,13 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
         }
     }
     let (merged, missing) = merge_partials(&parts)?;
-    let unfinished: Vec<usize> = parts.iter().filter(|p| !p.complete).map(|p| p.shard.index).collect();
+    let unfinished: Vec<usize> =
+        parts.iter().filter(|p| !p.complete).map(|p| p.shard.index).collect();
     if !missing.is_empty() || !unfinished.is_empty() {
-        let msg = format!("of {} shards, missing {:?}, unfinished {:?}", merged.shard.count, missing, unfinished);
+        let msg = format!(
+            "of {} shards, missing {:?}, unfinished {:?}",
+            merged.shard.count, missing, unfinished
+        );
         if !args.allow_incomplete {
             bail!("{msg} (rerun those shards, or pass --allow-incomplete)");
         }
@@ -68,7 +76,8 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
         fs::write(out, report.to_json()).with_context(|| format!("writing {}", out.display()))?;
         let md = out.with_extension("md");
-        fs::write(&md, report.to_markdown()).with_context(|| format!("writing {}", md.display()))?;
+        fs::write(&md, report.to_markdown())
+            .with_context(|| format!("writing {}", md.display()))?;
     }
     eprintln!("merged {} parts: {} scenes", parts.len(), report.scenes);
     if args.json {

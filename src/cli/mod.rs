@@ -16,7 +16,10 @@ pub mod train;
 /// The scenario at `index` (0 = first) among the records of `input` (a file or glob), or a
 /// one-line error naming both.
 pub fn scenario_at(input: &str, index: usize) -> anyhow::Result<opgp::womd::Scenario> {
-    let mut stream = opgp::womd::tfrecord::ScenarioStream::open(&[input], opgp::womd::tfrecord::ReaderOptions::default())?;
+    let mut stream = opgp::womd::tfrecord::ScenarioStream::open(
+        &[input],
+        opgp::womd::tfrecord::ReaderOptions::default(),
+    )?;
     match stream.nth(index) {
         Some(item) => Ok(item?.1),
         None => anyhow::bail!("{input} has no scenario at index {index}"),

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::eval::picture::plan_scene;
-use opgp::eval::{EvalConfig, NetworkStage1, BUNDLED_MODEL};
+use opgp::eval::{BUNDLED_MODEL, EvalConfig, NetworkStage1};
 use opgp::features::FeatureConfig;
 use opgp::refine::{Refiner, RefinerConfig};
 
@@ -43,8 +43,17 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         .with_context(|| format!("loading the network from {}", args.checkpoint.display()))?;
     let refiner = Refiner::new(RefinerConfig::default(), compute.gpu())?;
     let scenario = super::scenario_at(&args.input, args.index)?;
-    let anchor = usize::try_from(scenario.current_time_index()).context("negative current_time_index")?;
-    let img = plan_scene(&scenario, &FeatureConfig::opgp(), anchor, &net, &refiner, &EvalConfig::default(), args.scale)?;
+    let anchor =
+        usize::try_from(scenario.current_time_index()).context("negative current_time_index")?;
+    let img = plan_scene(
+        &scenario,
+        &FeatureConfig::opgp(),
+        anchor,
+        &net,
+        &refiner,
+        &EvalConfig::default(),
+        args.scale,
+    )?;
     img.write_png(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
     println!("wrote {} (scenario {})", args.out.display(), scenario.scenario_id());
     Ok(())

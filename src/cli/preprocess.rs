@@ -51,8 +51,10 @@ pub struct PreprocessArgs {
 fn shard_of(args: &PreprocessArgs) -> anyhow::Result<(usize, usize)> {
     if let Some(s) = &args.shard {
         let (i, n) = s.split_once('/').with_context(|| format!("--shard {s:?}: expected I/N"))?;
-        let i: usize = i.trim().parse().with_context(|| format!("--shard {s:?}: I is not a number"))?;
-        let n: usize = n.trim().parse().with_context(|| format!("--shard {s:?}: N is not a number"))?;
+        let i: usize =
+            i.trim().parse().with_context(|| format!("--shard {s:?}: I is not a number"))?;
+        let n: usize =
+            n.trim().parse().with_context(|| format!("--shard {s:?}: N is not a number"))?;
         if n == 0 || i >= n {
             bail!("--shard {s}: need 0 <= I < N");
         }
@@ -79,18 +81,22 @@ fn check_folder(out: &Path, cfg: &FeatureConfig) -> anyhow::Result<()> {
     let manifest = out.join(opgp::cache::MANIFEST);
     let hash = format!("{:016x}", cfg.hash());
     if manifest.exists() {
-        let text = fs::read_to_string(&manifest).with_context(|| format!("reading {}", manifest.display()))?;
-        let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", manifest.display()))?;
+        let text = fs::read_to_string(&manifest)
+            .with_context(|| format!("reading {}", manifest.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("parsing {}", manifest.display()))?;
         let found = v["config_hash"].as_str().unwrap_or("?");
         if found != hash {
-            bail!("{} was built with feature config hash {found}, this run uses {hash}; use its config (see features.json) or another --out folder", out.display());
+            bail!(
+                "{} was built with feature config hash {found}, this run uses {hash}; use its config (see features.json) or another --out folder",
+                out.display()
+            );
         }
         return Ok(());
     }
     let v = serde_json::json!({ "config_hash": hash, "format_version": opgp::cache::VERSION, "config": cfg });
-    let tmp = out.join("features.json.tmp");
-    fs::write(&tmp, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", tmp.display()))?;
-    fs::rename(&tmp, &manifest).with_context(|| format!("writing {}", manifest.display()))?;
+    opgp::atomic_file::write(&manifest, serde_json::to_string_pretty(&v)?.as_bytes())
+        .with_context(|| format!("writing {}", manifest.display()))?;
     Ok(())
 }
 
@@ -99,20 +105,36 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
     let cfg = super::features::load_config(args.config.as_deref(), &args.grid)?;
     cfg.validate()?;
     let (shard, num_shards) = shard_of(&args)?;
-    let files: Vec<PathBuf> = expand_paths(&args.input)?.into_iter().enumerate().filter(|(i, _)| i % num_shards == shard).map(|(_, p)| p).collect();
+    let files: Vec<PathBuf> = expand_paths(&args.input)?
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| i % num_shards == shard)
+        .map(|(_, p)| p)
+        .collect();
     check_folder(&args.out, &cfg)?;
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.jobs.unwrap_or(0)).build().context("starting worker threads")?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.jobs.unwrap_or(0))
+        .build()
+        .context("starting worker threads")?;
     let options = ReaderOptions { skip_corrupt: args.skip_corrupt, ..ReaderOptions::default() };
     let bar = ProgressBar::new(files.len() as u64);
-    bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} files  {msg}  [{elapsed_precise}]").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} files  {msg}  [{elapsed_precise}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     let start = Instant::now();
-    let (mut scenarios, mut samples, mut new_samples, mut bytes, mut resumed) = (0usize, 0usize, 0usize, 0u64, 0usize);
+    let (mut scenarios, mut samples, mut new_samples, mut bytes, mut resumed) =
+        (0usize, 0usize, 0usize, 0u64, 0usize);
     let mut failures: BTreeMap<String, usize> = BTreeMap::new();
     for file in &files {
         let dest = shard_path(&args.out, file);
         let done = scenarios;
         let report = pool
-            .install(|| build_shard(file, &dest, &cfg, options, |n| bar.set_message(format!("{} scenarios", done + n))))
+            .install(|| {
+                build_shard(file, &dest, &cfg, options, |n| {
+                    bar.set_message(format!("{} scenarios", done + n))
+                })
+            })
             .with_context(|| format!("building {} from {}", dest.display(), file.display()))?;
         scenarios += report.scenarios;
         samples += report.samples;
@@ -129,7 +151,8 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
             let mut p = dest.clone().into_os_string();
             p.push(".failures.json");
             let p = PathBuf::from(p);
-            fs::write(&p, serde_json::to_string_pretty(&report.failures)?).with_context(|| format!("writing {}", p.display()))?;
+            fs::write(&p, serde_json::to_string_pretty(&report.failures)?)
+                .with_context(|| format!("writing {}", p.display()))?;
         }
         bar.inc(1);
     }

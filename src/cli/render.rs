@@ -38,7 +38,8 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let cfg = super::features::load_config(args.config.as_deref(), &args.grid)?;
     let scenario = super::scenario_at(&args.input, args.index)?;
     let anchor = args.anchor.unwrap_or(scenario.current_time_index().max(0) as usize);
-    let sample = build_sample(&scenario, &cfg, anchor).with_context(|| format!("scenario {}", scenario.scenario_id()))?;
+    let sample = build_sample(&scenario, &cfg, anchor)
+        .with_context(|| format!("scenario {}", scenario.scenario_id()))?;
     let img = render_scene(Some(&scenario), &sample, &cfg, args.scale, Future::Logged);
     img.write_png(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {} ({}x{})", args.out.display(), img.width, img.height);

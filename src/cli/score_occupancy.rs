@@ -30,11 +30,11 @@ pub struct ScoreOccupancyArgs {
 }
 
 fn parse_shape(s: &str) -> anyhow::Result<[usize; 3]> {
-    let v: Vec<usize> = s
-        .split(',')
-        .map(|p| p.trim().parse::<usize>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--shape {s:?}: expected three positive integers K,H,W"))?;
+    let v: Vec<usize> =
+        s.split(',')
+            .map(|p| p.trim().parse::<usize>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("--shape {s:?}: expected three positive integers K,H,W"))?;
     match v.as_slice() {
         [k, h, w] if *k > 0 && *h > 0 && *w > 0 => Ok([*k, *h, *w]),
         _ => bail!("--shape {s:?}: expected three positive integers K,H,W"),
@@ -45,16 +45,25 @@ fn parse_shape(s: &str) -> anyhow::Result<[usize; 3]> {
 pub fn run(args: ScoreOccupancyArgs) -> anyhow::Result<()> {
     let [k, h, w] = parse_shape(&args.shape)?;
     let n = k * h * w;
-    let truth = fs::read(&args.truth).with_context(|| format!("reading {}", args.truth.display()))?;
-    let pred_bytes = fs::read(&args.pred).with_context(|| format!("reading {}", args.pred.display()))?;
+    let truth =
+        fs::read(&args.truth).with_context(|| format!("reading {}", args.truth.display()))?;
+    let pred_bytes =
+        fs::read(&args.pred).with_context(|| format!("reading {}", args.pred.display()))?;
     if truth.len() != n {
         bail!("{} has {} bytes, shape {} needs {n}", args.truth.display(), truth.len(), args.shape);
     }
     if pred_bytes.len() != 4 * n {
-        bail!("{} has {} bytes, shape {} needs {} (f32)", args.pred.display(), pred_bytes.len(), args.shape, 4 * n);
+        bail!(
+            "{} has {} bytes, shape {} needs {} (f32)",
+            args.pred.display(),
+            pred_bytes.len(),
+            args.shape,
+            4 * n
+        );
     }
     let t: Vec<f32> = truth.iter().map(|&b| if b != 0 { 1.0 } else { 0.0 }).collect();
-    let p: Vec<f32> = pred_bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let p: Vec<f32> =
+        pred_bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     let (mut auc, mut iou) = (PrAuc::default(), SoftIou::default());
     let mut frames = Vec::with_capacity(k);
     for f in 0..k {
@@ -70,9 +79,20 @@ pub fn run(args: ScoreOccupancyArgs) -> anyhow::Result<()> {
         let out = json!({ "auc": auc.value(), "soft_iou": iou.value(), "cells": n, "positives": auc.positives(), "per_frame": frames });
         println!("{}", serde_json::to_string(&out)?);
     } else {
-        println!("auc {:.8}  soft_iou {:.8}  ({} cells, {} positive)", auc.value(), iou.value(), n, auc.positives());
+        println!(
+            "auc {:.8}  soft_iou {:.8}  ({} cells, {} positive)",
+            auc.value(),
+            iou.value(),
+            n,
+            auc.positives()
+        );
         for fr in &frames {
-            println!("  frame {}: auc {:.8} soft_iou {:.8}", fr["frame"], fr["auc"].as_f64().unwrap_or(0.0), fr["soft_iou"].as_f64().unwrap_or(0.0));
+            println!(
+                "  frame {}: auc {:.8} soft_iou {:.8}",
+                fr["frame"],
+                fr["auc"].as_f64().unwrap_or(0.0),
+                fr["soft_iou"].as_f64().unwrap_or(0.0)
+            );
         }
     }
     Ok(())

@@ -1,14 +1,14 @@
-//! `opgp synth`: write synthetic WOMD scenario shards (see `opgp::womd::synth`).
+//! `opgp synth`: write synthetic WOMD scenario shards (see `opgp::synth`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use opgp::womd::synth::{self, check::Figures, shard_name, Family, SynthConfig};
-use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
+use opgp::synth::{self, Family, SynthConfig, check::Figures, shard_name};
 use opgp::womd::ScenarioSummary;
+use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 /// Generate synthetic scenarios in the exact WOMD format (TFRecord shards of `Scenario`
 /// protos: 91 steps at 10 Hz, current step 10, SDC, tracks to predict, lane graph, signals).
@@ -51,8 +51,10 @@ pub struct SynthArgs {
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     let mut cfg = match &args.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading synth config {}", p.display()))?;
-            toml::from_str::<SynthConfig>(&text).with_context(|| format!("parsing synth config {}", p.display()))?
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading synth config {}", p.display()))?;
+            toml::from_str::<SynthConfig>(&text)
+                .with_context(|| format!("parsing synth config {}", p.display()))?
         }
         None => SynthConfig::default(),
     };
@@ -66,12 +68,21 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     }
     remove_stale(&args.out, shards)?;
     let bar = ProgressBar::new(args.scenarios);
-    bar.set_style(ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes ({per_sec}, eta {eta})").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
     bar.set_message("synth");
     let start = Instant::now();
-    let work = || synth::write_shards(&cfg, &args.out, args.scenarios, args.seed, shards, &|n| bar.inc(n));
+    let work =
+        || synth::write_shards(&cfg, &args.out, args.scenarios, args.seed, shards, &|n| bar.inc(n));
     let paths = match args.threads {
-        Some(n) => rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build().context("starting worker threads")?.install(work),
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build()
+            .context("starting worker threads")?
+            .install(work),
         None => work(),
     }
     .with_context(|| format!("writing scenarios to {}", args.out.display()))?;
@@ -123,9 +134,11 @@ fn remove_stale(out: &Path, shards: usize) -> anyhow::Result<()> {
     let keep: Vec<String> = (0..shards).map(|k| shard_name(k, shards)).collect();
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let ours = name.starts_with("synth-") && name.contains("-of-") && name.ends_with(".tfrecord");
+        let ours =
+            name.starts_with("synth-") && name.contains("-of-") && name.ends_with(".tfrecord");
         if ours && !keep.contains(&name) {
-            std::fs::remove_file(e.path()).with_context(|| format!("removing stale shard {}", e.path().display()))?;
+            std::fs::remove_file(e.path())
+                .with_context(|| format!("removing stale shard {}", e.path().display()))?;
         }
     }
     Ok(())

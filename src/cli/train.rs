@@ -7,7 +7,7 @@ use opgp::cache::folder_config;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::features::FeatureConfig;
 use opgp::model::OpgpConfig;
-use opgp::train::{train_on, TrainOptions};
+use opgp::train::{TrainOptions, train_on};
 
 /// Train the OPGP network (AdamW, cosine warm restarts, gradient clipping) on cached samples.
 ///
@@ -66,7 +66,15 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let features = folder_config(&args.cache)?.unwrap_or_else(FeatureConfig::opgp);
     let compute = Compute::resolve(args.device)?;
     let devices = compute.burn_devices(args.devices)?;
-    eprintln!("training on {}{}", compute.describe(), if devices.len() > 1 { format!(", data-parallel over {} devices", devices.len()) } else { String::new() });
+    eprintln!(
+        "training on {}{}",
+        compute.describe(),
+        if devices.len() > 1 {
+            format!(", data-parallel over {} devices", devices.len())
+        } else {
+            String::new()
+        }
+    );
     let opts = TrainOptions {
         config,
         cache: args.cache.clone(),
@@ -76,7 +84,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         resume: args.resume,
         progress: true,
     };
-    let history = train_on(&opts, &devices).with_context(|| format!("training into {}", args.out.display()))?;
+    let history = train_on(&opts, &devices)
+        .with_context(|| format!("training into {}", args.out.display()))?;
     if let (Some(first), Some(last)) = (history.first(), history.last()) {
         println!(
             "trained {} epochs: train loss {:.4} -> {:.4}; run folder {}",

@@ -13,8 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::Sample;
 use crate::metrics::occupancy::{PrAuc, SoftIou, bucket};
-use crate::metrics::planning::{self, GtOccupancy, PlanningMetrics, PlanningSample, STEPS};
-use crate::refine::{N_PRED_FRAMES, RefinedPlan, Termination};
+use crate::metrics::planning::{self, GtOccupancy, PlanningMetrics, PlanningSample};
+use crate::refine::{RefinedPlan, Termination};
+use crate::shapes::{GRID_PIXELS, N_PRED_FRAMES, N_STEPS};
 
 use super::stage1::{Plan, Stage1Output};
 use super::stage2::{ego_size, route_polyline};
@@ -191,7 +192,11 @@ impl OccupancyTable {
             for (c, class) in self.classes.iter_mut().enumerate() {
                 let truth: Vec<u8> = if c < 3 {
                     let plane = sample.observed.plane_u8(k * 3 + c);
-                    plane.iter().zip(&ego).map(|(&v, &e)| u8::from(v != 0 && !(mask_ego && e != 0))).collect()
+                    plane
+                        .iter()
+                        .zip(&ego)
+                        .map(|(&v, &e)| u8::from(v != 0 && !(mask_ego && e != 0)))
+                        .collect()
                 } else {
                     // The union of the classes' occluded targets (OPGP's `gt_occ`).
                     let mut u = sample.occluded.plane_u8(k * 3);
@@ -307,8 +312,17 @@ impl EvalAccumulator {
             Termination::NonFiniteInput => self.refine.rejected += 1,
         }
         self.refine.iterations += u64::from(refined.iterations);
-        let change = il.iter().zip(&refined.plan).map(|(a, r)| (a[0] - r[0]).hypot(a[1] - r[1])).sum::<f32>() / STEPS as f32;
-        self.push_changed(ChangedScene { scenario_id: sample.scenario_id.clone(), anchor_step: sample.anchor_step, change_m: change });
+        let change = il
+            .iter()
+            .zip(&refined.plan)
+            .map(|(a, r)| (a[0] - r[0]).hypot(a[1] - r[1]))
+            .sum::<f32>()
+            / N_STEPS as f32;
+        self.push_changed(ChangedScene {
+            scenario_id: sample.scenario_id.clone(),
+            anchor_step: sample.anchor_step,
+            change_m: change,
+        });
         Ok(())
     }
 
@@ -318,7 +332,10 @@ impl EvalAccumulator {
         }
         self.most_changed.push(c);
         self.most_changed.sort_by(|a, b| {
-            b.change_m.total_cmp(&a.change_m).then_with(|| a.scenario_id.cmp(&b.scenario_id)).then(a.anchor_step.cmp(&b.anchor_step))
+            b.change_m
+                .total_cmp(&a.change_m)
+                .then_with(|| a.scenario_id.cmp(&b.scenario_id))
+                .then(a.anchor_step.cmp(&b.anchor_step))
         });
         self.most_changed.truncate(self.keep_most_changed);
     }
@@ -369,7 +386,7 @@ pub fn collision_grid(sample: &Sample) -> Vec<f32> {
 pub struct SceneTruth {
     route: Vec<[f32; 2]>,
     gt: Plan,
-    gt_valid: [bool; STEPS],
+    gt_valid: [bool; N_STEPS],
     grid: Vec<f32>,
     size: [f32; 2],
     red_light_station_m: Option<f32>,
@@ -380,10 +397,14 @@ impl SceneTruth {
     /// The scene's route, logged future, collision grid and collision box (SDC size plus the
     /// configured margins).
     pub fn of(sample: &Sample, cfg: &EvalConfig) -> Result<Self, EvalError> {
-        if sample.observed.plane_len() != crate::refine::GRID_PIXELS {
-            return Err(EvalError::Config("planning metrics need the network's 128x128 grid".into()));
+        if sample.observed.plane_len() != GRID_PIXELS {
+            return Err(EvalError::Config(
+                "planning metrics need the network's 128x128 grid".into(),
+            ));
         }
-        let route = route_polyline(sample).map_err(|r| EvalError::Config(format!("scene metrics on a scene without a route ({r})")))?;
+        let route = route_polyline(sample).map_err(|r| {
+            EvalError::Config(format!("scene metrics on a scene without a route ({r})"))
+        })?;
         let (gt, gt_valid) = ground_truth(sample);
         let size = ego_size(sample);
         Ok(Self {
@@ -413,16 +434,22 @@ impl SceneTruth {
 }
 
 /// Table I metrics of `plan` in `sample` (one-off; [`SceneTruth`] shares the work).
-pub fn scene_metrics(sample: &Sample, plan: &Plan, cfg: &EvalConfig) -> Result<PlanningMetrics, EvalError> {
+pub fn scene_metrics(
+    sample: &Sample,
+    plan: &Plan,
+    cfg: &EvalConfig,
+) -> Result<PlanningMetrics, EvalError> {
     Ok(SceneTruth::of(sample, cfg)?.metrics(plan))
 }
 
 /// The logged future as a plan, with validity (steps past the sample's future are invalid).
-pub fn ground_truth(sample: &Sample) -> (Plan, [bool; STEPS]) {
-    let mut gt = [[0.0; 3]; STEPS];
-    let mut valid = [false; STEPS];
-    for k in 0..STEPS {
-        if let (Some(f), Some(&v)) = (sample.ego_future.get(k * 5..k * 5 + 3), sample.ego_future_valid.get(k)) {
+pub fn ground_truth(sample: &Sample) -> (Plan, [bool; N_STEPS]) {
+    let mut gt = [[0.0; 3]; N_STEPS];
+    let mut valid = [false; N_STEPS];
+    for k in 0..N_STEPS {
+        if let (Some(f), Some(&v)) =
+            (sample.ego_future.get(k * 5..k * 5 + 3), sample.ego_future_valid.get(k))
+        {
             gt[k] = [f[0], f[1], f[2]];
             valid[k] = v != 0;
         }

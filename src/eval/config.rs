@@ -61,7 +61,9 @@ impl EvalConfig {
         if !(0.0..=1.0).contains(&self.occupancy_threshold) {
             return bad("occupancy_threshold must be in [0, 1]");
         }
-        if !(self.fallback_speed_limit_factor.is_finite() && self.fallback_speed_limit_factor >= 0.0) {
+        if !(self.fallback_speed_limit_factor.is_finite()
+            && self.fallback_speed_limit_factor >= 0.0)
+        {
             return bad("fallback_speed_limit_factor must be finite and >= 0");
         }
         Ok(())

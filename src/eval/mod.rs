@@ -30,11 +30,11 @@ pub mod stage2;
 
 pub use accumulate::{EvalAccumulator, ExactPlanning, OccupancyTable};
 pub use config::EvalConfig;
+pub use network::{BUNDLED_MODEL, NetworkStage1};
 pub use partial::{Partial, merge_partials};
 pub use report::{EvalReport, PlanningRow};
 pub use run::{EvalInput, EvalOptions, EvalOutcome, evaluate};
 pub use shard::ShardSpec;
-pub use network::{BUNDLED_MODEL, NetworkStage1};
 pub use stage1::{ConstantVelocity, Stage1, Stage1Output, predict_checked};
 pub use stage2::{Stage2Batch, Stage2Scene, build_refine_batch};
 
@@ -65,16 +65,37 @@ pub enum EvalError {
     /// Opening a sample cache failed.
     #[error(transparent)]
     Cache(#[from] crate::cache::CacheError),
+    /// The feature config is unusable.
+    #[error("feature config")]
+    Features(#[source] crate::features::FeatureError),
     /// A configuration or option is unusable (grid not the network's, bad shard, …).
     #[error("eval config: {0}")]
     Config(String),
-    /// Writing or reading partial results failed.
+    /// Partial results that cannot be used (another format, other settings).
     #[error("{path}: {reason}")]
     Partial {
         /// The file.
         path: std::path::PathBuf,
-        /// What went wrong.
+        /// What is wrong with it.
         reason: String,
+    },
+    /// Reading or writing a partial result (or its folder) failed.
+    #[error("{path}")]
+    PartialIo {
+        /// The file or folder.
+        path: std::path::PathBuf,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A partial result is not valid JSON of this format.
+    #[error("{path}: not an opgp partial result")]
+    PartialJson {
+        /// The file.
+        path: std::path::PathBuf,
+        /// serde's error.
+        #[source]
+        source: serde_json::Error,
     },
     /// Partial results that cannot be merged (different settings, the same shard twice).
     #[error("cannot merge: {0}")]
@@ -83,7 +104,10 @@ pub enum EvalError {
 
 impl EvalError {
     /// Wraps any error of a stage-1 implementation.
-    pub fn stage1(model: impl Into<String>, source: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> Self {
+    pub fn stage1(
+        model: impl Into<String>,
+        source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+    ) -> Self {
         Self::Stage1 { model: model.into(), source: source.into() }
     }
 }

@@ -6,12 +6,12 @@ use std::path::{Path, PathBuf};
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
 
-use super::stage1::{Stage1, Stage1Output};
 use super::EvalError;
+use super::stage1::{Stage1, Stage1Output};
 use crate::features::Sample;
 use crate::model::batching::host_input;
 use crate::model::{Opgp, OpgpConfig};
-use crate::train::{load_run, TrainError};
+use crate::train::{TrainError, load_run};
 
 /// The bundled tiny model (a run folder, relative to the project root).
 pub const BUNDLED_MODEL: &str = "assets/models/tiny";
@@ -39,7 +39,9 @@ impl NetworkStage1 {
 }
 
 fn host<const D: usize>(name: &str, t: Tensor<D>) -> Result<Vec<f32>, EvalError> {
-    t.into_data().try_to_vec::<f32>().map_err(|e| EvalError::stage1(name.to_string(), format!("reading the network output: {e:?}")))
+    t.into_data().try_to_vec::<f32>().map_err(|e| {
+        EvalError::stage1(name.to_string(), format!("reading the network output: {e:?}"))
+    })
 }
 
 impl Stage1 for NetworkStage1 {

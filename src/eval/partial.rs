@@ -2,7 +2,7 @@
 //! and [`merge_partials`], which adds shards into the numbers of one unsharded run.
 
 use std::fs;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -85,32 +85,28 @@ impl Partial {
 
     /// Reads a partial file.
     pub fn read(path: &Path) -> Result<Self, EvalError> {
-        let err = |reason: String| EvalError::Partial { path: path.to_path_buf(), reason };
-        let text = fs::read(path).map_err(|e| err(e.to_string()))?;
-        let p: Self = serde_json::from_slice(&text).map_err(|e| err(format!("not an opgp partial result: {e}")))?;
+        let text = fs::read(path)
+            .map_err(|source| EvalError::PartialIo { path: path.to_path_buf(), source })?;
+        let p: Self = serde_json::from_slice(&text)
+            .map_err(|source| EvalError::PartialJson { path: path.to_path_buf(), source })?;
         if p.format != PARTIAL_FORMAT {
-            return Err(err(format!(
-                "format {}, this build reads {PARTIAL_FORMAT}: made by another opgp version, evaluate again (`opgp eval --fresh` replaces it)",
-                p.format
-            )));
+            return Err(EvalError::Partial {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "format {}, this build reads {PARTIAL_FORMAT}: made by another opgp version, evaluate again (`opgp eval --fresh` replaces it)",
+                    p.format
+                ),
+            });
         }
         Ok(p)
     }
 
     /// Writes atomically: `path.tmp`, sync, rename.
     pub fn write(&self, path: &Path) -> Result<(), EvalError> {
-        let err = |reason: String| EvalError::Partial { path: path.to_path_buf(), reason };
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = PathBuf::from(tmp);
-        let bytes = serde_json::to_vec(self).map_err(|e| err(e.to_string()))?;
-        {
-            use std::io::Write;
-            let mut f = fs::File::create(&tmp).map_err(|e| err(format!("creating {}: {e}", tmp.display())))?;
-            f.write_all(&bytes).map_err(|e| err(e.to_string()))?;
-            f.sync_all().map_err(|e| err(e.to_string()))?;
-        }
-        fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+        let bytes = serde_json::to_vec(self)
+            .map_err(|source| EvalError::PartialJson { path: path.to_path_buf(), source })?;
+        crate::atomic_file::write(path, &bytes)
+            .map_err(|source| EvalError::PartialIo { path: path.to_path_buf(), source })
     }
 }
 
@@ -136,7 +132,10 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
             )));
         }
         if p.shard.count != n {
-            return Err(EvalError::Merge(format!("shard counts differ: {} and {n}", p.shard.count)));
+            return Err(EvalError::Merge(format!(
+                "shard counts differ: {} and {n}",
+                p.shard.count
+            )));
         }
         if std::mem::replace(&mut seen[p.shard.index], true) {
             return Err(EvalError::Merge(format!("shard {}/{n} given twice", p.shard.index)));

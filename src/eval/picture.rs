@@ -32,15 +32,28 @@ fn dot(img: &mut Image, x: f32, y: f32, radius: i64, c: [u8; 3]) {
 }
 
 /// Draws a polyline of ego-frame points (x forward, y left) as densely spaced dots.
-pub fn draw_path(img: &mut Image, cfg: &FeatureConfig, scale: usize, pts: &[[f32; 2]], radius: i64, c: [u8; 3], step_px: f32) {
+pub fn draw_path(
+    img: &mut Image,
+    cfg: &FeatureConfig,
+    scale: usize,
+    pts: &[[f32; 2]],
+    radius: i64,
+    c: [u8; 3],
+    step_px: f32,
+) {
     let g = &cfg.grid;
     let s = scale.max(1) as f32;
-    let px =
-        |p: [f32; 2]| ((g.sdc_col as f32 - p[1] * g.pixels_per_meter + 0.5) * s, (g.sdc_row as f32 - p[0] * g.pixels_per_meter + 0.5) * s);
+    let px = |p: [f32; 2]| {
+        (
+            (g.sdc_col as f32 - p[1] * g.pixels_per_meter + 0.5) * s,
+            (g.sdc_row as f32 - p[0] * g.pixels_per_meter + 0.5) * s,
+        )
+    };
     let mut prev = px([0.0, 0.0]);
     for &p in pts {
         let q = px(p);
-        let n = (((q.0 - prev.0).hypot(q.1 - prev.1) / step_px.max(0.5)).ceil() as usize).clamp(1, 10_000);
+        let n = (((q.0 - prev.0).hypot(q.1 - prev.1) / step_px.max(0.5)).ceil() as usize)
+            .clamp(1, 10_000);
         for i in 1..=n {
             let t = i as f32 / n as f32;
             dot(img, prev.0 + (q.0 - prev.0) * t, prev.1 + (q.1 - prev.1) * t, radius, c);
@@ -79,7 +92,12 @@ pub fn plan_picture(
         draw_path(&mut img, cfg, scale, &log, 0, LOG, 6.0);
         draw_path(&mut img, cfg, scale, &xy(top), 1, VANILLA_IL, 1.0);
         draw_path(&mut img, cfg, scale, &xy(refined), 1, OPGP, 1.0);
-        legend(&mut img, &[("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)], scale, true);
+        legend(
+            &mut img,
+            &[("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)],
+            scale,
+            true,
+        );
         img.label(label, scale);
         img
     };
@@ -99,8 +117,9 @@ pub fn plan_scene(
     config: &super::EvalConfig,
     scale: usize,
 ) -> Result<Image, super::EvalError> {
-    let sample = crate::features::build_sample(scenario, features, anchor)
-        .map_err(|e| super::EvalError::Shape(format!("featurising {}: {e}", scenario.scenario_id())))?;
+    let sample = crate::features::build_sample(scenario, features, anchor).map_err(|e| {
+        super::EvalError::Shape(format!("featurising {}: {e}", scenario.scenario_id()))
+    })?;
     plan_sample(Some(scenario), &sample, features, stage1, refiner, config, scale)
 }
 
@@ -126,5 +145,15 @@ pub fn plan_sample(
     } else {
         (refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top), &batch.occupancy[..])
     };
-    Ok(plan_picture(scenario, sample, features, scale, pred.occupancy_of(0), predicted, pred.plans_of(0), &top, &refined))
+    Ok(plan_picture(
+        scenario,
+        sample,
+        features,
+        scale,
+        pred.occupancy_of(0),
+        predicted,
+        pred.plans_of(0),
+        &top,
+        &refined,
+    ))
 }

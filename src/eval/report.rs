@@ -10,7 +10,9 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use super::accumulate::{EvalAccumulator, ExactPlanning, FrameScore, OCCUPANCY_CLASSES, fixed_mean};
+use super::accumulate::{
+    EvalAccumulator, ExactPlanning, FrameScore, OCCUPANCY_CLASSES, fixed_mean,
+};
 
 /// One row of Table I.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -95,10 +97,18 @@ pub struct OccupancyRow {
 impl OccupancyRow {
     /// Values of one class's per-frame sums.
     pub fn of(frames: &[FrameScore]) -> Self {
-        let auc_per_frame: Vec<f64> = frames.iter().map(|f| if f.nonempty { f.auc.value() } else { 0.0 }).collect();
-        let soft_iou_per_frame: Vec<f64> = frames.iter().map(|f| if f.nonempty { f.iou.value() } else { 0.0 }).collect();
+        let auc_per_frame: Vec<f64> =
+            frames.iter().map(|f| if f.nonempty { f.auc.value() } else { 0.0 }).collect();
+        let soft_iou_per_frame: Vec<f64> =
+            frames.iter().map(|f| if f.nonempty { f.iou.value() } else { 0.0 }).collect();
         let counted: Vec<usize> = (0..frames.len()).filter(|&k| frames[k].nonempty).collect();
-        let mean = |v: &[f64]| if counted.is_empty() { 0.0 } else { counted.iter().map(|&k| v[k]).sum::<f64>() / counted.len() as f64 };
+        let mean = |v: &[f64]| {
+            if counted.is_empty() {
+                0.0
+            } else {
+                counted.iter().map(|&k| v[k]).sum::<f64>() / counted.len() as f64
+            }
+        };
         Self {
             auc: mean(&auc_per_frame),
             soft_iou: mean(&soft_iou_per_frame),
@@ -147,10 +157,17 @@ pub struct EvalReport {
 impl EvalReport {
     /// The report of an accumulator.
     pub fn new(acc: &EvalAccumulator, device: &str, stage1: &str) -> Self {
-        let occupancy = OCCUPANCY_CLASSES.iter().zip(&acc.occupancy.classes).map(|(n, f)| (n.to_string(), OccupancyRow::of(f))).collect();
+        let occupancy = OCCUPANCY_CLASSES
+            .iter()
+            .zip(&acc.occupancy.classes)
+            .map(|(n, f)| (n.to_string(), OccupancyRow::of(f)))
+            .collect();
         let r = &acc.refine;
         Self {
-            planning: PlanningTable { vanilla_il: PlanningRow::of(&acc.vanilla_il), opgp: PlanningRow::of(&acc.opgp) },
+            planning: PlanningTable {
+                vanilla_il: PlanningRow::of(&acc.vanilla_il),
+                opgp: PlanningRow::of(&acc.opgp),
+            },
             occupancy,
             device: device.to_string(),
             stage1: stage1.to_string(),
@@ -160,9 +177,17 @@ impl EvalReport {
                 converged: r.converged,
                 max_iterations: r.max_iterations,
                 rejected: r.rejected,
-                mean_iterations: if acc.scenes == 0 { 0.0 } else { r.iterations as f64 / acc.scenes as f64 },
+                mean_iterations: if acc.scenes == 0 {
+                    0.0
+                } else {
+                    r.iterations as f64 / acc.scenes as f64
+                },
             },
-            most_changed: acc.most_changed.iter().map(|c| (c.scenario_id.clone(), c.anchor_step, c.change_m)).collect(),
+            most_changed: acc
+                .most_changed
+                .iter()
+                .map(|c| (c.scenario_id.clone(), c.anchor_step, c.change_m))
+                .collect(),
         }
     }
 
@@ -182,8 +207,14 @@ impl EvalReport {
             self.scenes,
             skipped_text(&self.skipped)
         );
-        let _ = writeln!(s, "Table I: open-loop planning (rates in %, comfort in m/s² and m/s³, errors in m)\n");
-        let _ = writeln!(s, "| method | collision % | off-route % | red-light % | jerk | acc | lat acc | err 1 s | err 3 s | err 5 s |");
+        let _ = writeln!(
+            s,
+            "Table I: open-loop planning (rates in %, comfort in m/s² and m/s³, errors in m)\n"
+        );
+        let _ = writeln!(
+            s,
+            "| method | collision % | off-route % | red-light % | jerk | acc | lat acc | err 1 s | err 3 s | err 5 s |"
+        );
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
         for (name, p) in PAPER_TABLE_I {
             let _ = writeln!(
@@ -192,7 +223,8 @@ impl EvalReport {
                 p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8]
             );
         }
-        for (name, r) in [("Vanilla-IL", &self.planning.vanilla_il), ("OPGP", &self.planning.opgp)] {
+        for (name, r) in [("Vanilla-IL", &self.planning.vanilla_il), ("OPGP", &self.planning.opgp)]
+        {
             let _ = writeln!(
                 s,
                 "| {name} (this run) | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
@@ -211,14 +243,29 @@ impl EvalReport {
             s,
             "\nOff-route and red-light rates count only scenes where the logged human does not violate (as the paper); collisions are against ground-truth occupancy under the SDC box at t = 1..5 s (the code's rule: more than `collision_min_cells` cells)."
         );
-        let _ = writeln!(s, "\nTable II: occupancy (Waymo PR-AUC and soft-IoU, mean over t = 1..5 s frames with true occupancy)\n");
+        let _ = writeln!(
+            s,
+            "\nTable II: occupancy (Waymo PR-AUC and soft-IoU, mean over t = 1..5 s frames with true occupancy)\n"
+        );
         let _ = writeln!(s, "| class | PR-AUC | soft-IoU | frames |");
         let _ = writeln!(s, "|---|---|---|---|");
-        let _ = writeln!(s, "| observed, Vec- (paper) | {} | {} | |", PAPER_TABLE_II[0], PAPER_TABLE_II[1]);
-        let _ = writeln!(s, "| occluded, Occ- (paper) | {} | {} | |", PAPER_TABLE_II[2], PAPER_TABLE_II[3]);
+        let _ = writeln!(
+            s,
+            "| observed, Vec- (paper) | {} | {} | |",
+            PAPER_TABLE_II[0], PAPER_TABLE_II[1]
+        );
+        let _ = writeln!(
+            s,
+            "| occluded, Occ- (paper) | {} | {} | |",
+            PAPER_TABLE_II[2], PAPER_TABLE_II[3]
+        );
         for name in OCCUPANCY_CLASSES {
             if let Some(r) = self.occupancy.get(name) {
-                let _ = writeln!(s, "| {name} (this run) | {:.3} | {:.3} | {} |", r.auc, r.soft_iou, r.frames_counted);
+                let _ = writeln!(
+                    s,
+                    "| {name} (this run) | {:.3} | {:.3} | {} |",
+                    r.auc, r.soft_iou, r.frames_counted
+                );
             }
         }
         s

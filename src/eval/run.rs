@@ -62,7 +62,10 @@ impl EvalInput {
 
     /// File names of the input (labels partial results; shards must agree on them).
     pub fn names(&self) -> Result<Vec<String>, EvalError> {
-        let name = |p: &Path| p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned());
+        let name = |p: &Path| {
+            p.file_name()
+                .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+        };
         Ok(match self {
             Self::TfRecord { files, .. } => files.iter().map(|p| name(p)).collect(),
             Self::Cache { path, .. } => shard_files(path)?.iter().map(|p| name(p)).collect(),
@@ -116,7 +119,12 @@ pub struct EvalOutcome {
 
 /// Evaluates one shard of `input`; see the module docs. `progress` is called after every
 /// batch with the shard's items done so far.
-pub fn evaluate(input: &EvalInput, stage1: &dyn Stage1, refiner: &Refiner, options: &EvalOptions) -> Result<EvalOutcome, EvalError> {
+pub fn evaluate(
+    input: &EvalInput,
+    stage1: &dyn Stage1,
+    refiner: &Refiner,
+    options: &EvalOptions,
+) -> Result<EvalOutcome, EvalError> {
     evaluate_with_progress(input, stage1, refiner, options, &mut |_| {})
 }
 
@@ -133,7 +141,7 @@ pub fn evaluate_with_progress(
         return Err(EvalError::Config("batch_items must be positive".into()));
     }
     let features = input.features();
-    features.validate().map_err(|e| EvalError::Config(e.to_string()))?;
+    features.validate().map_err(EvalError::Features)?;
     let fresh = Partial {
         format: PARTIAL_FORMAT,
         shard: options.shard,
@@ -151,7 +159,8 @@ pub fn evaluate_with_progress(
     };
     let path = match &options.out_dir {
         Some(dir) => {
-            fs::create_dir_all(dir).map_err(|e| EvalError::Partial { path: dir.clone(), reason: e.to_string() })?;
+            fs::create_dir_all(dir)
+                .map_err(|source| EvalError::PartialIo { path: dir.clone(), source })?;
             Some(dir.join(options.shard.file_name()))
         }
         None => None,
@@ -194,8 +203,14 @@ struct Run<'a> {
 }
 
 impl Run<'_> {
-    fn tfrecords(&mut self, files: &[PathBuf], features: &FeatureConfig, progress: &mut dyn FnMut(u64)) -> Result<(), EvalError> {
-        let reader = ReaderOptions { skip_corrupt: self.options.skip_corrupt, ..ReaderOptions::default() };
+    fn tfrecords(
+        &mut self,
+        files: &[PathBuf],
+        features: &FeatureConfig,
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<(), EvalError> {
+        let reader =
+            ReaderOptions { skip_corrupt: self.options.skip_corrupt, ..ReaderOptions::default() };
         let mut stream = ScenarioStream::new(files.to_vec(), reader);
         let shard = self.options.shard;
         let (mut item, mut owned_seen) = (0u64, 0u64);
@@ -235,11 +250,19 @@ impl Run<'_> {
         Ok(())
     }
 
-    fn tfrecord_batch(&mut self, scenarios: &[Scenario], features: &FeatureConfig) -> Result<(), EvalError> {
+    fn tfrecord_batch(
+        &mut self,
+        scenarios: &[Scenario],
+        features: &FeatureConfig,
+    ) -> Result<(), EvalError> {
         let t0 = Instant::now();
         let built: Vec<Result<Sample, &'static str>> = scenarios
             .par_iter()
-            .flat_map_iter(|s| anchor_steps(s, features).into_iter().map(move |a| build_sample(s, features, a).map_err(|e| e.reason())))
+            .flat_map_iter(|s| {
+                anchor_steps(s, features)
+                    .into_iter()
+                    .map(move |a| build_sample(s, features, a).map_err(|e| e.reason()))
+            })
             .collect();
         let mut samples = Vec::with_capacity(built.len());
         for b in built {
@@ -252,16 +275,27 @@ impl Run<'_> {
         self.samples_batch(&samples, scenarios.len() as u64)
     }
 
-    fn cache(&mut self, path: &Path, features: &FeatureConfig, progress: &mut dyn FnMut(u64)) -> Result<(), EvalError> {
+    fn cache(
+        &mut self,
+        path: &Path,
+        features: &FeatureConfig,
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<(), EvalError> {
         let reader = CacheReader::open(path, features)?;
         let shard = self.options.shard;
-        if self.state.items_done == 0 && shard.index == 0 && self.state.accumulator.skipped.is_empty() {
+        if self.state.items_done == 0
+            && shard.index == 0
+            && self.state.accumulator.skipped.is_empty()
+        {
             // Scenarios `opgp preprocess` could not turn into samples, listed beside each shard.
             for (reason, n) in preprocess_failures(path) {
                 self.state.accumulator.skip(&reason, n);
             }
         }
-        let mine: Vec<usize> = (0..reader.len()).filter(|&i| shard.owns(i as u64)).skip(self.state.items_done as usize).collect();
+        let mine: Vec<usize> = (0..reader.len())
+            .filter(|&i| shard.owns(i as u64))
+            .skip(self.state.items_done as usize)
+            .collect();
         for chunk in mine.chunks(self.options.batch_items) {
             let t0 = Instant::now();
             let mut samples = Vec::with_capacity(chunk.len());
@@ -285,7 +319,8 @@ impl Run<'_> {
             let t0 = Instant::now();
             let out = predict_checked(self.stage1, samples)?;
             let t1 = Instant::now();
-            let super::Stage2Batch { batch, scenes, skips } = build_refine_batch(samples, &out, cfg)?;
+            let super::Stage2Batch { batch, scenes, skips } =
+                build_refine_batch(samples, &out, cfg)?;
             let refined = if batch.is_empty() { None } else { Some(self.refiner.refine(&batch)?) };
             let t2 = Instant::now();
             let acc = &mut self.state.accumulator;

@@ -39,10 +39,20 @@ impl ShardSpec {
     /// `SLURM_ARRAY_TASK_MIN`, N from `SLURM_ARRAY_TASK_COUNT` or `num_shards`) or a
     /// Kubernetes indexed Job (`JOB_COMPLETION_INDEX`, N from `num_shards`). `None` when
     /// neither is set. `env` reads a variable (`std::env::var(..).ok()` in the CLI).
-    pub fn from_env(num_shards: Option<usize>, env: impl Fn(&str) -> Option<String>) -> Result<Option<Self>, EvalError> {
-        let num = |var: &str, v: &str| v.trim().parse::<usize>().map_err(|_| EvalError::Config(format!("{var}={v:?} is not a number")));
+    pub fn from_env(
+        num_shards: Option<usize>,
+        env: impl Fn(&str) -> Option<String>,
+    ) -> Result<Option<Self>, EvalError> {
+        let num = |var: &str, v: &str| {
+            v.trim()
+                .parse::<usize>()
+                .map_err(|_| EvalError::Config(format!("{var}={v:?} is not a number")))
+        };
         if let Some(id) = env("SLURM_ARRAY_TASK_ID") {
-            let min = env("SLURM_ARRAY_TASK_MIN").map(|v| num("SLURM_ARRAY_TASK_MIN", &v)).transpose()?.unwrap_or(0);
+            let min = env("SLURM_ARRAY_TASK_MIN")
+                .map(|v| num("SLURM_ARRAY_TASK_MIN", &v))
+                .transpose()?
+                .unwrap_or(0);
             let count = match (num_shards, env("SLURM_ARRAY_TASK_COUNT")) {
                 (Some(n), _) => n,
                 (None, Some(c)) => num("SLURM_ARRAY_TASK_COUNT", &c)?,
@@ -50,27 +60,37 @@ impl ShardSpec {
                     return Err(EvalError::Config("SLURM_ARRAY_TASK_ID is set but neither SLURM_ARRAY_TASK_COUNT nor --num-shards".into()));
                 }
             };
-            let i = num("SLURM_ARRAY_TASK_ID", &id)?
-                .checked_sub(min)
-                .ok_or_else(|| EvalError::Config(format!("SLURM_ARRAY_TASK_ID={id} is below SLURM_ARRAY_TASK_MIN={min}")))?;
-            return Self::new(i, count)
-                .map(Some)
-                .ok_or_else(|| EvalError::Config(format!("Slurm task {i} (from 0) is not below the shard count {count}")));
+            let i = num("SLURM_ARRAY_TASK_ID", &id)?.checked_sub(min).ok_or_else(|| {
+                EvalError::Config(format!(
+                    "SLURM_ARRAY_TASK_ID={id} is below SLURM_ARRAY_TASK_MIN={min}"
+                ))
+            })?;
+            return Self::new(i, count).map(Some).ok_or_else(|| {
+                EvalError::Config(format!(
+                    "Slurm task {i} (from 0) is not below the shard count {count}"
+                ))
+            });
         }
         if let Some(id) = env("JOB_COMPLETION_INDEX") {
             let count = num_shards.ok_or_else(|| {
                 EvalError::Config("JOB_COMPLETION_INDEX is set: give the number of shards with --num-shards (the Job's completions)".into())
             })?;
             let i = num("JOB_COMPLETION_INDEX", &id)?;
-            return Self::new(i, count)
-                .map(Some)
-                .ok_or_else(|| EvalError::Config(format!("JOB_COMPLETION_INDEX={i} is not below --num-shards {count}")));
+            return Self::new(i, count).map(Some).ok_or_else(|| {
+                EvalError::Config(format!(
+                    "JOB_COMPLETION_INDEX={i} is not below --num-shards {count}"
+                ))
+            });
         }
         Ok(None)
     }
 
     /// `--shard I/N` if given, else the environment, else the whole dataset.
-    pub fn resolve(arg: Option<&str>, num_shards: Option<usize>, env: impl Fn(&str) -> Option<String>) -> Result<Self, EvalError> {
+    pub fn resolve(
+        arg: Option<&str>,
+        num_shards: Option<usize>,
+        env: impl Fn(&str) -> Option<String>,
+    ) -> Result<Self, EvalError> {
         match arg {
             Some(s) => Self::parse(s),
             None => Ok(Self::from_env(num_shards, env)?.unwrap_or_default()),

@@ -8,7 +8,7 @@
 
 use crate::features::Sample;
 use crate::features::vectors::AGENT_FEATURES;
-use crate::refine::{N_CLASSES, N_PRED_FRAMES, N_STEPS};
+use crate::shapes::{N_CLASSES, N_PRED_FRAMES, N_STEPS, PLAN_DT_S};
 
 use super::EvalError;
 
@@ -55,9 +55,15 @@ impl Stage1Output {
     ) -> Result<Self, EvalError> {
         const PLAN: usize = N_STEPS * 3;
         if !plans.len().is_multiple_of(PLAN) {
-            return Err(EvalError::Shape(format!("{} plan values are not a whole number of 50 x 3 plans", plans.len())));
+            return Err(EvalError::Shape(format!(
+                "{} plan values are not a whole number of 50 x 3 plans",
+                plans.len()
+            )));
         }
-        let plans = plans.chunks_exact(PLAN).map(|c| std::array::from_fn(|k| [c[3 * k], c[3 * k + 1], c[3 * k + 2]])).collect();
+        let plans = plans
+            .chunks_exact(PLAN)
+            .map(|c| std::array::from_fn(|k| [c[3 * k], c[3 * k + 1], c[3 * k + 2]]))
+            .collect();
         Ok(Self { modes, height, width, occupancy, plans, scores, flow: Vec::new() })
     }
 
@@ -86,7 +92,10 @@ impl Stage1Output {
     pub fn validate(&self, batch: usize, height: usize, width: usize) -> Result<(), EvalError> {
         let bad = |m: String| Err(EvalError::Shape(m));
         if self.height != height || self.width != width {
-            return bad(format!("grid {}x{}, the samples' grid is {height}x{width}", self.height, self.width));
+            return bad(format!(
+                "grid {}x{}, the samples' grid is {height}x{width}",
+                self.height, self.width
+            ));
         }
         if self.modes == 0 {
             return bad("k = 0 plans per sample".into());
@@ -106,7 +115,12 @@ impl Stage1Output {
             ));
         }
         if self.plans.len() != batch * self.modes || self.scores.len() != batch * self.modes {
-            return bad(format!("{} plans and {} scores, expected {batch}·{} each", self.plans.len(), self.scores.len(), self.modes));
+            return bad(format!(
+                "{} plans and {} scores, expected {batch}·{} each",
+                self.plans.len(),
+                self.scores.len(),
+                self.modes
+            ));
         }
         Ok(())
     }
@@ -179,7 +193,7 @@ pub fn ego_motion(sample: &Sample) -> ([f32; 2], f32) {
     };
     let v = at(t_n - 1).unwrap_or([0.0, 0.0]);
     let accel = match (t_n >= 2).then(|| at(t_n - 2)).flatten() {
-        Some(prev) if at(t_n - 1).is_some() => (v[0] - prev[0]) / crate::metrics::planning::DT,
+        Some(prev) if at(t_n - 1).is_some() => (v[0] - prev[0]) / PLAN_DT_S,
         _ => 0.0,
     };
     (v, accel)
@@ -190,7 +204,11 @@ pub fn ego_motion(sample: &Sample) -> ([f32; 2], f32) {
 pub fn current_occupancy(sample: &Sample) -> Vec<f32> {
     let n = sample.history.plane_len();
     let t_last = (sample.history.planes / 3).saturating_sub(1);
-    let ego = if sample.history_ego.planes > t_last { sample.history_ego.plane_u8(t_last) } else { vec![0; n] };
+    let ego = if sample.history_ego.planes > t_last {
+        sample.history_ego.plane_u8(t_last)
+    } else {
+        vec![0; n]
+    };
     let mut out = vec![0.0; 3 * n];
     for c in 0..3 {
         let plane = sample.history.plane_u8(t_last * 3 + c);
@@ -217,7 +235,7 @@ impl ConstantVelocity {
     pub fn plan(sample: &Sample) -> Plan {
         let ([vx, vy], _) = ego_motion(sample);
         let heading = if vx.hypot(vy) >= Self::MIN_HEADING_SPEED { vy.atan2(vx) } else { 0.0 };
-        let dt = crate::metrics::planning::DT;
+        let dt = PLAN_DT_S;
         std::array::from_fn(|k| {
             let t = (k + 1) as f32 * dt;
             [vx * t, vy * t, heading]

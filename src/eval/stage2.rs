@@ -10,7 +10,8 @@ use rayon::prelude::*;
 
 use crate::features::Sample;
 use crate::metrics::occupancy::flow_warp_at;
-use crate::refine::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES, RefineBatch, RefineProblem};
+use crate::refine::{RefineBatch, RefineProblem};
+use crate::shapes::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES};
 
 use super::stage1::{Stage1Output, current_occupancy, ego_motion};
 use super::{EvalConfig, EvalError};
@@ -46,7 +47,11 @@ pub fn route_polyline(sample: &Sample) -> Result<Vec<[f32; 2]>, &'static str> {
 pub fn speed_limit(sample: &Sample, speed: f32, cfg: &EvalConfig) -> f32 {
     let r = &sample.route;
     let ego = (r.ego_index as usize).min(r.speed_limit.len());
-    r.speed_limit[ego..].iter().copied().find(|v| v.is_finite() && *v > 0.0).unwrap_or(cfg.fallback_speed_limit_factor * speed.max(0.0))
+    r.speed_limit[ego..]
+        .iter()
+        .copied()
+        .find(|v| v.is_finite() && *v > 0.0)
+        .unwrap_or(cfg.fallback_speed_limit_factor * speed.max(0.0))
 }
 
 /// The SDC's length and width at the anchor step (agent 0), metres.
@@ -67,7 +72,12 @@ pub struct Stage2Batch {
 }
 
 /// The refine problem of sample `b`, or why it has none.
-pub fn refine_problem(sample: &Sample, out: &Stage1Output, b: usize, cfg: &EvalConfig) -> Result<RefineProblem, &'static str> {
+pub fn refine_problem(
+    sample: &Sample,
+    out: &Stage1Output,
+    b: usize,
+    cfg: &EvalConfig,
+) -> Result<RefineProblem, &'static str> {
     let route = route_polyline(sample)?;
     let ([vx, _], accel) = ego_motion(sample);
     // The refiner's v0 is the speed along the ego heading (0 in this frame).
@@ -102,17 +112,30 @@ pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32>
 /// [`flow_warped`] at the cells where `wanted(plane, cell)` (plane = class·5 + frame); the
 /// others keep their value. `current` is the sample's [`current_occupancy`]. Stage 2 skips
 /// the cells its threshold zeroes anyway.
-fn warp_where(sample: &Sample, current: &[f32], occupancy: &[f32], flow: &[f32], wanted: impl Fn(usize, usize) -> bool) -> Vec<f32> {
+fn warp_where(
+    sample: &Sample,
+    current: &[f32],
+    occupancy: &[f32],
+    flow: &[f32],
+    wanted: impl Fn(usize, usize) -> bool,
+) -> Vec<f32> {
     let (h, w) = (sample.history.height, sample.history.width);
     let n = h * w;
     let mut out = occupancy.to_vec();
-    if occupancy.len() != N_CLASSES * N_PRED_FRAMES * n || flow.len() != 2 * N_PRED_FRAMES * n || current.len() != 3 * n {
+    if occupancy.len() != N_CLASSES * N_PRED_FRAMES * n
+        || flow.len() != 2 * N_PRED_FRAMES * n
+        || current.len() != 3 * n
+    {
         return out;
     }
     for t in 0..N_PRED_FRAMES {
         for c in 0..3 {
             let plane = c * N_PRED_FRAMES + t;
-            let origin = if t == 0 { &current[c * n..(c + 1) * n] } else { &occupancy[(plane - 1) * n..plane * n] };
+            let origin = if t == 0 {
+                &current[c * n..(c + 1) * n]
+            } else {
+                &occupancy[(plane - 1) * n..plane * n]
+            };
             for (i, p) in out[plane * n..(plane + 1) * n].iter_mut().enumerate() {
                 if *p != 0.0 && wanted(plane, i) {
                     let d = [flow[t * n + i], flow[(N_PRED_FRAMES + t) * n + i]];
@@ -131,7 +154,13 @@ fn warp_where(sample: &Sample, current: &[f32], occupancy: &[f32], flow: &[f32],
 /// box at the current step. A network smears some probability over the ego's own footprint;
 /// no plan can move out of an obstacle it is standing on, so left in, such mass only makes
 /// the safety cost unsatisfiable and the refiner brakes for nothing.
-pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, current: &[f32], cfg: &EvalConfig) -> Vec<f32> {
+pub fn stage2_occupancy(
+    sample: &Sample,
+    pred: &[f32],
+    flow: Option<&[f32]>,
+    current: &[f32],
+    cfg: &EvalConfig,
+) -> Vec<f32> {
     let n = sample.history_ego.plane_len();
     let t_last = sample.history_ego.planes.saturating_sub(1);
     let ego = sample.history_ego.plane_u8(t_last);
@@ -142,7 +171,9 @@ pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, cur
     let warped;
     let pred = match flow {
         Some(f) if cfg.flow_warp => {
-            warped = warp_where(sample, current, pred, f, |plane, cell| kept(pred[plane * n + cell], cell));
+            warped = warp_where(sample, current, pred, f, |plane, cell| {
+                kept(pred[plane * n + cell], cell)
+            });
             &warped[..]
         }
         _ => pred,
@@ -151,7 +182,11 @@ pub fn stage2_occupancy(sample: &Sample, pred: &[f32], flow: Option<&[f32]>, cur
 }
 
 /// Builds the refine batch of `samples` (stage-1 output `out`, already validated).
-pub fn build_refine_batch(samples: &[Sample], out: &Stage1Output, cfg: &EvalConfig) -> Result<Stage2Batch, EvalError> {
+pub fn build_refine_batch(
+    samples: &[Sample],
+    out: &Stage1Output,
+    cfg: &EvalConfig,
+) -> Result<Stage2Batch, EvalError> {
     if out.height * out.width != GRID_PIXELS {
         return Err(EvalError::Config(format!(
             "the refiner needs the network's 128x128 grid, the samples have {}x{}",
@@ -165,7 +200,11 @@ pub fn build_refine_batch(samples: &[Sample], out: &Stage1Output, cfg: &EvalConf
         .map(|(b, s)| {
             refine_problem(s, out, b, cfg).map(|p| {
                 let current = current_occupancy(s);
-                (p, stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), &current, cfg), current)
+                (
+                    p,
+                    stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), &current, cfg),
+                    current,
+                )
             })
         })
         .collect();

@@ -235,16 +235,27 @@ impl FeatureConfig {
         if g.height == 0 || g.width == 0 || g.height > 4096 || g.width > 4096 {
             return bad("grid height and width must be 1..=4096");
         }
-        if g.pixels_per_meter.is_nan() || g.pixels_per_meter <= 0.0 || g.points_per_side_length == 0 || g.points_per_side_width == 0 {
+        if g.pixels_per_meter.is_nan()
+            || g.pixels_per_meter <= 0.0
+            || g.points_per_side_length == 0
+            || g.points_per_side_width == 0
+        {
             return bad("pixels_per_meter and points per side must be positive");
         }
         if self.history_steps == 0 || self.waypoint_steps == 0 || self.num_waypoints == 0 {
             return bad("history_steps, num_waypoints and waypoint_steps must be positive");
         }
-        if self.vectors.max_agents == 0 || self.vectors.lane_points < 2 || self.vectors.crosswalk_points < 2 {
+        if self.vectors.max_agents == 0
+            || self.vectors.lane_points < 2
+            || self.vectors.crosswalk_points < 2
+        {
             return bad("max_agents must be positive and polylines need 2+ points");
         }
-        if self.route.spacing_m.is_nan() || self.route.spacing_m <= 0.0 || self.route.stations_ahead < 2 || self.route.waypoint_stride == 0 {
+        if self.route.spacing_m.is_nan()
+            || self.route.spacing_m <= 0.0
+            || self.route.stations_ahead < 2
+            || self.route.waypoint_stride == 0
+        {
             return bad("route spacing, stations and waypoint stride must be positive");
         }
         Ok(())

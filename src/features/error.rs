@@ -10,7 +10,9 @@ pub enum FeatureError {
     #[error("sdc_track_index {0:?} does not name a track")]
     NoSdc(Option<i32>),
     /// The anchor (current) step is outside the tracks, or leaves too few steps around it.
-    #[error("anchor step {step} needs {need_before} steps before and {need_after} after; tracks have {len} states")]
+    #[error(
+        "anchor step {step} needs {need_before} steps before and {need_after} after; tracks have {len} states"
+    )]
     ShortScenario {
         /// Anchor step.
         step: usize,

@@ -92,7 +92,13 @@ pub fn headings(pts: &[(f64, f64)]) -> Vec<f64> {
     let n = pts.len();
     (0..n)
         .map(|i| {
-            let (a, b) = if i + 1 < n { (pts[i], pts[i + 1]) } else if n >= 2 { (pts[n - 2], pts[n - 1]) } else { return 0.0 };
+            let (a, b) = if i + 1 < n {
+                (pts[i], pts[i + 1])
+            } else if n >= 2 {
+                (pts[n - 2], pts[n - 1])
+            } else {
+                return 0.0;
+            };
             (b.1 - a.1).atan2(b.0 - a.0)
         })
         .collect()
@@ -135,10 +141,22 @@ impl LaneMap {
                     raw.push(l);
                 }
                 Some(FeatureData::RoadLine(l)) => {
-                    m.lines.insert(f.id(), Line { pts: l.polyline.iter().map(|p| (p.x(), p.y())).collect(), code: l.r#type() as i32 });
+                    m.lines.insert(
+                        f.id(),
+                        Line {
+                            pts: l.polyline.iter().map(|p| (p.x(), p.y())).collect(),
+                            code: l.r#type() as i32,
+                        },
+                    );
                 }
                 Some(FeatureData::RoadEdge(e)) => {
-                    m.lines.insert(f.id(), Line { pts: e.polyline.iter().map(|p| (p.x(), p.y())).collect(), code: e.r#type() as i32 + 8 });
+                    m.lines.insert(
+                        f.id(),
+                        Line {
+                            pts: e.polyline.iter().map(|p| (p.x(), p.y())).collect(),
+                            code: e.r#type() as i32 + 8,
+                        },
+                    );
                 }
                 Some(FeatureData::Crosswalk(c)) if c.polygon.len() >= 3 => {
                     m.crosswalks.push(c.polygon.iter().map(|p| (p.x(), p.y())).collect());
@@ -147,7 +165,8 @@ impl LaneMap {
                 _ => {}
             }
         }
-        let idx = |v: &[i64]| -> Vec<usize> { v.iter().filter_map(|id| ids.get(id).copied()).collect() };
+        let idx =
+            |v: &[i64]| -> Vec<usize> { v.iter().filter_map(|id| ids.get(id).copied()).collect() };
         let clamp = |i: i32, n: usize| (i.max(0) as usize).min(n.saturating_sub(1));
         for (lane, l) in m.lanes.iter_mut().zip(&raw) {
             let n = lane.pts.len();
@@ -157,7 +176,11 @@ impl LaneMap {
                 v.iter()
                     .filter_map(|x| {
                         let lane = *ids.get(&x.feature_id())?;
-                        Some(Neighbor { lane, self_start: clamp(x.self_start_index(), n), self_end: clamp(x.self_end_index(), n) })
+                        Some(Neighbor {
+                            lane,
+                            self_start: clamp(x.self_start_index(), n),
+                            self_end: clamp(x.self_end_index(), n),
+                        })
                     })
                     .collect()
             };
@@ -190,13 +213,23 @@ impl LaneMap {
 
     /// Nearest lane vertex to (x, y) whose heading is within `tol` rad of `heading` and
     /// within `radius` m: (lane, vertex, distance).
-    pub fn snap(&self, x: f64, y: f64, heading: f64, tol: f64, radius: f64) -> Option<(usize, usize, f64)> {
+    pub fn snap(
+        &self,
+        x: f64,
+        y: f64,
+        heading: f64,
+        tol: f64,
+        radius: f64,
+    ) -> Option<(usize, usize, f64)> {
         let mut best: Option<(usize, usize, f64)> = None;
         let r2 = radius * radius;
         for (li, l) in self.lanes.iter().enumerate() {
             for (pi, p) in l.pts.iter().enumerate() {
                 let d2 = (p.0 - x).powi(2) + (p.1 - y).powi(2);
-                if d2 <= r2 && best.is_none_or(|b| d2 < b.2) && angle_diff(l.heading[pi], heading) <= tol {
+                if d2 <= r2
+                    && best.is_none_or(|b| d2 < b.2)
+                    && angle_diff(l.heading[pi], heading) <= tol
+                {
                     best = Some((li, pi, d2));
                 }
             }
@@ -206,13 +239,22 @@ impl LaneMap {
 
     /// Lanes with a vertex within `radius` of (x, y) heading less than 90° away, each with
     /// its nearest such vertex, nearest first.
-    pub fn lanes_near(&self, x: f64, y: f64, heading: f64, radius: f64) -> Vec<(usize, usize, f64)> {
+    pub fn lanes_near(
+        &self,
+        x: f64,
+        y: f64,
+        heading: f64,
+        radius: f64,
+    ) -> Vec<(usize, usize, f64)> {
         let mut out = Vec::new();
         for (li, l) in self.lanes.iter().enumerate() {
             let mut best: Option<(usize, f64)> = None;
             for (pi, p) in l.pts.iter().enumerate() {
                 let d = (p.0 - x).hypot(p.1 - y);
-                if d <= radius && best.is_none_or(|b| d < b.1) && angle_diff(l.heading[pi], heading) < std::f64::consts::FRAC_PI_2 {
+                if d <= radius
+                    && best.is_none_or(|b| d < b.1)
+                    && angle_diff(l.heading[pi], heading) < std::f64::consts::FRAC_PI_2
+                {
                     best = Some((pi, d));
                 }
             }
@@ -249,7 +291,11 @@ pub fn nearest_on_polyline(p: (f64, f64), pts: &[(f64, f64)]) -> Option<((f64, f
         let (a, b) = (w[0], w[1]);
         let (dx, dy) = (b.0 - a.0, b.1 - a.1);
         let l2 = dx * dx + dy * dy;
-        let t = if l2 > 0.0 { (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+        let t = if l2 > 0.0 {
+            (((p.0 - a.0) * dx + (p.1 - a.1) * dy) / l2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let q = (a.0 + t * dx, a.1 + t * dy);
         let d = (q.0 - p.0).hypot(q.1 - p.1);
         if best.is_none_or(|b| d < b.2) {

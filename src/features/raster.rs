@@ -62,7 +62,13 @@ pub struct GridTracks {
 
 impl GridTracks {
     /// Transforms every track; `anchor` is the current step and `history` the history length.
-    pub fn new(scenario: &Scenario, frame: &EgoFrame, sdc: usize, anchor: usize, history: usize) -> Self {
+    pub fn new(
+        scenario: &Scenario,
+        frame: &EgoFrame,
+        sdc: usize,
+        anchor: usize,
+        history: usize,
+    ) -> Self {
         let first = (anchor + 1).saturating_sub(history);
         let mut boxes = Vec::with_capacity(scenario.tracks.len());
         let mut class = Vec::with_capacity(scenario.tracks.len());
@@ -76,7 +82,14 @@ impl GridTracks {
                         return GridBox::default();
                     }
                     let (x, y) = frame.to_grid_frame(s.center_x() as f32, s.center_y() as f32);
-                    GridBox { x, y, yaw: s.heading() + frame.grid_angle, length: s.length(), width: s.width(), valid: true }
+                    GridBox {
+                        x,
+                        y,
+                        yaw: s.heading() + frame.grid_angle,
+                        length: s.length(),
+                        width: s.width(),
+                        valid: true,
+                    }
                 })
                 .collect();
             observed.push(b.iter().take(anchor + 1).skip(first).any(|b| b.valid));
@@ -225,7 +238,13 @@ impl FlowCanvas {
 }
 
 /// Renders step `s` into `t`; with `flow`, also accumulates the backward flow from `s − Δ`.
-fn render_step(tracks: &GridTracks, sampler: &mut BoxSampler, s: usize, mut flow: Option<(usize, &mut FlowCanvas)>, t: &mut Targets) {
+fn render_step(
+    tracks: &GridTracks,
+    sampler: &mut BoxSampler,
+    s: usize,
+    mut flow: Option<(usize, &mut FlowCanvas)>,
+    t: &mut Targets,
+) {
     let (h, w) = (t.obs.0.height, t.obs.0.width);
     let hw = h * w;
     let mut prev: Vec<(f32, f32)> = Vec::new();
@@ -235,7 +254,10 @@ fn render_step(tracks: &GridTracks, sampler: &mut BoxSampler, s: usize, mut flow
         if sampler.outside(&b) {
             continue;
         }
-        let back = flow.as_ref().and_then(|(ws, _)| s.checked_sub(*ws)).and_then(|p| tracks.get(ti, p).copied());
+        let back = flow
+            .as_ref()
+            .and_then(|(ws, _)| s.checked_sub(*ws))
+            .and_then(|p| tracks.get(ti, p).copied());
         if let Some(pb) = back {
             sampler.sample(&pb);
             prev.clear();
@@ -320,7 +342,11 @@ pub fn render_agents(tracks: &GridTracks, cfg: &FeatureConfig, anchor: usize) ->
     for t in 0..th {
         let Some(s) = (anchor + 1 + t).checked_sub(th) else { continue };
         let last = t + 1 == th;
-        let mut tg = Targets { obs: (&mut out.history, t * 3), occ: None, ego: Some((&mut out.history_ego, t)) };
+        let mut tg = Targets {
+            obs: (&mut out.history, t * 3),
+            occ: None,
+            ego: Some((&mut out.history_ego, t)),
+        };
         render_step(tracks, &mut sampler, s, last.then_some((ws, &mut fc)), &mut tg);
         if last {
             let dst = &mut out.history_flow;
@@ -333,15 +359,23 @@ pub fn render_agents(tracks: &GridTracks, cfg: &FeatureConfig, anchor: usize) ->
     for k in 0..k_n {
         // Steps whose occupancy forms waypoint k, and those of its flow origin.
         let (occ_steps, origin_steps): (Vec<usize>, Vec<usize>) = if cfg.cumulative_waypoints {
-            ((anchor + k * ws + 1..=anchor + (k + 1) * ws).collect(), ((anchor + k * ws + 1).saturating_sub(ws)..=anchor + k * ws).collect())
+            (
+                (anchor + k * ws + 1..=anchor + (k + 1) * ws).collect(),
+                ((anchor + k * ws + 1).saturating_sub(ws)..=anchor + k * ws).collect(),
+            )
         } else {
             (vec![anchor + (k + 1) * ws], vec![anchor + k * ws])
         };
         // Cumulative flow: per component, mean of the non-zero values over the steps.
-        let mut acc = vec![(0.0f32, 0u32, 0.0f32, 0u32); if cfg.cumulative_waypoints { 3 * hw } else { 0 }];
+        let mut acc =
+            vec![(0.0f32, 0u32, 0.0f32, 0u32); if cfg.cumulative_waypoints { 3 * hw } else { 0 }];
         let dst = &mut out.flow[k * 3 * hw * 2..(k + 1) * 3 * hw * 2];
         for &s in &occ_steps {
-            let mut tg = Targets { obs: (&mut out.observed, k * 3), occ: Some((&mut out.occluded, k * 3)), ego: Some((&mut out.ego_future, k)) };
+            let mut tg = Targets {
+                obs: (&mut out.observed, k * 3),
+                occ: Some((&mut out.occluded, k * 3)),
+                ego: Some((&mut out.ego_future, k)),
+            };
             render_step(tracks, &mut sampler, s, Some((ws, &mut fc)), &mut tg);
             if cfg.cumulative_waypoints {
                 fc.drain(|i, dx, dy| {
@@ -380,7 +414,10 @@ pub fn render_agents(tracks: &GridTracks, cfg: &FeatureConfig, anchor: usize) ->
                 let (src_a, src_b) = if k == 0 {
                     (out.history.plane_u8((th - 1) * 3 + c), None)
                 } else {
-                    (out.observed.plane_u8((k - 1) * 3 + c), Some(out.occluded.plane_u8((k - 1) * 3 + c)))
+                    (
+                        out.observed.plane_u8((k - 1) * 3 + c),
+                        Some(out.occluded.plane_u8((k - 1) * 3 + c)),
+                    )
                 };
                 out.flow_origin.or_dense(k * 3 + c, &src_a);
                 if let Some(b) = src_b {
@@ -393,14 +430,22 @@ pub fn render_agents(tracks: &GridTracks, cfg: &FeatureConfig, anchor: usize) ->
 }
 
 /// Checks that `scenario` can be sampled at `anchor` with `cfg` and returns the SDC index.
-pub fn check_scenario(scenario: &Scenario, cfg: &FeatureConfig, anchor: usize) -> Result<usize, super::FeatureError> {
+pub fn check_scenario(
+    scenario: &Scenario,
+    cfg: &FeatureConfig,
+    anchor: usize,
+) -> Result<usize, super::FeatureError> {
     use super::FeatureError;
     cfg.validate()?;
     let sdc = super::frame::sdc_index(scenario)?;
     let len = scenario.tracks[sdc].states.len();
     for (i, t) in scenario.tracks.iter().enumerate() {
         if t.states.len() != len {
-            return Err(FeatureError::RaggedTracks { track: i, got: t.states.len(), expected: len });
+            return Err(FeatureError::RaggedTracks {
+                track: i,
+                got: t.states.len(),
+                expected: len,
+            });
         }
     }
     let need_before = cfg.history_steps.saturating_sub(1).max(cfg.waypoint_steps);
@@ -412,7 +457,11 @@ pub fn check_scenario(scenario: &Scenario, cfg: &FeatureConfig, anchor: usize) -
 }
 
 /// Frame, transformed tracks and all agent grids of `scenario` at `anchor`.
-pub fn rasterise(scenario: &Scenario, cfg: &FeatureConfig, anchor: usize) -> Result<(EgoFrame, GridTracks, AgentRaster), super::FeatureError> {
+pub fn rasterise(
+    scenario: &Scenario,
+    cfg: &FeatureConfig,
+    anchor: usize,
+) -> Result<(EgoFrame, GridTracks, AgentRaster), super::FeatureError> {
     let sdc = check_scenario(scenario, cfg, anchor)?;
     let frame = EgoFrame::of_scenario(scenario, anchor)?;
     let tracks = GridTracks::new(scenario, &frame, sdc, anchor, cfg.history_steps);

@@ -12,15 +12,15 @@ use super::raster::BitPlanes;
 
 /// Plane names of the road-graph raster, in order.
 pub const ROADGRAPH_PLANES: [&str; 9] = [
-    "lane",            // lane centre lines: undefined, freeway, surface street
-    "bike_lane",       // bike-lane centre lines
-    "line_white",      // road lines: unknown and white types (0-3)
-    "line_yellow",     // road lines: yellow types (4-8)
-    "road_edge",       // road edges (boundary and median)
-    "crosswalk",       // crosswalk polygon outlines
-    "signal_stop",     // lanes under a red signal (stop, arrow stop, flashing stop)
-    "signal_caution",  // lanes under yellow (caution, arrow caution, flashing caution)
-    "signal_go",       // lanes under green (go, arrow go)
+    "lane",           // lane centre lines: undefined, freeway, surface street
+    "bike_lane",      // bike-lane centre lines
+    "line_white",     // road lines: unknown and white types (0-3)
+    "line_yellow",    // road lines: yellow types (4-8)
+    "road_edge",      // road edges (boundary and median)
+    "crosswalk",      // crosswalk polygon outlines
+    "signal_stop",    // lanes under a red signal (stop, arrow stop, flashing stop)
+    "signal_caution", // lanes under yellow (caution, arrow caution, flashing caution)
+    "signal_go",      // lanes under green (go, arrow go)
 ];
 
 /// Number of road-graph planes.
@@ -68,7 +68,11 @@ impl Painter<'_> {
     /// Draws the segment a → b into `planes` (every cell the segment passes within half a cell of).
     fn segment(&mut self, a: (f32, f32), b: (f32, f32), planes: &[usize]) {
         let (w, h) = (self.g.width as f32, self.g.height as f32);
-        if (a.0 < -1.0 && b.0 < -1.0) || (a.1 < -1.0 && b.1 < -1.0) || (a.0 > w && b.0 > w) || (a.1 > h && b.1 > h) {
+        if (a.0 < -1.0 && b.0 < -1.0)
+            || (a.1 < -1.0 && b.1 < -1.0)
+            || (a.0 > w && b.0 > w)
+            || (a.1 > h && b.1 > h)
+        {
             return;
         }
         let n = ((a.0 - b.0).abs().max((a.1 - b.1).abs()) * 2.0).ceil().min(1e5) as usize + 1;
@@ -101,7 +105,12 @@ impl Painter<'_> {
 }
 
 /// Renders the road graph at the anchor step: `[NUM_ROADGRAPH_PLANES]` planes.
-pub fn render_roadgraph(scenario: &Scenario, frame: &EgoFrame, g: &GridConfig, anchor: usize) -> BitPlanes {
+pub fn render_roadgraph(
+    scenario: &Scenario,
+    frame: &EgoFrame,
+    g: &GridConfig,
+    anchor: usize,
+) -> BitPlanes {
     let signals = lane_signals(scenario, anchor);
     let mut p = Painter { frame, g, out: BitPlanes::new(NUM_ROADGRAPH_PLANES, g.height, g.width) };
     for f in &scenario.map_features {
@@ -109,7 +118,9 @@ pub fn render_roadgraph(scenario: &Scenario, frame: &EgoFrame, g: &GridConfig, a
         match data {
             FeatureData::Lane(l) => {
                 let mut planes = vec![if l.r#type() as i32 == 3 { 1 } else { 0 }];
-                if let Some(sp) = f.id.and_then(|id| signals.get(&id)).and_then(|s| signal_plane(*s)) {
+                if let Some(sp) =
+                    f.id.and_then(|id| signals.get(&id)).and_then(|s| signal_plane(*s))
+                {
                     planes.push(sp);
                 }
                 p.polyline(l.polyline.iter().map(|q| (q.x(), q.y())), false, &planes);
@@ -118,8 +129,12 @@ pub fn render_roadgraph(scenario: &Scenario, frame: &EgoFrame, g: &GridConfig, a
                 let plane = if (4..=8).contains(&(l.r#type() as i32)) { 3 } else { 2 };
                 p.polyline(l.polyline.iter().map(|q| (q.x(), q.y())), false, &[plane]);
             }
-            FeatureData::RoadEdge(e) => p.polyline(e.polyline.iter().map(|q| (q.x(), q.y())), false, &[4]),
-            FeatureData::Crosswalk(c) => p.polyline(c.polygon.iter().map(|q| (q.x(), q.y())), true, &[5]),
+            FeatureData::RoadEdge(e) => {
+                p.polyline(e.polyline.iter().map(|q| (q.x(), q.y())), false, &[4])
+            }
+            FeatureData::Crosswalk(c) => {
+                p.polyline(c.polygon.iter().map(|q| (q.x(), q.y())), true, &[5])
+            }
             _ => {}
         }
     }

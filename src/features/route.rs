@@ -69,7 +69,14 @@ impl RefRoute {
 type Ctrl = ((f64, f64), usize);
 
 /// Lane vertices from `from` (inclusive) to `to` (exclusive), every `stride`-th.
-fn lane_span(map: &LaneMap, lane: usize, from: usize, to: usize, stride: usize, out: &mut Vec<Ctrl>) {
+fn lane_span(
+    map: &LaneMap,
+    lane: usize,
+    from: usize,
+    to: usize,
+    stride: usize,
+    out: &mut Vec<Ctrl>,
+) {
     let pts = &map.lanes[lane].pts;
     let to = to.min(pts.len());
     let mut i = from;
@@ -80,7 +87,14 @@ fn lane_span(map: &LaneMap, lane: usize, from: usize, to: usize, stride: usize, 
 }
 
 /// Builds the route of the SDC at `anchor`.
-pub fn build_route(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: usize, anchor: usize, cfg: &RouteConfig) -> Result<RefRoute, FeatureError> {
+pub fn build_route(
+    scenario: &Scenario,
+    map: &LaneMap,
+    frame: &EgoFrame,
+    sdc: usize,
+    anchor: usize,
+    cfg: &RouteConfig,
+) -> Result<RefRoute, FeatureError> {
     let tol = f64::from(cfg.heading_tolerance_deg).to_radians();
     let radius = f64::from(cfg.snap_radius_m);
     let states = &scenario.tracks[sdc].states;
@@ -91,13 +105,18 @@ pub fn build_route(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: us
         if !s.valid() || (i % cfg.waypoint_stride != 0 && i != anchor) {
             continue;
         }
-        if let Some(sn) = map.snap(s.center_x(), s.center_y(), f64::from(s.heading()), tol, radius) {
+        if let Some(sn) = map.snap(s.center_x(), s.center_y(), f64::from(s.heading()), tol, radius)
+        {
             snaps.push(sn);
         }
     }
     let (first, last) = match (snaps.first(), snaps.last()) {
         (Some(f), Some(l)) => (*f, *l),
-        _ => return Err(FeatureError::NoRoute("no lane near the SDC's logged track with a consistent heading".into())),
+        _ => {
+            return Err(FeatureError::NoRoute(
+                "no lane near the SDC's logged track with a consistent heading".into(),
+            ));
+        }
     };
     let stride = cfg.extension_stride;
     let mut ctrl: Vec<Ctrl> = Vec::new();
@@ -112,7 +131,8 @@ pub fn build_route(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: us
         ctrl.push((map.lanes[l].pts[p], l));
     }
     // Ahead: the last lane, then first exits until the route is long enough.
-    let need_ahead = f64::from(cfg.spacing_m) * cfg.stations_ahead as f64 + f64::from(cfg.lookahead_margin_m);
+    let need_ahead =
+        f64::from(cfg.spacing_m) * cfg.stations_ahead as f64 + f64::from(cfg.lookahead_margin_m);
     lane_span(map, last.0, last.1 + 1, usize::MAX, stride, &mut ctrl);
     let mut lane = last.0;
     let mut ahead = 0.0;
@@ -134,7 +154,8 @@ pub fn build_route(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: us
     }
     let ctrl = monotone(ctrl, f64::from(cfg.min_point_gap_m));
     let pts: Vec<(f64, f64)> = ctrl.iter().map(|c| c.0).collect();
-    let spline = Spline2::new(&pts).ok_or_else(|| FeatureError::NoRoute("fewer than two distinct route points".into()))?;
+    let spline = Spline2::new(&pts)
+        .ok_or_else(|| FeatureError::NoRoute("fewer than two distinct route points".into()))?;
     // Knot parameters and their lanes, for the per-station speed limit.
     let knot_lane: Vec<usize> = ctrl.iter().map(|c| c.1).collect();
     sample_route(&spline, &knot_lane, map, frame, cfg)
@@ -167,7 +188,13 @@ fn monotone(ctrl: Vec<Ctrl>, gap: f64) -> Vec<Ctrl> {
     out
 }
 
-fn sample_route(spline: &Spline2, knot_lane: &[usize], map: &LaneMap, frame: &EgoFrame, cfg: &RouteConfig) -> Result<RefRoute, FeatureError> {
+fn sample_route(
+    spline: &Spline2,
+    knot_lane: &[usize],
+    map: &LaneMap,
+    frame: &EgoFrame,
+    cfg: &RouteConfig,
+) -> Result<RefRoute, FeatureError> {
     let ds = f64::from(cfg.spacing_m);
     let len = spline.length();
     // The SDC's parameter: nearest sample on a coarse-then-fine search.
@@ -184,8 +211,13 @@ fn sample_route(spline: &Spline2, knot_lane: &[usize], map: &LaneMap, frame: &Eg
         s += ds;
     }
     let n = cfg.stations_behind + cfg.stations_ahead;
-    let mut r = RefRoute { spacing_m: cfg.spacing_m, ego_index: cfg.stations_behind as u32, ..Default::default() };
-    let reds: Vec<(f64, f64)> = map.lanes.iter().filter(|l| is_red(l.signal)).filter_map(|l| l.stop_point).collect();
+    let mut r = RefRoute {
+        spacing_m: cfg.spacing_m,
+        ego_index: cfg.stations_behind as u32,
+        ..Default::default()
+    };
+    let reds: Vec<(f64, f64)> =
+        map.lanes.iter().filter(|l| is_red(l.signal)).filter_map(|l| l.stop_point).collect();
     let mut red_best: Option<(u32, f64)> = None;
     let mut world: Vec<(f64, f64)> = Vec::with_capacity(n);
     for i in 0..n {
@@ -214,7 +246,12 @@ fn sample_route(spline: &Spline2, knot_lane: &[usize], map: &LaneMap, frame: &Eg
     // Per red stop point, its closest station at or ahead of the SDC; the first such station.
     let rad = f64::from(cfg.red_light_radius_m);
     for sp in &reds {
-        let near = world.iter().enumerate().skip(cfg.stations_behind).map(|(i, w)| (i, (w.0 - sp.0).hypot(w.1 - sp.1))).min_by(|a, b| a.1.total_cmp(&b.1));
+        let near = world
+            .iter()
+            .enumerate()
+            .skip(cfg.stations_behind)
+            .map(|(i, w)| (i, (w.0 - sp.0).hypot(w.1 - sp.1)))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
         if let Some((i, d)) = near.filter(|n| n.1 <= rad)
             && red_best.is_none_or(|b| (i as u32) < b.0)
         {

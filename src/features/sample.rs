@@ -14,7 +14,9 @@ use super::lanes::LaneMap;
 use super::raster::{BitPlanes, FlowPlanes, rasterise};
 use super::roadgraph::render_roadgraph;
 use super::route::{RefRoute, build_route};
-use super::vectors::{AgentVectors, CrosswalkVectors, LaneVectors, agent_vectors, crosswalk_vectors, lane_vectors};
+use super::vectors::{
+    AgentVectors, CrosswalkVectors, LaneVectors, agent_vectors, crosswalk_vectors, lane_vectors,
+};
 use super::{FeatureConfig, FeatureError};
 
 /// Ego future target features: x, y, heading, vx, vy.
@@ -118,11 +120,19 @@ pub fn anchor_steps(scenario: &Scenario, cfg: &FeatureConfig) -> Vec<usize> {
 }
 
 /// Ego future targets: `[F][5]` and validity.
-fn ego_future(scenario: &Scenario, frame: &EgoFrame, sdc: usize, anchor: usize, f_n: usize) -> (Vec<f32>, Vec<u8>) {
+fn ego_future(
+    scenario: &Scenario,
+    frame: &EgoFrame,
+    sdc: usize,
+    anchor: usize,
+    f_n: usize,
+) -> (Vec<f32>, Vec<u8>) {
     let mut v = vec![0.0; f_n * EGO_FUTURE_FEATURES];
     let mut valid = vec![0; f_n];
     for i in 0..f_n {
-        let Some(s) = scenario.tracks[sdc].states.get(anchor + 1 + i).filter(|s| s.valid()) else { continue };
+        let Some(s) = scenario.tracks[sdc].states.get(anchor + 1 + i).filter(|s| s.valid()) else {
+            continue;
+        };
         let (x, y) = frame.to_ego(s.center_x(), s.center_y());
         let (vx, vy) = frame.rotate_to_ego(f64::from(s.velocity_x()), f64::from(s.velocity_y()));
         let h = frame.heading_to_ego(f64::from(s.heading()));
@@ -133,13 +143,18 @@ fn ego_future(scenario: &Scenario, frame: &EgoFrame, sdc: usize, anchor: usize, 
 }
 
 /// Builds the sample of `scenario` at `anchor`.
-pub fn build_sample(scenario: &Scenario, cfg: &FeatureConfig, anchor: usize) -> Result<Sample, FeatureError> {
+pub fn build_sample(
+    scenario: &Scenario,
+    cfg: &FeatureConfig,
+    anchor: usize,
+) -> Result<Sample, FeatureError> {
     let (frame, tracks, r) = rasterise(scenario, cfg, anchor)?;
     let sdc = tracks.sdc;
     let map = LaneMap::new(scenario, anchor);
     let route = build_route(scenario, &map, &frame, sdc, anchor, &cfg.route)?;
     let (h, w) = (cfg.grid.height, cfg.grid.width);
-    let (ego_future, ego_future_valid) = ego_future(scenario, &frame, sdc, anchor, cfg.future_steps);
+    let (ego_future, ego_future_valid) =
+        ego_future(scenario, &frame, sdc, anchor, cfg.future_steps);
     Ok(Sample {
         scenario_id: scenario.scenario_id().to_string(),
         anchor_step: anchor as u32,

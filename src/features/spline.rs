@@ -59,7 +59,11 @@ impl Spline1 {
     fn eval(&self, t: f64) -> (f64, f64, f64) {
         let (i, dt) = self.seg(t);
         let (a, b, c, d) = (self.a[i], self.b[i], self.c[i], self.d[i]);
-        (a + b * dt + c * dt * dt + d * dt * dt * dt, b + 2.0 * c * dt + 3.0 * d * dt * dt, 2.0 * c + 6.0 * d * dt)
+        (
+            a + b * dt + c * dt * dt + d * dt * dt * dt,
+            b + 2.0 * c * dt + 3.0 * d * dt * dt,
+            2.0 * c + 6.0 * d * dt,
+        )
     }
 }
 
@@ -133,10 +137,12 @@ mod tests {
     #[test]
     fn circle_curvature_and_line() {
         // Points on a circle of radius 20: curvature ≈ 1/20 in the middle.
-        let pts: Vec<(f64, f64)> = (0..=40).map(|i| {
-            let a = i as f64 * 0.05;
-            (20.0 * a.cos(), 20.0 * a.sin())
-        }).collect();
+        let pts: Vec<(f64, f64)> = (0..=40)
+            .map(|i| {
+                let a = i as f64 * 0.05;
+                (20.0 * a.cos(), 20.0 * a.sin())
+            })
+            .collect();
         let sp = Spline2::new(&pts).expect("spline");
         let mid = sp.at(sp.length() / 2.0);
         assert!((mid.curvature - 0.05).abs() < 1e-3, "{}", mid.curvature);

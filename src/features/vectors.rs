@@ -55,7 +55,13 @@ fn type_slot(t: ObjectType) -> usize {
 }
 
 /// Builds the agent vectors.
-pub fn agent_vectors(scenario: &Scenario, tracks: &GridTracks, frame: &EgoFrame, cfg: &FeatureConfig, anchor: usize) -> AgentVectors {
+pub fn agent_vectors(
+    scenario: &Scenario,
+    tracks: &GridTracks,
+    frame: &EgoFrame,
+    cfg: &FeatureConfig,
+    anchor: usize,
+) -> AgentVectors {
     let a_n = cfg.vectors.max_agents;
     let t_n = cfg.history_steps;
     let sdc = tracks.sdc;
@@ -70,7 +76,8 @@ pub fn agent_vectors(scenario: &Scenario, tracks: &GridTracks, frame: &EgoFrame,
         cands.push((x.hypot(y), i));
     }
     cands.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let order: Vec<usize> = std::iter::once(sdc).chain(cands.into_iter().map(|c| c.1)).take(a_n).collect();
+    let order: Vec<usize> =
+        std::iter::once(sdc).chain(cands.into_iter().map(|c| c.1)).take(a_n).collect();
     let mut v = AgentVectors {
         states: vec![0.0; a_n * t_n * AGENT_FEATURES],
         valid: vec![0; a_n * t_n],
@@ -90,10 +97,12 @@ pub fn agent_vectors(scenario: &Scenario, tracks: &GridTracks, frame: &EgoFrame,
         for t in 0..t_n {
             let Some(s) = tr.states.get(first + t).filter(|s| s.valid()) else { continue };
             let (x, y) = frame.to_ego(s.center_x(), s.center_y());
-            let (vx, vy) = frame.rotate_to_ego(f64::from(s.velocity_x()), f64::from(s.velocity_y()));
+            let (vx, vy) =
+                frame.rotate_to_ego(f64::from(s.velocity_x()), f64::from(s.velocity_y()));
             let o = (a * t_n + t) * AGENT_FEATURES;
             let h = frame.heading_to_ego(f64::from(s.heading()));
-            v.states[o..o + AGENT_FEATURES].copy_from_slice(&[x as f32, y as f32, vx as f32, vy as f32, h as f32]);
+            v.states[o..o + AGENT_FEATURES]
+                .copy_from_slice(&[x as f32, y as f32, vx as f32, vy as f32, h as f32]);
             v.valid[a * t_n + t] = 1;
         }
     }
@@ -112,7 +121,14 @@ pub struct LaneVectors {
 /// A candidate lane sequence: lanes in order and the start vertex on the first.
 type Seq = (Vec<usize>, usize);
 
-fn dfs(map: &LaneMap, seq: &mut Vec<usize>, len: f64, need: f64, out: &mut Vec<Vec<usize>>, limit: usize) {
+fn dfs(
+    map: &LaneMap,
+    seq: &mut Vec<usize>,
+    len: f64,
+    need: f64,
+    out: &mut Vec<Vec<usize>>,
+    limit: usize,
+) {
     let last = *seq.last().unwrap_or(&0);
     let exits = &map.lanes[last].exits;
     if len >= need || exits.is_empty() || seq.len() > 12 || out.len() >= limit {
@@ -165,7 +181,12 @@ fn resample_seq(map: &LaneMap, seq: &Seq, step: f64, n: usize) -> Vec<LanePoint>
         let heading = (b.1 - a.1).atan2(b.0 - a.0);
         while target <= acc + seg && out.len() < n {
             let t = if seg > 0.0 { (target - acc) / seg } else { 0.0 };
-            out.push(LanePoint { p: (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1)), heading, lane: w[0].1, vertex: w[0].2 });
+            out.push(LanePoint {
+                p: (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1)),
+                heading,
+                lane: w[0].1,
+                vertex: w[0].2,
+            });
             target += step;
         }
         acc += seg;
@@ -177,9 +198,16 @@ fn resample_seq(map: &LaneMap, seq: &Seq, step: f64, n: usize) -> Vec<LanePoint>
 }
 
 /// Builds the route-lane vectors (see the module docs).
-pub fn lane_vectors(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: usize, vc: &VectorConfig) -> LaneVectors {
+pub fn lane_vectors(
+    scenario: &Scenario,
+    map: &LaneMap,
+    frame: &EgoFrame,
+    sdc: usize,
+    vc: &VectorConfig,
+) -> LaneVectors {
     let (l_n, p_n) = (vc.route_lanes, vc.lane_points);
-    let mut out = LaneVectors { points: vec![0.0; l_n * p_n * LANE_FEATURES], valid: vec![0; l_n * p_n] };
+    let mut out =
+        LaneVectors { points: vec![0.0; l_n * p_n * LANE_FEATURES], valid: vec![0; l_n * p_n] };
     let step = f64::from(vc.lane_point_spacing_m);
     let need = step * p_n as f64;
     // Lanes near the SDC, growing the radius until some are found.
@@ -192,7 +220,8 @@ pub fn lane_vectors(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: u
     let mut starts: Vec<(usize, usize)> = near.iter().map(|n| (n.0, n.1)).collect();
     for &(l, v, _) in &near {
         for nb in map.lanes[l].left.iter().chain(&map.lanes[l].right) {
-            if (nb.self_start..=nb.self_end).contains(&v) && !starts.iter().any(|s| s.0 == nb.lane) {
+            if (nb.self_start..=nb.self_end).contains(&v) && !starts.iter().any(|s| s.0 == nb.lane)
+            {
                 let nl = &map.lanes[nb.lane];
                 let nv = nl.pts.iter().enumerate().min_by(|a, b| {
                     let da = (a.1.0 - frame.x).hypot(a.1.1 - frame.y);
@@ -208,16 +237,30 @@ pub fn lane_vectors(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: u
     let mut seqs: Vec<Seq> = Vec::new();
     for &(l, v) in &starts {
         let mut found = Vec::new();
-        dfs(map, &mut vec![l], lane_len(&map.lanes[l], v), need, &mut found, 4 * vc.lane_candidates.max(1));
+        dfs(
+            map,
+            &mut vec![l],
+            lane_len(&map.lanes[l], v),
+            need,
+            &mut found,
+            4 * vc.lane_candidates.max(1),
+        );
         seqs.extend(found.into_iter().map(|s| (s, v)));
     }
     // Privileged selection: the sequences closest to the SDC's final logged position.
-    let goal = scenario.tracks[sdc].states.iter().rev().find(|s| s.valid()).map(|s| (s.center_x(), s.center_y()));
+    let goal = scenario.tracks[sdc]
+        .states
+        .iter()
+        .rev()
+        .find(|s| s.valid())
+        .map(|s| (s.center_x(), s.center_y()));
     let mut scored: Vec<(f64, Vec<LanePoint>)> = seqs
         .iter()
         .map(|s| {
             let pts = resample_seq(map, s, step, p_n);
-            let d = goal.map_or(0.0, |g| pts.iter().map(|q| (q.p.0 - g.0).hypot(q.p.1 - g.1)).fold(f64::INFINITY, f64::min));
+            let d = goal.map_or(0.0, |g| {
+                pts.iter().map(|q| (q.p.0 - g.0).hypot(q.p.1 - g.1)).fold(f64::INFINITY, f64::min)
+            });
             (d, pts)
         })
         .collect();
@@ -227,7 +270,9 @@ pub fn lane_vectors(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: u
         // Drop duplicates (same first and last point as one already kept).
         let dup = kept.iter().any(|k| {
             let same = |a: &LanePoint, b: &LanePoint| (a.p.0 - b.p.0).hypot(a.p.1 - b.p.1) < 0.1;
-            k.len() == pts.len() && same(&k[0], &pts[0]) && same(&k[k.len() - 1], &pts[pts.len() - 1])
+            k.len() == pts.len()
+                && same(&k[0], &pts[0])
+                && same(&k[k.len() - 1], &pts[pts.len() - 1])
         });
         if !dup && kept.len() < l_n {
             kept.push(pts);
@@ -261,7 +306,12 @@ pub fn lane_vectors(scenario: &Scenario, map: &LaneMap, frame: &EgoFrame, sdc: u
             f[9] = lane.speed_limit;
             f[10] = lane.lane_type as f32;
             f[13] = lane.signal as f32;
-            f[14] = f32::from(u8::from(map.lanes.iter().filter_map(|l| l.stop_point).any(|sp| (sp.0 - q.p.0).hypot(sp.1 - q.p.1) <= stop_r)));
+            f[14] = f32::from(u8::from(
+                map.lanes
+                    .iter()
+                    .filter_map(|l| l.stop_point)
+                    .any(|sp| (sp.0 - q.p.0).hypot(sp.1 - q.p.1) <= stop_r),
+            ));
             f[15] = f32::from(u8::from(lane.interpolating));
             f[16] = f32::from(u8::from(lane.stop_sign));
             let o = (li * p_n + pi) * LANE_FEATURES;
@@ -282,7 +332,9 @@ pub struct CrosswalkVectors {
 }
 
 fn segments_cross(a: (f64, f64), b: (f64, f64), c: (f64, f64), d: (f64, f64)) -> bool {
-    let o = |p: (f64, f64), q: (f64, f64), r: (f64, f64)| (q.0 - p.0) * (r.1 - p.1) - (q.1 - p.1) * (r.0 - p.0);
+    let o = |p: (f64, f64), q: (f64, f64), r: (f64, f64)| {
+        (q.0 - p.0) * (r.1 - p.1) - (q.1 - p.1) * (r.0 - p.0)
+    };
     let (d1, d2, d3, d4) = (o(c, d, a), o(c, d, b), o(a, b, c), o(a, b, d));
     (d1 > 0.0) != (d2 > 0.0) && (d3 > 0.0) != (d4 > 0.0)
 }
@@ -290,15 +342,24 @@ fn segments_cross(a: (f64, f64), b: (f64, f64), c: (f64, f64), d: (f64, f64)) ->
 /// Builds the crosswalk vectors.
 pub fn crosswalk_vectors(map: &LaneMap, frame: &EgoFrame, vc: &VectorConfig) -> CrosswalkVectors {
     let (c_n, p_n) = (vc.crosswalks, vc.crosswalk_points);
-    let mut out = CrosswalkVectors { points: vec![0.0; c_n * p_n * CROSSWALK_FEATURES], valid: vec![0; c_n] };
-    let (l, n, f) = (f64::from(vc.cone_length_m), f64::from(vc.cone_near_half_m), f64::from(vc.cone_far_half_m));
+    let mut out =
+        CrosswalkVectors { points: vec![0.0; c_n * p_n * CROSSWALK_FEATURES], valid: vec![0; c_n] };
+    let (l, n, f) = (
+        f64::from(vc.cone_length_m),
+        f64::from(vc.cone_near_half_m),
+        f64::from(vc.cone_far_half_m),
+    );
     let cone = [(0.0, -n), (l, -f), (l, f), (0.0, n)];
     let mut hits: Vec<(f64, Vec<(f64, f64)>)> = Vec::new();
     for poly in &map.crosswalks {
         let ego: Vec<(f64, f64)> = poly.iter().map(|p| frame.to_ego(p.0, p.1)).collect();
         let meets = ego.iter().any(|&p| point_in_polygon(p, &cone))
             || cone.iter().any(|&c| point_in_polygon(c, &ego))
-            || (0..ego.len()).any(|i| (0..4).any(|j| segments_cross(ego[i], ego[(i + 1) % ego.len()], cone[j], cone[(j + 1) % 4])));
+            || (0..ego.len()).any(|i| {
+                (0..4).any(|j| {
+                    segments_cross(ego[i], ego[(i + 1) % ego.len()], cone[j], cone[(j + 1) % 4])
+                })
+            });
         if meets {
             let d = ego.iter().map(|p| p.0.hypot(p.1)).fold(f64::INFINITY, f64::min);
             hits.push((d, ego));
@@ -314,7 +375,11 @@ pub fn crosswalk_vectors(map: &LaneMap, frame: &EgoFrame, vc: &VectorConfig) -> 
         let mut seg = 0;
         for pi in 0..p_n {
             let target = per * pi as f64 / p_n as f64;
-            while seg + 2 < closed.len() && acc + (closed[seg + 1].0 - closed[seg].0).hypot(closed[seg + 1].1 - closed[seg].1) < target {
+            while seg + 2 < closed.len()
+                && acc
+                    + (closed[seg + 1].0 - closed[seg].0).hypot(closed[seg + 1].1 - closed[seg].1)
+                    < target
+            {
                 acc += (closed[seg + 1].0 - closed[seg].0).hypot(closed[seg + 1].1 - closed[seg].1);
                 seg += 1;
             }

@@ -67,7 +67,11 @@ impl TensorBuffer {
 
     /// A binding of exactly the tensor's elements.
     pub fn binding(&self) -> wgpu::BufferBinding<'_> {
-        wgpu::BufferBinding { buffer: self.buffer(), offset: self.offset(), size: NonZeroU64::new(self.bytes) }
+        wgpu::BufferBinding {
+            buffer: self.buffer(),
+            offset: self.offset(),
+            size: NonZeroU64::new(self.bytes),
+        }
     }
 }
 

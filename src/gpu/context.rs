@@ -72,6 +72,33 @@ pub enum GpuError {
     },
 }
 
+/// A GPU operation that failed after the device was made: a validation error, a lost device,
+/// a failed readback. Each variant keeps wgpu's error as its source.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuRunError {
+    /// Work inside a validation error scope was invalid (a bad binding, a dispatch too large).
+    #[error("{what}: validation failed")]
+    Validation {
+        /// What was being recorded or submitted.
+        what: String,
+        /// wgpu's validation error.
+        #[source]
+        source: wgpu::Error,
+    },
+    /// Waiting for the queue failed (device lost, timeout).
+    #[error("waiting for the GPU failed")]
+    Poll(#[source] wgpu::PollError),
+    /// The map callback was dropped without an answer (device lost).
+    #[error("the readback's map callback was dropped")]
+    MapDropped(#[source] std::sync::mpsc::RecvError),
+    /// Mapping the staging buffer failed.
+    #[error("mapping the readback buffer failed")]
+    Map(#[source] wgpu::BufferAsyncError),
+    /// The mapped range could not be viewed.
+    #[error("viewing the mapped readback buffer failed")]
+    MappedRange(#[source] wgpu::MapRangeError),
+}
+
 /// One adapter as enumerated, for `opgp info` and error messages.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct AdapterSummary {
@@ -176,7 +203,9 @@ impl GpuContext {
             let reason = match (&options.adapter_name, options.software_only) {
                 (Some(n), _) => format!("none is named like {n:?}"),
                 (None, true) => "no software adapter; install mesa-vulkan-drivers".to_string(),
-                (None, false) => "no hardware adapter and software adapters not allowed".to_string(),
+                (None, false) => {
+                    "no hardware adapter and software adapters not allowed".to_string()
+                }
             };
             return Err(GpuError::NoAdapter { reason, seen: seen() });
         };
@@ -184,7 +213,8 @@ impl GpuContext {
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("opgp"),
             // The same set cubecl's WGSL path asks for, so burn accepts this device.
-            required_features: adapter.features().difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
+            required_features:
+                adapter.features().difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
             required_limits: adapter.limits(),
             ..Default::default()
         }))

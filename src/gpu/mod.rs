@@ -8,4 +8,4 @@ pub mod kernels;
 pub mod layout;
 pub mod shaders;
 
-pub use context::{GpuContext, GpuError, GpuOptions};
+pub use context::{GpuContext, GpuError, GpuOptions, GpuRunError};

@@ -33,11 +33,8 @@ pub const GAUSS_NEWTON: &str = concat!(
 
 impl ShaderId {
     /// Every kernel.
-    pub const ALL: [ShaderId; 3] = [
-        ShaderId::FrenetGather,
-        ShaderId::OccupancyCost,
-        ShaderId::GaussNewton,
-    ];
+    pub const ALL: [ShaderId; 3] =
+        [ShaderId::FrenetGather, ShaderId::OccupancyCost, ShaderId::GaussNewton];
 
     /// The assembled WGSL source.
     pub fn source(self) -> &'static str {

@@ -206,17 +206,31 @@ pub fn flow_warp(origin: &[f32], flow: &[f32], h: usize, w: usize) -> Vec<f32> {
     (0..h * w)
         .map(|i| {
             // Missing flow (a short slice) counts as zero motion.
-            let d = [flow.get(2 * i).copied().unwrap_or(0.0), flow.get(2 * i + 1).copied().unwrap_or(0.0)];
+            let d = [
+                flow.get(2 * i).copied().unwrap_or(0.0),
+                flow.get(2 * i + 1).copied().unwrap_or(0.0),
+            ];
             flow_warp_at(origin, h, w, i / w, i % w, d)
         })
         .collect()
 }
 
 /// [`flow_warp`] at one cell (`row`, `col`) with flow `d` = (dx, dy) in cells.
-pub fn flow_warp_at(origin: &[f32], h: usize, w: usize, row: usize, col: usize, d: [f32; 2]) -> f32 {
+pub fn flow_warp_at(
+    origin: &[f32],
+    h: usize,
+    w: usize,
+    row: usize,
+    col: usize,
+    d: [f32; 2],
+) -> f32 {
     let (ph, pw) = (h + 4, w + 4);
     let at = |r: usize, c: usize| -> f32 {
-        if r < 2 || c < 2 || r >= h + 2 || c >= w + 2 { 0.0 } else { origin.get((r - 2) * w + (c - 2)).copied().unwrap_or(0.0) }
+        if r < 2 || c < 2 || r >= h + 2 || c >= w + 2 {
+            0.0
+        } else {
+            origin.get((r - 2) * w + (c - 2)).copied().unwrap_or(0.0)
+        }
     };
     let qx = col as f32 + d[0] + 2.0;
     let qy = row as f32 + d[1] + 2.0;
@@ -269,7 +283,13 @@ pub struct WaypointAccumulator {
 
 impl WaypointAccumulator {
     /// Adds occupancy only (no flow metrics).
-    pub fn add_occupancy(&mut self, true_obs: &[f32], true_occ: &[f32], pred_obs: &[f32], pred_occ: &[f32]) {
+    pub fn add_occupancy(
+        &mut self,
+        true_obs: &[f32],
+        true_occ: &[f32],
+        pred_obs: &[f32],
+        pred_occ: &[f32],
+    ) {
         self.observed_auc.add(true_obs, pred_obs);
         self.observed_iou.add(true_obs, pred_obs);
         self.occluded_auc.add(true_occ, pred_occ);
@@ -283,7 +303,12 @@ impl WaypointAccumulator {
         self.add_occupancy(truth.observed, truth.occluded, pred.observed, pred.occluded);
         self.epe.add(truth.flow, pred.flow);
         let warped = flow_warp(truth.flow_origin, pred.flow, h, w);
-        let cells = truth.observed.iter().zip(truth.occluded).zip(pred.observed.iter().zip(pred.occluded)).zip(&warped);
+        let cells = truth
+            .observed
+            .iter()
+            .zip(truth.occluded)
+            .zip(pred.observed.iter().zip(pred.occluded))
+            .zip(&warped);
         for (((to, tc), (po, pc)), wv) in cells {
             let t_all = (to + tc).clamp(0.0, 1.0);
             let p_all = (po + pc).clamp(0.0, 1.0) * wv;
@@ -368,7 +393,8 @@ impl OccupancyAccumulator {
 
     /// The official rule for which waypoints count, then means.
     pub fn finish(&self) -> OccupancyMetrics {
-        let (mut oa, mut oi, mut ca, mut ci, mut e, mut wa, mut wi) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut oa, mut oi, mut ca, mut ci, mut e, mut wa, mut wi) =
+            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
         for (k, w) in self.waypoints.iter().enumerate() {
             if w.observed_nonempty {
                 oa.push(w.observed_auc.value());
@@ -380,7 +406,10 @@ impl OccupancyAccumulator {
             }
             let (prev_obs, prev_occ) = match k {
                 0 => (true, true),
-                _ => (self.waypoints[k - 1].observed_nonempty, self.waypoints[k - 1].occluded_nonempty),
+                _ => (
+                    self.waypoints[k - 1].observed_nonempty,
+                    self.waypoints[k - 1].occluded_nonempty,
+                ),
             };
             if (w.observed_nonempty && prev_obs) || (w.occluded_nonempty && prev_occ) {
                 e.push(w.epe.value());

@@ -18,10 +18,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Plan steps.
-pub const STEPS: usize = 50;
-/// Step, seconds.
-pub const DT: f32 = 0.1;
+use crate::shapes::{GRID_PIXELS, GRID_SIZE, N_STEPS, PIXELS_PER_M, PLAN_DT_S, SDC_COL, SDC_ROW};
+
 /// Off-route threshold, metres (code and paper).
 pub const OFF_ROUTE_M: f32 = 5.0;
 
@@ -94,11 +92,11 @@ pub struct GtOccupancy<'a> {
 #[derive(Clone, Copy, Debug)]
 pub struct PlanningSample<'a> {
     /// The plan: (x, y, heading) at t = 0.1..5.0 s, ego frame.
-    pub plan: &'a [[f32; 3]; STEPS],
+    pub plan: &'a [[f32; 3]; N_STEPS],
     /// Ground-truth future (x, y, heading).
-    pub gt: &'a [[f32; 3]; STEPS],
+    pub gt: &'a [[f32; 3]; N_STEPS],
     /// Which ground-truth steps are valid.
-    pub gt_valid: &'a [bool; STEPS],
+    pub gt_valid: &'a [bool; N_STEPS],
     /// Reference route polyline (ego frame).
     pub route: &'a [[f32; 2]],
     /// Stop-line arc length along the route from the ego's projection, if a red light applies.
@@ -138,15 +136,14 @@ pub struct PlanningMetrics {
 
 /// L2 errors at steps 9, 29, 49 and the ADE over valid steps.
 pub fn displacement_errors(
-    plan: &[[f32; 3]; STEPS],
-    gt: &[[f32; 3]; STEPS],
-    valid: &[bool; STEPS],
+    plan: &[[f32; 3]; N_STEPS],
+    gt: &[[f32; 3]; N_STEPS],
+    valid: &[bool; N_STEPS],
 ) -> ([f32; 3], f32) {
     let err = |k: usize| ((plan[k][0] - gt[k][0]).powi(2) + (plan[k][1] - gt[k][1]).powi(2)).sqrt();
     let l2 = [9, 29, 49].map(|k| if valid[k] { err(k) } else { f32::NAN });
-    let (sum, n) = (0..STEPS)
-        .filter(|&k| valid[k])
-        .fold((0.0, 0usize), |(s, n), k| (s + err(k), n + 1));
+    let (sum, n) =
+        (0..N_STEPS).filter(|&k| valid[k]).fold((0.0, 0usize), |(s, n), k| (s + err(k), n + 1));
     (l2, if n > 0 { sum / n as f32 } else { f32::NAN })
 }
 
@@ -167,9 +164,8 @@ pub fn distance_to_polyline(p: [f32; 2], line: &[[f32; 2]]) -> f32 {
 }
 
 /// Whether any point is more than [`OFF_ROUTE_M`] from the route.
-pub fn off_route(plan: &[[f32; 3]; STEPS], route: &[[f32; 2]]) -> bool {
-    plan.iter()
-        .any(|p| distance_to_polyline([p[0], p[1]], route) > OFF_ROUTE_M)
+pub fn off_route(plan: &[[f32; 3]; N_STEPS], route: &[[f32; 2]]) -> bool {
+    plan.iter().any(|p| distance_to_polyline([p[0], p[1]], route) > OFF_ROUTE_M)
 }
 
 /// Arc length along the route of the nearest route point to `p`, measured from the
@@ -196,7 +192,7 @@ pub fn station_along(route: &[[f32; 2]], p: [f32; 2]) -> f32 {
 
 /// Whether the trajectory's reference point passes the stop station (DIPP's logic).
 pub fn red_light_violation(
-    traj: &[[f32; 3]; STEPS],
+    traj: &[[f32; 3]; N_STEPS],
     route: &[[f32; 2]],
     station: Option<f32>,
 ) -> bool {
@@ -206,57 +202,49 @@ pub fn red_light_violation(
 /// Mean |a_lon|, |jerk_lon|, |a_lat| with the acceleration vector (second differences of the
 /// positions, the ego at the origin at t = 0 and at rest relative to the first step)
 /// projected on the plan's heading.
-pub fn comfort(plan: &[[f32; 3]; STEPS]) -> (f32, f32, f32) {
+pub fn comfort(plan: &[[f32; 3]; N_STEPS]) -> (f32, f32, f32) {
     let pos = |k: usize| [plan[k][0], plan[k][1]];
     // Velocities between consecutive plan points (49 of them, as the code does).
-    let v: Vec<[f32; 2]> = (1..STEPS)
-        .map(|k| {
-            [
-                (pos(k)[0] - pos(k - 1)[0]) / DT,
-                (pos(k)[1] - pos(k - 1)[1]) / DT,
-            ]
-        })
+    let v: Vec<[f32; 2]> = (1..N_STEPS)
+        .map(|k| [(pos(k)[0] - pos(k - 1)[0]) / PLAN_DT_S, (pos(k)[1] - pos(k - 1)[1]) / PLAN_DT_S])
         .collect();
-    let mut a_lon = Vec::with_capacity(STEPS);
-    let mut a_lat = Vec::with_capacity(STEPS);
+    let mut a_lon = Vec::with_capacity(N_STEPS);
+    let mut a_lat = Vec::with_capacity(N_STEPS);
     for k in 1..v.len() {
-        let a = [(v[k][0] - v[k - 1][0]) / DT, (v[k][1] - v[k - 1][1]) / DT];
+        let a = [(v[k][0] - v[k - 1][0]) / PLAN_DT_S, (v[k][1] - v[k - 1][1]) / PLAN_DT_S];
         let h = plan[k][2];
         a_lon.push(a[0] * h.cos() + a[1] * h.sin());
         a_lat.push(-a[0] * h.sin() + a[1] * h.cos());
     }
     let mean_abs = |x: &[f32]| {
-        if x.is_empty() {
-            0.0
-        } else {
-            x.iter().map(|v| v.abs()).sum::<f32>() / x.len() as f32
-        }
+        if x.is_empty() { 0.0 } else { x.iter().map(|v| v.abs()).sum::<f32>() / x.len() as f32 }
     };
-    let jerk: Vec<f32> = a_lon.windows(2).map(|w| (w[1] - w[0]) / DT).collect();
+    let jerk: Vec<f32> = a_lon.windows(2).map(|w| (w[1] - w[0]) / PLAN_DT_S).collect();
     (mean_abs(&a_lon), mean_abs(&jerk), mean_abs(&a_lat))
 }
 
 /// Whether more than `occ.min_cells` occupied cells lie under the ego box at any of the five
 /// full seconds (plan steps 9, 19, 29, 39, 49).
 pub fn collides_with_occupancy(
-    plan: &[[f32; 3]; STEPS],
+    plan: &[[f32; 3]; N_STEPS],
     size: [f32; 2],
     occ: &GtOccupancy<'_>,
 ) -> bool {
     (0..5).any(|f| {
         let p = plan[10 * f + 9];
         let ego = Box2::at_pose(p, size);
-        let plane = &occ.grid[f * 128 * 128..(f + 1) * 128 * 128];
-        let r = 0.5 * size[0].hypot(size[1]) * 1.6 + 1.0;
-        let (row_c, col_c) = (96.0 - 1.6 * p[0], 64.0 - 1.6 * p[1]);
+        let plane = &occ.grid[f * GRID_PIXELS..(f + 1) * GRID_PIXELS];
+        let r = 0.5 * size[0].hypot(size[1]) * PIXELS_PER_M + 1.0;
+        let (row_c, col_c) = (SDC_ROW - PIXELS_PER_M * p[0], SDC_COL - PIXELS_PER_M * p[1]);
         let mut count = 0;
         let lo = |c: f32| (c - r).floor().max(0.0) as usize;
-        let hi = |c: f32| ((c + r).ceil().max(0.0) as usize).min(127);
+        let hi = |c: f32| ((c + r).ceil().max(0.0) as usize).min(GRID_SIZE as usize - 1);
         for row in lo(row_c)..=hi(row_c) {
             for col in lo(col_c)..=hi(col_c) {
                 // Pixel centre in the ego frame.
-                let c = [(96.0 - row as f32) / 1.6, (64.0 - col as f32) / 1.6];
-                if plane[row * 128 + col] > 0.5 && ego.contains(c) {
+                let c =
+                    [(SDC_ROW - row as f32) / PIXELS_PER_M, (SDC_COL - col as f32) / PIXELS_PER_M];
+                if plane[row * GRID_SIZE as usize + col] > 0.5 && ego.contains(c) {
                     count += 1;
                 }
             }
@@ -266,7 +254,11 @@ pub fn collides_with_occupancy(
 }
 
 /// Whether the ego box overlaps any ground-truth box at the same step.
-pub fn collides_with_boxes(plan: &[[f32; 3]; STEPS], size: [f32; 2], boxes: &[Vec<Box2>]) -> bool {
+pub fn collides_with_boxes(
+    plan: &[[f32; 3]; N_STEPS],
+    size: [f32; 2],
+    boxes: &[Vec<Box2>],
+) -> bool {
     plan.iter().zip(boxes).any(|(p, others)| {
         let ego = Box2::at_pose(*p, size);
         others.iter().any(|o| ego.overlaps(o))
@@ -277,11 +269,9 @@ pub fn collides_with_boxes(plan: &[[f32; 3]; STEPS], size: [f32; 2], boxes: &[Ve
 pub fn evaluate(s: &PlanningSample<'_>) -> PlanningMetrics {
     let (l2_m, ade_m) = displacement_errors(s.plan, s.gt, s.gt_valid);
     let (accel, jerk, lat_accel) = comfort(s.plan);
-    let collision = s
-        .gt_occupancy
-        .is_some_and(|o| collides_with_occupancy(s.plan, s.ego_size_m, &o))
-        || s.gt_boxes
-            .is_some_and(|b| collides_with_boxes(s.plan, s.ego_size_m, b));
+    let collision =
+        s.gt_occupancy.is_some_and(|o| collides_with_occupancy(s.plan, s.ego_size_m, &o))
+            || s.gt_boxes.is_some_and(|b| collides_with_boxes(s.plan, s.ego_size_m, b));
     PlanningMetrics {
         l2_m,
         ade_m,

@@ -46,17 +46,31 @@ fn check_layout(s: &Sample, cfg: &InputConfig) -> Result<(), ModelError> {
     }
     let agents = s.agents.valid.len() / cfg.history_steps.max(1);
     if agents != cfg.agents || s.agents.valid.len() != cfg.agents * cfg.history_steps {
-        return Err(mismatch("agents x history steps", cfg.agents * cfg.history_steps, s.agents.valid.len()));
+        return Err(mismatch(
+            "agents x history steps",
+            cfg.agents * cfg.history_steps,
+            s.agents.valid.len(),
+        ));
     }
     if s.lanes.valid.len() != cfg.route_lanes * cfg.lane_points {
-        return Err(mismatch("route lane points", cfg.route_lanes * cfg.lane_points, s.lanes.valid.len()));
+        return Err(mismatch(
+            "route lane points",
+            cfg.route_lanes * cfg.lane_points,
+            s.lanes.valid.len(),
+        ));
     }
     // Crosswalk validity is per crosswalk; its points are all present when it is.
-    if s.crosswalks.valid.len() != cfg.crosswalks || s.crosswalks.points.len() != cfg.crosswalks * cfg.crosswalk_points * 3 {
+    if s.crosswalks.valid.len() != cfg.crosswalks
+        || s.crosswalks.points.len() != cfg.crosswalks * cfg.crosswalk_points * 3
+    {
         return Err(mismatch("crosswalks", cfg.crosswalks, s.crosswalks.valid.len()));
     }
     if s.observed.planes != cfg.occupancy_frames * 3 {
-        return Err(mismatch("occupancy frames x 3 classes", cfg.occupancy_frames * 3, s.observed.planes));
+        return Err(mismatch(
+            "occupancy frames x 3 classes",
+            cfg.occupancy_frames * 3,
+            s.observed.planes,
+        ));
     }
     if s.ego_future_valid.len() != cfg.future_steps {
         return Err(mismatch("future steps", cfg.future_steps, s.ego_future_valid.len()));
@@ -166,7 +180,10 @@ pub fn host_input(samples: &[&Sample], cfg: &InputConfig) -> Result<HostInput, M
 }
 
 /// The network inputs and training targets of a batch of samples.
-pub fn host_batch(samples: &[&Sample], cfg: &InputConfig) -> Result<(HostInput, HostTargets), ModelError> {
+pub fn host_batch(
+    samples: &[&Sample],
+    cfg: &InputConfig,
+) -> Result<(HostInput, HostTargets), ModelError> {
     let hi = host_input(samples, cfg)?;
     let mut ht = HostTargets { batch: samples.len(), ..HostTargets::default() };
     for s in samples {

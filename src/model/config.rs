@@ -167,11 +167,7 @@ pub struct OccupancyConfig {
 
 impl Default for OccupancyConfig {
     fn default() -> Self {
-        Self {
-            heads: 8,
-            ff_ratio: 4,
-            flow: true,
-        }
+        Self { heads: 8, ff_ratio: 4, flow: true }
     }
 }
 
@@ -354,7 +350,7 @@ impl OpgpConfig {
     pub fn from_file(path: impl AsRef<std::path::Path>) -> Result<Self, ModelError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path)
-            .map_err(|e| ModelError::Io(format!("reading {}: {e}", path.display())))?;
+            .map_err(|source| ModelError::Io { path: path.display().to_string(), source })?;
         let cfg: Self = toml::from_str(&text)
             .map_err(|e| ModelError::Config(format!("{}: {e}", path.display())))?;
         cfg.validate().map_err(|e| match e {
@@ -419,16 +415,12 @@ impl OpgpConfig {
         for s in 0..stages {
             let (c, h) = (self.stage_channels(s), v.heads[s]);
             if h == 0 || c % h != 0 {
-                return bad(format!(
-                    "stage {s}: {c} channels not divisible by {h} heads"
-                ));
+                return bad(format!("stage {s}: {c} channels not divisible by {h} heads"));
             }
             let r = self.stage_resolution(s);
             let w = v.window.min(r);
-            if w == 0 || r % w != 0 {
-                return bad(format!(
-                    "stage {s}: resolution {r} not divisible by window {w}"
-                ));
+            if w == 0 || !r.is_multiple_of(w) {
+                return bad(format!("stage {s}: resolution {r} not divisible by window {w}"));
             }
         }
         let d = self.vector.d_model;
@@ -458,16 +450,8 @@ impl OpgpConfig {
                 i.occupancy_classes
             ));
         }
-        if let Some(&k) = self
-            .loss
-            .keypoint_steps
-            .iter()
-            .find(|&&k| k >= i.future_steps)
-        {
-            return bad(format!(
-                "loss.keypoint_steps entry {k} ≥ future_steps {}",
-                i.future_steps
-            ));
+        if let Some(&k) = self.loss.keypoint_steps.iter().find(|&&k| k >= i.future_steps) {
+            return bad(format!("loss.keypoint_steps entry {k} ≥ future_steps {}", i.future_steps));
         }
         if self.plan.modes == 0 || !(0.0..1.0).contains(&self.dropout) {
             return bad("plan.modes must be > 0 and dropout in [0, 1)".into());

@@ -8,8 +8,8 @@
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::ModelError;
-use crate::rng::SplitMix64;
 use super::config::OpgpConfig;
+use crate::rng::SplitMix64;
 
 /// Network inputs of a batch of B samples (ego frame: x forward, y left).
 ///
@@ -118,18 +118,11 @@ fn tensor<const D: usize>(
             got: v.len(),
         });
     }
-    Ok(Tensor::from_data(
-        TensorData::new(v.to_vec(), shape),
-        device,
-    ))
+    Ok(Tensor::from_data(TensorData::new(v.to_vec(), shape), device))
 }
 
-/// The input shapes of `cfg` for batch `b` (visual, agents, agent mask, lanes, lane mask,
-/// crosswalks, crosswalk mask, ego state).
-fn input_shapes(
-    cfg: &OpgpConfig,
-    b: usize,
-) -> (
+/// Shapes of the eight input tensors, in [`input_shapes`]'s order.
+type InputShapes = (
     [usize; 4],
     [usize; 4],
     [usize; 3],
@@ -138,7 +131,11 @@ fn input_shapes(
     [usize; 4],
     [usize; 3],
     [usize; 2],
-) {
+);
+
+/// The input shapes of `cfg` for batch `b` (visual, agents, agent mask, lanes, lane mask,
+/// crosswalks, crosswalk mask, ego state).
+fn input_shapes(cfg: &OpgpConfig, b: usize) -> InputShapes {
     let i = &cfg.input;
     (
         [b, i.visual_channels, i.grid, i.grid],
@@ -192,12 +189,7 @@ impl HostTargets {
             )?,
             ego_mask: tensor("ego_mask", &self.ego_mask, [b, t, g, g], device)?,
             flow,
-            ego_future: tensor(
-                "ego_future",
-                &self.ego_future,
-                [b, i.future_steps, 5],
-                device,
-            )?,
+            ego_future: tensor("ego_future", &self.ego_future, [b, i.future_steps, 5], device)?,
             ego_future_valid: tensor(
                 "ego_future_valid",
                 &self.ego_future_valid,
@@ -253,9 +245,7 @@ pub fn synthetic_batch(cfg: &OpgpConfig, batch: usize, seed: u64) -> (HostInput,
         occupancy: fill(&mut r, batch * i.occupancy_classes * t * g * g, bit(0.05)),
         ego_mask: fill(&mut r, batch * t * g * g, bit(0.01)),
         flow: if cfg.occupancy.flow {
-            fill(&mut r, batch * 2 * t * g * g, |u| {
-                if u < 0.05 { 40.0 * u - 1.0 } else { 0.0 }
-            })
+            fill(&mut r, batch * 2 * t * g * g, |u| if u < 0.05 { 40.0 * u - 1.0 } else { 0.0 })
         } else {
             Vec::new()
         },

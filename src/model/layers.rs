@@ -41,9 +41,7 @@ impl FeedForward {
 
 /// Multi-head attention with the burn defaults we use everywhere (dropout from the config).
 pub fn mha(d: usize, heads: usize, dropout: f64, device: &Device) -> MultiHeadAttention {
-    MultiHeadAttentionConfig::new(d, heads)
-        .with_dropout(dropout)
-        .init(device)
+    MultiHeadAttentionConfig::new(d, heads).with_dropout(dropout).init(device)
 }
 
 /// Post-norm cross-attention block (the STrajNet/OPGP `CrossAttention`):
@@ -103,11 +101,7 @@ fn linear_2x_matrix(n: usize) -> Vec<f32> {
     let m = 2 * n;
     let mut w = vec![0f32; m * n];
     for o in 0..m {
-        let src = if m > 1 {
-            o as f64 * (n as f64 - 1.0) / (m as f64 - 1.0)
-        } else {
-            0.0
-        };
+        let src = if m > 1 { o as f64 * (n as f64 - 1.0) / (m as f64 - 1.0) } else { 0.0 };
         let i0 = (src.floor() as usize).min(n - 1);
         let i1 = (i0 + 1).min(n - 1);
         let f = (src - i0 as f64) as f32;
@@ -129,10 +123,7 @@ pub fn upsample_bilinear_2x(x: Tensor<4>) -> Tensor<4> {
     // [2W, W]ᵀ applied along W.
     let mw = Tensor::<2>::from_data(TensorData::new(linear_2x_matrix(w), [2 * w, w]), &device)
         .transpose();
-    let x = x
-        .reshape([n * c * h, w])
-        .matmul(mw)
-        .reshape([n, c, h, 2 * w]);
+    let x = x.reshape([n * c * h, w]).matmul(mw).reshape([n, c, h, 2 * w]);
     let mh = Tensor::<2>::from_data(TensorData::new(linear_2x_matrix(h), [2 * h, h]), &device)
         .transpose();
     let x = x.swap_dims(2, 3).reshape([n * c * 2 * w, h]).matmul(mh);
@@ -156,15 +147,9 @@ pub fn segment_max_pool(
     let x = x.mask_fill(invalid.unsqueeze_dim::<4>(3).expand([b, g, p, d]), -1.0e9);
     let x: Tensor<5> = x.reshape([b, g, ns, seg, d]);
     let pooled = x.max_dim(3).reshape([b, g * ns, d]);
-    let seg_valid = valid
-        .reshape([b, g * ns, seg])
-        .max_dim(2)
-        .reshape([b, g * ns]);
+    let seg_valid = valid.reshape([b, g * ns, seg]).max_dim(2).reshape([b, g * ns]);
     let pad = seg_valid.lower_equal_scalar(0.5);
-    let pooled = pooled.mask_fill(
-        pad.clone().unsqueeze_dim::<3>(2).expand([b, g * ns, d]),
-        0.0,
-    );
+    let pooled = pooled.mask_fill(pad.clone().unsqueeze_dim::<3>(2).expand([b, g * ns, d]), 0.0);
     (pooled, pad)
 }
 
@@ -180,10 +165,7 @@ pub struct ConvSame {
 impl ConvSame {
     /// `cin → cout` with an odd `kernel`.
     pub fn new(cin: usize, cout: usize, kernel: usize, device: &Device) -> Self {
-        Self {
-            linear: LinearConfig::new(kernel * kernel * cin, cout).init(device),
-            kernel,
-        }
+        Self { linear: LinearConfig::new(kernel * kernel * cin, cout).init(device), kernel }
     }
 
     /// The same convolution from PyTorch/burn `Conv2d` weights `[Cout, Cin, k, k]` and bias
@@ -192,10 +174,7 @@ impl ConvSame {
         let [cout, cin, k, _] = weight.dims();
         // [Cout, Cin, ky, kx] → [ky, kx, Cin, Cout] → rows (dy, dx, cin).
         let w = weight.permute([2, 3, 1, 0]).reshape([k * k * cin, cout]);
-        let linear = Linear {
-            weight: Param::from_tensor(w),
-            bias: Some(Param::from_tensor(bias)),
-        };
+        let linear = Linear { weight: Param::from_tensor(w), bias: Some(Param::from_tensor(bias)) };
         Self { linear, kernel: k }
     }
 
@@ -210,11 +189,7 @@ impl ConvSame {
         let p = k / 2;
         let device = x.device();
         let x = Tensor::cat(
-            vec![
-                Tensor::zeros([n, p, w, c], &device),
-                x,
-                Tensor::zeros([n, p, w, c], &device),
-            ],
+            vec![Tensor::zeros([n, p, w, c], &device), x, Tensor::zeros([n, p, w, c], &device)],
             1,
         );
         let x = Tensor::cat(
@@ -230,11 +205,7 @@ impl ConvSame {
         let mut acc: Option<Tensor<2>> = None;
         for dy in 0..k {
             for dx in 0..k {
-                let cols = x
-                    .clone()
-                    .narrow(1, dy, h)
-                    .narrow(2, dx, w)
-                    .reshape([n * h * w, c]);
+                let cols = x.clone().narrow(1, dy, h).narrow(2, dx, w).reshape([n * h * w, c]);
                 let y = cols.matmul(weight.clone().narrow(0, (dy * k + dx) * c, c));
                 acc = Some(match acc {
                     Some(a) => a + y,
@@ -260,8 +231,7 @@ pub fn patchify(x: Tensor<4>, p: usize) -> Tensor<4> {
     }
     let [b, h, w, c] = x.dims();
     let x: Tensor<6> = x.reshape([b, h / p, p, w / p, p, c]);
-    x.permute([0, 1, 3, 2, 4, 5])
-        .reshape([b, h / p, w / p, p * p * c])
+    x.permute([0, 1, 3, 2, 4, 5]).reshape([b, h / p, w / p, p * p * c])
 }
 
 /// Bilinear ×2 upsampling (`align_corners = true`) of a channels-last map.
@@ -282,6 +252,5 @@ pub fn upsample_nearest_nhwc(x: Tensor<4>, factor: usize) -> Tensor<4> {
     }
     let [n, h, w, c] = x.dims();
     let x: Tensor<6> = x.reshape([n, h, 1, w, 1, c]);
-    x.expand([n, h, factor, w, factor, c])
-        .reshape([n, h * factor, w * factor, c])
+    x.expand([n, h, factor, w, factor, c]).reshape([n, h * factor, w * factor, c])
 }

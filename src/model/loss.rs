@@ -38,11 +38,7 @@ pub fn focal_loss<const D: usize>(
     let p_t = p.clone() * targets.clone()
         + (p.neg().add_scalar(1.0)) * (targets.clone().neg().add_scalar(1.0));
     let one_minus = (p_t.neg().add_scalar(1.0)).clamp_min(0.0);
-    let modulator = if gamma == 1.0 {
-        one_minus
-    } else {
-        one_minus.powf_scalar(gamma)
-    };
+    let modulator = if gamma == 1.0 { one_minus } else { one_minus.powf_scalar(gamma) };
     let loss = ce * modulator;
     if alpha < 0.0 {
         return loss;
@@ -66,11 +62,7 @@ pub fn winner_take_all(
 ) -> Tensor<1, Int> {
     let [b, k, s, _] = plans.dims();
     let gt_xy = gt.narrow(2, 0, 2).unsqueeze_dim::<4>(1);
-    let d = (plans.detach().narrow(3, 0, 2) - gt_xy)
-        .square()
-        .sum_dim(3)
-        .sqrt()
-        .reshape([b, k, s]);
+    let d = (plans.detach().narrow(3, 0, 2) - gt_xy).square().sum_dim(3).sqrt().reshape([b, k, s]);
     let v = valid.unsqueeze_dim::<3>(1);
     let ade = (d.clone() * v.clone()).sum_dim(2).reshape([b, k])
         / v.clone().sum_dim(2).clamp_min(1.0).reshape([b, 1]);
@@ -96,14 +88,8 @@ pub struct LossTerms {
 impl LossTerms {
     /// (total, occupancy, flow, plan, score) read back as f32.
     pub fn values(&self) -> [f32; 5] {
-        [
-            &self.total,
-            &self.occupancy,
-            &self.flow,
-            &self.plan,
-            &self.score,
-        ]
-        .map(|t| t.clone().into_scalar::<f32>())
+        [&self.total, &self.occupancy, &self.flow, &self.plan, &self.score]
+            .map(|t| t.clone().into_scalar::<f32>())
     }
 }
 
@@ -112,19 +98,12 @@ impl LossTerms {
 fn mean_5d(x: Tensor<5>) -> Tensor<1> {
     let [a, b, c, d, e] = x.dims();
     let n = (a * b * c * d * e) as f32;
-    x.reshape([a * b * c, d * e])
-        .sum_dim(1)
-        .sum_dim(0)
-        .reshape([1])
-        .div_scalar(n)
+    x.reshape([a * b * c, d * e]).sum_dim(1).sum_dim(0).reshape([1]).div_scalar(n)
 }
 
 fn sum_5d(x: Tensor<5>) -> Tensor<1> {
     let [a, b, c, d, e] = x.dims();
-    x.reshape([a * b * c, d * e])
-        .sum_dim(1)
-        .sum_dim(0)
-        .reshape([1])
+    x.reshape([a * b * c, d * e]).sum_dim(1).sum_dim(0).reshape([1])
 }
 
 /// Occupancy focal loss, weighted.
@@ -178,13 +157,7 @@ fn plan_loss(
     let best = plans.gather(1, index).reshape([b, s, 3]);
     let gt = targets.ego_future.clone().narrow(2, 0, 3);
     let err = smooth_l1(best - gt) * valid.clone().unsqueeze_dim::<3>(2); // [B, S, 3]
-    let n_valid = valid
-        .clone()
-        .sum_dim(1)
-        .sum_dim(0)
-        .reshape([1])
-        .mul_scalar(3.0)
-        .clamp_min(1.0);
+    let n_valid = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
     let mut plan_term = err.clone().sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n_valid;
     if !cfg.keypoint_steps.is_empty() {
         let idx: Vec<i64> = cfg.keypoint_steps.iter().map(|&i| i as i64).collect();
@@ -199,28 +172,15 @@ fn plan_loss(
             .reshape([1])
             .mul_scalar(3.0)
             .clamp_min(1.0);
-        let kp = err
-            .select(1, idx)
-            .sum_dim(2)
-            .sum_dim(1)
-            .sum_dim(0)
-            .reshape([1])
-            / kv;
+        let kp = err.select(1, idx).sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / kv;
         plan_term = plan_term + kp.mul_scalar(cfg.keypoint_weight);
     }
     // Cross-entropy with label smoothing ε: target (1 − ε)·onehot + ε/K.
     let eps = cfg.label_smoothing;
     let onehot = winner.one_hot::<2>(k).float();
     let q = onehot.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);
-    let ce = (q * log_softmax(scores, 1))
-        .sum_dim(1)
-        .mean_dim(0)
-        .reshape([1])
-        .neg();
-    (
-        plan_term.mul_scalar(cfg.plan_weight),
-        ce.mul_scalar(cfg.score_weight),
-    )
+    let ce = (q * log_softmax(scores, 1)).sum_dim(1).mean_dim(0).reshape([1]).neg();
+    (plan_term.mul_scalar(cfg.plan_weight), ce.mul_scalar(cfg.score_weight))
 }
 
 /// All losses of a forward pass against its targets.
@@ -232,11 +192,5 @@ pub fn opgp_loss(out: &OpgpOutput, targets: &ModelTargets, cfg: &LossConfig) -> 
     };
     let (plan, score) = plan_loss(out.plans.clone(), out.scores.clone(), targets, cfg);
     let total = occupancy.clone() + flow.clone() + plan.clone() + score.clone();
-    LossTerms {
-        total,
-        occupancy,
-        flow,
-        plan,
-        score,
-    }
+    LossTerms { total, occupancy, flow, plan, score }
 }

@@ -61,8 +61,14 @@ pub enum ModelError {
         got: usize,
     },
     /// A file could not be read or written.
-    #[error("{0}")]
-    Io(String),
+    #[error("{path}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
     /// A checkpoint could not be saved or does not fit this model.
     #[error("checkpoint {path}: {msg}")]
     Record {
@@ -137,15 +143,8 @@ impl Opgp {
             ..PlanConfig::default()
         };
         let bev = maps[maps.len() - 1].clone();
-        let plan = self
-            .plan
-            .forward(&scene, bev, input.ego_state.clone(), &plan_cfg);
-        OpgpOutput {
-            occupancy: occ.logits,
-            flow: occ.flow,
-            plans: plan.plans,
-            scores: plan.scores,
-        }
+        let plan = self.plan.forward(&scene, bev, input.ego_state.clone(), &plan_cfg);
+        OpgpOutput { occupancy: occ.logits, flow: occ.flow, plans: plan.plans, scores: plan.scores }
     }
 
     /// Number of scalar parameters.
@@ -156,12 +155,10 @@ impl Opgp {
     /// Writes the weights as a burnpack record to `path`.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), ModelError> {
         let path = path.as_ref();
-        self.clone()
-            .save_file(path)
-            .map_err(|e| ModelError::Record {
-                path: path.display().to_string(),
-                msg: e.to_string(),
-            })
+        self.clone().save_file(path).map_err(|e| ModelError::Record {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })
     }
 
     /// Loads weights written by [`Opgp::save`] into this (same-config) network.
@@ -171,10 +168,9 @@ impl Opgp {
             path: path.display().to_string(),
             msg: e.to_string(),
         })?;
-        self.try_load_record(record)
-            .map_err(|e| ModelError::Record {
-                path: path.display().to_string(),
-                msg: e.to_string(),
-            })
+        self.try_load_record(record).map_err(|e| ModelError::Record {
+            path: path.display().to_string(),
+            msg: e.to_string(),
+        })
     }
 }

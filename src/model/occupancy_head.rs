@@ -64,12 +64,7 @@ impl OccupancyDecoder {
             .rev()
             .map(|s| PyramidLevel {
                 up_conv: conv(cfg.stage_channels(s), cfg.stage_channels(s - 1), 3, device),
-                skip_conv: conv(
-                    cfg.stage_channels(s - 1),
-                    cfg.stage_channels(s - 1),
-                    1,
-                    device,
-                ),
+                skip_conv: conv(cfg.stage_channels(s - 1), cfg.stage_channels(s - 1), 1, device),
             })
             .collect();
         let c0 = cfg.stage_channels(0);
@@ -128,10 +123,8 @@ impl OccupancyDecoder {
         // Depth to space, channels first: [B·T, h, w, fy, fx, K] → [B·T, K, h, fy, w, fx]
         // → [B, T, K, h·f, w·f] → [B, K, T, H, W] (ndarray tensors have at most 6 axes).
         let y: Tensor<6> = y.reshape([b * t, h, w, f, f, k]);
-        let y: Tensor<5> = y
-            .permute([0, 5, 1, 3, 2, 4])
-            .reshape([b, t, k, h * f, w * f])
-            .swap_dims(1, 2);
+        let y: Tensor<5> =
+            y.permute([0, 5, 1, 3, 2, 4]).reshape([b, t, k, h * f, w * f]).swap_dims(1, 2);
         OccupancyOutput {
             logits: y.clone().narrow(1, 0, self.classes),
             flow: self.flow.then(|| y.narrow(1, self.classes, 2)),

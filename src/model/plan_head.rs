@@ -37,8 +37,7 @@ impl EluMlp {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.fc2
-            .forward(self.dropout.forward(elu(self.fc1.forward(x), 1.0)))
+        self.fc2.forward(self.dropout.forward(elu(self.fc1.forward(x), 1.0)))
     }
 }
 
@@ -59,15 +58,9 @@ pub fn integrate_unicycle(actions: Tensor<4>, ego_state: Tensor<2>, cfg: &PlanCo
     let col = |i: usize| ego_state.clone().narrow(1, i, 1).reshape([b, 1, 1]);
     let (x0, y0, h0) = (col(0), col(1), col(2));
     let v0 = (col(3).square() + col(4).square()).sqrt();
-    let accel = actions
-        .clone()
-        .narrow(3, 0, 1)
-        .reshape([b, k, s])
-        .clamp(-cfg.max_accel, cfg.max_accel);
-    let yaw = actions
-        .narrow(3, 1, 1)
-        .reshape([b, k, s])
-        .clamp(-cfg.max_yaw_rate, cfg.max_yaw_rate);
+    let accel =
+        actions.clone().narrow(3, 0, 1).reshape([b, k, s]).clamp(-cfg.max_accel, cfg.max_accel);
+    let yaw = actions.narrow(3, 1, 1).reshape([b, k, s]).clamp(-cfg.max_yaw_rate, cfg.max_yaw_rate);
     let v = (accel.mul_scalar(dt).cumsum(2) + v0).clamp_min(0.0);
     let heading = yaw.mul_scalar(dt).cumsum(2) + h0;
     let x = (v.clone() * heading.clone().cos()).mul_scalar(dt).cumsum(2) + x0;
@@ -107,11 +100,7 @@ impl PlanHead {
         let bev_c = cfg.stage_channels(cfg.visual.depths.len() - 1);
         let steps = cfg.input.future_steps;
         Self {
-            queries: Initializer::Normal {
-                mean: 0.0,
-                std: 1.0,
-            }
-            .init([p.modes, d], device),
+            queries: Initializer::Normal { mean: 0.0, std: 1.0 }.init([p.modes, d], device),
             self_attn: mha(d, p.heads, cfg.dropout, device),
             scene_attn: mha(d, p.heads, cfg.dropout, device),
             bev_proj: LinearConfig::new(bev_c, d).init(device),
@@ -140,28 +129,16 @@ impl PlanHead {
         let [_, r, _, c] = bev.dims();
         let k = self.queries.dims()[0];
         let q: Tensor<3> = self.queries.val().unsqueeze_dim::<3>(0).expand([b, k, d]);
-        let sa = self
-            .self_attn
-            .forward(MhaInput::self_attn(q.clone()))
-            .context;
+        let sa = self.self_attn.forward(MhaInput::self_attn(q.clone())).context;
         let scene_in = MhaInput::new(sa.clone(), scene.tokens.clone(), scene.tokens.clone())
             .mask_pad(scene.pad.clone());
         let cross = self.scene_attn.forward(scene_in).context;
         let bev = gelu(self.bev_proj.forward(bev.reshape([b, r * r, c])));
-        let bev = self
-            .bev_attn
-            .forward(MhaInput::new(sa, bev.clone(), bev))
-            .context;
+        let bev = self.bev_attn.forward(MhaInput::new(sa, bev.clone(), bev)).context;
         let h = self.norm1.forward(cross + bev + q);
         let h = self.norm2.forward(h.clone() + self.ffn.forward(h));
-        let actions = self
-            .actions
-            .forward(h.clone())
-            .reshape([b, k, self.steps, 2]);
+        let actions = self.actions.forward(h.clone()).reshape([b, k, self.steps, 2]);
         let scores = self.score.forward(h).reshape([b, k]);
-        PlanOutput {
-            plans: integrate_unicycle(actions, ego_state, cfg),
-            scores,
-        }
+        PlanOutput { plans: integrate_unicycle(actions, ego_state, cfg), scores }
     }
 }

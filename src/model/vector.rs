@@ -55,14 +55,9 @@ pub struct PolylineEncoder {
 
 impl PolylineEncoder {
     fn new(widths: &[usize], dropout: f64, device: &Device) -> Self {
-        let layers = widths
-            .windows(2)
-            .map(|w| LinearConfig::new(w[0], w[1]).init(device))
-            .collect();
-        Self {
-            layers,
-            dropout: DropoutConfig::new(dropout).init(),
-        }
+        let layers =
+            widths.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
+        Self { layers, dropout: DropoutConfig::new(dropout).init() }
     }
 
     /// # Shapes
@@ -77,9 +72,7 @@ impl PolylineEncoder {
             }
         }
         let [_, _, p, d] = h.dims();
-        let pe = sinusoidal_encoding(p, d, &h.device())
-            .unsqueeze_dim::<3>(0)
-            .unsqueeze_dim::<4>(0);
+        let pe = sinusoidal_encoding(p, d, &h.device()).unsqueeze_dim::<3>(0).unsqueeze_dim::<4>(0);
         self.dropout.forward(h + pe)
     }
 }
@@ -130,24 +123,17 @@ impl VectorEncoder {
         let [b, a, t, f] = input.agents.dims();
         // Padded steps are zeroed (the LSTM is not packed, as in the released code).
         let agents = input.agents.clone() * input.agents_mask.clone().unsqueeze_dim::<4>(3);
-        let ego = self
-            .ego
-            .forward(agents.clone().narrow(1, 0, 1).reshape([b, t, f]));
+        let ego = self.ego.forward(agents.clone().narrow(1, 0, 1).reshape([b, t, f]));
         let mut agent_tokens = vec![ego.unsqueeze_dim::<3>(1)];
         if a > 1 {
             let n =
-                self.neighbours
-                    .forward(agents.narrow(1, 1, a - 1).reshape([b * (a - 1), t, f]));
+                self.neighbours.forward(agents.narrow(1, 1, a - 1).reshape([b * (a - 1), t, f]));
             let d = n.dims()[1];
             agent_tokens.push(n.reshape([b, a - 1, d]));
         }
         let agent_tokens = Tensor::cat(agent_tokens, 1);
         // An agent is padding when it is not valid at the current step; the ego never is.
-        let current = input
-            .agents_mask
-            .clone()
-            .narrow(2, t - 1, 1)
-            .reshape([b, a]);
+        let current = input.agents_mask.clone().narrow(2, t - 1, 1).reshape([b, a]);
         let ego_col = Tensor::<2>::ones([b, 1], &current.device());
         let current = if a > 1 {
             Tensor::cat(vec![ego_col, current.narrow(1, 1, a - 1)], 1)
@@ -165,9 +151,8 @@ impl VectorEncoder {
 
         let tokens = Tensor::cat(vec![agent_tokens, lane_tokens, cw_tokens], 1);
         let pad = Tensor::cat(vec![agent_pad, lane_pad, cw_pad], 1);
-        let tokens = self
-            .fusion
-            .forward(TransformerEncoderInput::new(tokens).mask_pad(pad.clone()));
+        let tokens =
+            self.fusion.forward(TransformerEncoderInput::new(tokens).mask_pad(pad.clone()));
         SceneEncoding { tokens, pad }
     }
 }

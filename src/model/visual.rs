@@ -36,9 +36,7 @@ impl WindowAttention {
             qkv: LinearConfig::new(c, 3 * c).init(device),
             proj: LinearConfig::new(c, c).init(device),
             cpb1: LinearConfig::new(2, cpb_hidden).init(device),
-            cpb2: LinearConfig::new(cpb_hidden, heads)
-                .with_bias(false)
-                .init(device),
+            cpb2: LinearConfig::new(cpb_hidden, heads).with_bias(false).init(device),
             tau: Param::from_tensor(Tensor::ones([heads], device)),
             heads,
         }
@@ -61,19 +59,12 @@ impl WindowAttention {
         let mut index = Vec::with_capacity(n * n);
         for i in 0..n {
             for j in 0..n {
-                let (dy, dx) = (
-                    (i / w) as i64 - (j / w) as i64,
-                    (i % w) as i64 - (j % w) as i64,
-                );
+                let (dy, dx) = ((i / w) as i64 - (j / w) as i64, (i % w) as i64 - (j % w) as i64);
                 index.push((dy + w as i64 - 1) * side as i64 + dx + w as i64 - 1);
             }
         }
         let index = Tensor::<1, Int>::from_data(TensorData::new(index, [n * n]), device);
-        table
-            .select(0, index)
-            .reshape([n, n, self.heads])
-            .permute([2, 0, 1])
-            .unsqueeze_dim(0)
+        table.select(0, index).reshape([n, n, self.heads]).permute([2, 0, 1]).unsqueeze_dim(0)
     }
 
     /// # Shapes
@@ -83,12 +74,8 @@ impl WindowAttention {
         let [bw, n, c] = x.dims();
         let (h, d) = (self.heads, c / self.heads);
         let qkv = self.qkv.forward(x);
-        let split = |i: usize| {
-            qkv.clone()
-                .narrow(2, i * c, c)
-                .reshape([bw, n, h, d])
-                .swap_dims(1, 2)
-        };
+        let split =
+            |i: usize| qkv.clone().narrow(2, i * c, c).reshape([bw, n, h, d]).swap_dims(1, 2);
         let (q, k, v) = (split(0), split(1), split(2));
         let norm = |t: Tensor<4>| {
             let len = t.clone().square().sum_dim(3).sqrt().clamp_min(1e-6);
@@ -102,10 +89,7 @@ impl WindowAttention {
             let a: Tensor<5> = attn.reshape([bw / nw, nw, h, n, n]) + mask;
             attn = a.reshape([bw, h, n, n]);
         }
-        let out = softmax(attn, 3)
-            .matmul(v)
-            .swap_dims(1, 2)
-            .reshape([bw, n, c]);
+        let out = softmax(attn, 3).matmul(v).swap_dims(1, 2).reshape([bw, n, c]);
         self.proj.forward(out)
     }
 }
@@ -181,16 +165,11 @@ impl SwinBlock {
         let [b, hh, ww, c] = x.dims();
         let (w, s) = (self.window, self.shift);
         let device = x.device();
-        let shifted = if s > 0 {
-            x.clone().roll(&[-(s as i64), -(s as i64)], &[1, 2])
-        } else {
-            x.clone()
-        };
+        let shifted =
+            if s > 0 { x.clone().roll(&[-(s as i64), -(s as i64)], &[1, 2]) } else { x.clone() };
         let (nh, nw) = (hh / w, ww / w);
         let win: Tensor<6> = shifted.reshape([b, nh, w, nw, w, c]);
-        let win = win
-            .permute([0, 1, 3, 2, 4, 5])
-            .reshape([b * nh * nw, w * w, c]);
+        let win = win.permute([0, 1, 3, 2, 4, 5]).reshape([b * nh * nw, w * w, c]);
         let mask = (s > 0).then(|| shift_mask(hh, w, s, &device));
         let out = self.attn.forward(win, w, mask);
         let out: Tensor<6> = out.reshape([b, nh, nw, w, w, c]);
@@ -215,9 +194,7 @@ impl PatchMerging {
     fn new(c: usize, device: &Device) -> Self {
         Self {
             norm: LayerNormConfig::new(4 * c).init(device),
-            reduction: LinearConfig::new(4 * c, 2 * c)
-                .with_bias(false)
-                .init(device),
+            reduction: LinearConfig::new(4 * c, 2 * c).with_bias(false).init(device),
         }
     }
 
@@ -227,9 +204,7 @@ impl PatchMerging {
         let [b, h, w, c] = x.dims();
         let x: Tensor<6> = x.reshape([b, h / 2, 2, w / 2, 2, c]);
         // Swin order of the 4 pixels: (0,0), (1,0), (0,1), (1,1) as (row, col) offsets.
-        let x = x
-            .permute([0, 1, 3, 4, 2, 5])
-            .reshape([b, h / 2, w / 2, 4 * c]);
+        let x = x.permute([0, 1, 3, 4, 2, 5]).reshape([b, h / 2, w / 2, 4 * c]);
         self.reduction.forward(self.norm.forward(x))
     }
 }
@@ -279,9 +254,7 @@ impl VisualEncoder {
             .collect();
         Self {
             pixel1: LinearConfig::new(cfg.input.visual_channels, v.pixel_hidden).init(device),
-            pixel1_coords: LinearConfig::new(2, v.pixel_hidden)
-                .with_bias(false)
-                .init(device),
+            pixel1_coords: LinearConfig::new(2, v.pixel_hidden).with_bias(false).init(device),
             pixel2: LinearConfig::new(v.pixel_hidden, e).init(device),
             patch: LinearConfig::new(v.patch_size * v.patch_size * e, e).init(device),
             patch_size: v.patch_size,
@@ -323,10 +296,7 @@ impl VisualEncoder {
     pub fn forward(&self, raster: Tensor<4>) -> Vec<Tensor<4>> {
         let [_, _, h, w] = raster.dims();
         let device = raster.device();
-        let coords = self
-            .pixel1_coords
-            .forward(self.coords(h, w, &device))
-            .unsqueeze_dim::<4>(0);
+        let coords = self.pixel1_coords.forward(self.coords(h, w, &device)).unsqueeze_dim::<4>(0);
         let x = self.pixel1.forward(raster.permute([0, 2, 3, 1])) + coords;
         let x = self.pixel2.forward(relu(x));
         let x = self.patch.forward(patchify(x, self.patch_size));

@@ -10,14 +10,13 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
+use crate::compute::DeviceChoice;
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{GpuInputs, RefineKernels};
 use crate::gpu::layout::{GnProblem, GnSummary};
 use crate::refine::cpu;
-use crate::refine::{
-    CURRENT_LEN, N_BLOCKS, N_FRAMES, N_STEPS, N_VARS, OCCUPANCY_LEN, ReferenceLine, RefineError,
-    RefinerConfig, Termination,
-};
+use crate::refine::{N_BLOCKS, N_VARS, ReferenceLine, RefineError, RefinerConfig, Termination};
+use crate::shapes::{CURRENT_LEN, N_FRAMES, N_STEPS, OCCUPANCY_LEN};
 
 /// One planning problem, everything in the SDC frame at the current step (x forward, y left).
 #[derive(Clone, Debug, PartialEq)]
@@ -108,15 +107,6 @@ impl RefinedPlan {
     }
 }
 
-/// Which path ran.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-pub enum ComputeDevice {
-    /// CPU twins, rayon over problems.
-    Cpu,
-    /// WGSL kernels on the GPU context's device.
-    Gpu,
-}
-
 /// Wall-clock split of one `refine` call, seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct RefineTimings {
@@ -138,8 +128,9 @@ pub struct RefineTimings {
 pub struct RefinedBatch {
     /// One per problem, in batch order.
     pub plans: Vec<RefinedPlan>,
-    /// Which path ran.
-    pub device: ComputeDevice,
+    /// Which path ran: [`DeviceChoice::Cpu`] (the CPU twins) or [`DeviceChoice::Gpu`] (the
+    /// WGSL kernels), never `Auto`.
+    pub device: DeviceChoice,
     /// Timings.
     pub timings: RefineTimings,
 }
@@ -162,10 +153,7 @@ pub struct Prepared {
 pub fn prepare(config: &RefinerConfig, p: &RefineProblem) -> Prepared {
     let rejected = Prepared {
         line: None,
-        problem: GnProblem {
-            status: Termination::NonFiniteInput.code(),
-            ..GnProblem::default()
-        },
+        problem: GnProblem { status: Termination::NonFiniteInput.code(), ..GnProblem::default() },
         targets: [[0.0; 2]; N_STEPS],
         u_init: [0.0; N_VARS],
     };
@@ -215,12 +203,7 @@ pub fn prepare(config: &RefinerConfig, p: &RefineProblem) -> Prepared {
     if !all_finite {
         return rejected;
     }
-    Prepared {
-        line: Some(line),
-        problem,
-        targets,
-        u_init,
-    }
+    Prepared { line: Some(line), problem, targets, u_init }
 }
 
 /// Rollout of the solved variables and Frenet → Cartesian (shared by both paths).
@@ -233,19 +216,14 @@ pub fn finish(
 ) -> RefinedPlan {
     let termination = Termination::from_code(summary.termination);
     let mut out = RefinedPlan {
-        plan: p
-            .plan
-            .map(|r| r.map(|x| if x.is_finite() { x } else { 0.0 })),
+        plan: p.plan.map(|r| r.map(|x| if x.is_finite() { x } else { 0.0 })),
         frenet: [[0.0; 4]; N_STEPS],
         costs: [0.0; N_BLOCKS],
         initial_cost: 0.0,
         iterations: summary.iterations,
         termination,
     };
-    let Some(line) = prep
-        .line
-        .as_ref()
-        .filter(|_| termination != Termination::NonFiniteInput)
+    let Some(line) = prep.line.as_ref().filter(|_| termination != Termination::NonFiniteInput)
     else {
         out.termination = Termination::NonFiniteInput;
         return out;
@@ -286,12 +264,8 @@ impl<'g> Refiner<'g> {
     }
 
     /// Which path [`Refiner::refine`] takes.
-    pub fn device(&self) -> ComputeDevice {
-        if self.gpu.is_some() {
-            ComputeDevice::Gpu
-        } else {
-            ComputeDevice::Cpu
-        }
+    pub fn device(&self) -> DeviceChoice {
+        if self.gpu.is_some() { DeviceChoice::Gpu } else { DeviceChoice::Cpu }
     }
 
     /// Refines every problem of `batch`.
@@ -353,7 +327,7 @@ impl<'g> Refiner<'g> {
         let total = t0.elapsed().as_secs_f64();
         RefinedBatch {
             plans,
-            device: ComputeDevice::Cpu,
+            device: DeviceChoice::Cpu,
             timings: RefineTimings {
                 prepare_s: 0.0,
                 solve_s: total,
@@ -401,19 +375,13 @@ impl<'g> Refiner<'g> {
             .zip(&batch.problems)
             .enumerate()
             .map(|(b, (prep, p))| {
-                finish(
-                    cfg,
-                    prep,
-                    p,
-                    &out.u[b * N_VARS..(b + 1) * N_VARS],
-                    &out.summary[b],
-                )
+                finish(cfg, prep, p, &out.u[b * N_VARS..(b + 1) * N_VARS], &out.summary[b])
             })
             .collect();
         let t3 = Instant::now();
         Ok(RefinedBatch {
             plans,
-            device: ComputeDevice::Gpu,
+            device: DeviceChoice::Gpu,
             timings: RefineTimings {
                 prepare_s: (t1 - t0).as_secs_f64(),
                 solve_s: (t2 - t1).as_secs_f64(),

@@ -9,12 +9,10 @@
 use std::time::Instant;
 
 use crate::gpu::GpuContext;
-use crate::rng::SplitMix64;
 use crate::refine::batch::RefineTimings;
-use crate::refine::{
-    CURRENT_LEN, GRID_PIXELS, N_PRED_FRAMES, N_STEPS, OCCUPANCY_LEN, RefineBatch, RefineError,
-    RefineProblem, Refiner, RefinerConfig, Termination,
-};
+use crate::refine::{RefineBatch, RefineError, RefineProblem, Refiner, RefinerConfig, Termination};
+use crate::rng::SplitMix64;
+use crate::shapes::{CURRENT_LEN, GRID_PIXELS, N_PRED_FRAMES, N_STEPS, OCCUPANCY_LEN};
 
 /// What to measure.
 #[derive(Clone, Debug, PartialEq)]
@@ -34,13 +32,7 @@ pub struct BenchOptions {
 
 impl Default for BenchOptions {
     fn default() -> Self {
-        Self {
-            batch: 1024,
-            iters: 50,
-            seed: 7,
-            repeats: 3,
-            no_early_stop: false,
-        }
+        Self { batch: 1024, iters: 50, seed: 7, repeats: 3, no_early_stop: false }
     }
 }
 
@@ -77,7 +69,6 @@ pub struct BenchReport {
     pub mean_final_cost: f64,
 }
 
-
 /// Point and heading at arc length `l` of a circular arc of curvature `k` from the origin.
 fn arc(k: f32, l: f32) -> ([f32; 2], f32) {
     if k.abs() < 1e-6 {
@@ -100,11 +91,7 @@ fn paint_box(plane: &mut [f32], k: f32, s: f32, d: f32, len: f32, wid: f32, p: f
     let steps_w = (wid * 4.0) as i32;
     for a in 0..=steps_l {
         for b in 0..=steps_w {
-            let q = arc_point(
-                k,
-                s - 0.5 * len + a as f32 * 0.25,
-                d - 0.5 * wid + b as f32 * 0.25,
-            );
+            let q = arc_point(k, s - 0.5 * len + a as f32 * 0.25, d - 0.5 * wid + b as f32 * 0.25);
             let row = (96.5 - 1.6 * q[0]).floor();
             let col = (64.5 - 1.6 * q[1]).floor();
             if (0.0..128.0).contains(&row) && (0.0..128.0).contains(&col) {
@@ -142,24 +129,12 @@ pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
         if rng.chance(0.5) {
             // A vehicle ahead in the corridor, static or slower than the ego.
             let s_obs = rng.uniform(15.0, 45.0);
-            let v_obs = if rng.chance(0.5) {
-                0.0
-            } else {
-                rng.uniform(0.0, 0.6 * v)
-            };
+            let v_obs = if rng.chance(0.5) { 0.0 } else { rng.uniform(0.0, 0.6 * v) };
             let prob = rng.uniform(0.6, 1.0);
             paint_box(&mut cur[..GRID_PIXELS], k, s_obs, -d_ego, 4.5, 2.0, 1.0);
             for f in 0..N_PRED_FRAMES {
                 let plane = &mut occ[f * GRID_PIXELS..(f + 1) * GRID_PIXELS];
-                paint_box(
-                    plane,
-                    k,
-                    s_obs + v_obs * (f + 1) as f32,
-                    -d_ego,
-                    4.5,
-                    2.0,
-                    prob,
-                );
+                paint_box(plane, k, s_obs + v_obs * (f + 1) as f32, -d_ego, 4.5, 2.0, prob);
             }
         }
         if rng.chance(0.2) {
@@ -168,22 +143,11 @@ pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
             for f in 0..N_PRED_FRAMES {
                 let plane = &mut occ
                     [(N_PRED_FRAMES + f) * GRID_PIXELS..(N_PRED_FRAMES + f + 1) * GRID_PIXELS];
-                paint_box(
-                    plane,
-                    k,
-                    s_ped,
-                    -4.0 + 1.2 * (f + 1) as f32 - d_ego,
-                    0.8,
-                    0.8,
-                    0.7,
-                );
+                paint_box(plane, k, s_ped, -4.0 + 1.2 * (f + 1) as f32 - d_ego, 0.8, 0.8, 0.7);
             }
         }
-        let red_light_station_m = if rng.chance(0.3) {
-            Some(rng.uniform(20.0, 60.0))
-        } else {
-            None
-        };
+        let red_light_station_m =
+            if rng.chance(0.3) { Some(rng.uniform(20.0, 60.0)) } else { None };
         batch.problems.push(RefineProblem {
             route,
             plan,
@@ -203,10 +167,7 @@ pub fn bench_refine(
     opts: &BenchOptions,
     gpu: Option<&GpuContext>,
 ) -> Result<BenchReport, RefineError> {
-    let mut config = RefinerConfig {
-        max_iterations: opts.iters,
-        ..RefinerConfig::default()
-    };
+    let mut config = RefinerConfig { max_iterations: opts.iters, ..RefinerConfig::default() };
     if opts.no_early_stop {
         config.cost_tol_rel = 0.0;
         config.cost_tol_abs = 0.0;
@@ -239,26 +200,11 @@ pub fn bench_refine(
         seconds_per_batch: secs,
         runs_s: runs,
         timings: splits[median],
-        mean_iterations: last
-            .plans
-            .iter()
-            .map(|p| f64::from(p.iterations))
-            .sum::<f64>()
-            / n,
+        mean_iterations: last.plans.iter().map(|p| f64::from(p.iterations)).sum::<f64>() / n,
         converged: count(Termination::Converged),
         max_iterations: count(Termination::MaxIterations),
         rejected: count(Termination::NonFiniteInput),
-        mean_initial_cost: last
-            .plans
-            .iter()
-            .map(|p| f64::from(p.initial_cost))
-            .sum::<f64>()
-            / n,
-        mean_final_cost: last
-            .plans
-            .iter()
-            .map(|p| f64::from(p.total_cost()))
-            .sum::<f64>()
-            / n,
+        mean_initial_cost: last.plans.iter().map(|p| f64::from(p.initial_cost)).sum::<f64>() / n,
+        mean_final_cost: last.plans.iter().map(|p| f64::from(p.total_cost())).sum::<f64>() / n,
     })
 }

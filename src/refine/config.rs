@@ -8,7 +8,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::gpu::layout::{FrenetParams, GnParams};
-use crate::refine::{N_FRAMES, N_PRED_FRAMES, RefineError};
+use crate::refine::RefineError;
+use crate::shapes::{GRID_SIZE, N_FRAMES, N_PRED_FRAMES, N_STEPS, PIXELS_PER_M, SDC_COL, SDC_ROW};
 
 /// Configuration of the occupancy-guided Frenet refiner (TOML/JSON via serde; missing fields
 /// take the defaults below).
@@ -135,24 +136,11 @@ impl Default for RefinerConfig {
     }
 }
 
-/// Occupancy grid of the network (fixed by the model, so not configurable): 128 x 128 pixels at
-/// 1.6 px/m, SDC at row 96, column 64, x forward = up (decreasing row), y left = decreasing column.
-pub const GRID_SIZE: u32 = 128;
-/// Pixels per metre of the occupancy grid.
-pub const PIXELS_PER_M: f32 = 1.6;
-/// Row of the SDC in the occupancy grid.
-pub const SDC_ROW: f32 = 96.0;
-/// Column of the SDC in the occupancy grid.
-pub const SDC_COL: f32 = 64.0;
-
 impl RefinerConfig {
     /// Checks every field; returns the first bad one.
     pub fn validate(&self) -> Result<(), RefineError> {
         let bad = |field: &'static str, reason: &str| {
-            Err(RefineError::Config {
-                field,
-                reason: reason.to_string(),
-            })
+            Err(RefineError::Config { field, reason: reason.to_string() })
         };
         if self.n_stations < 2 || self.n_stations > 100_000 {
             return bad("n_stations", "must be in 2..=100000");
@@ -201,11 +189,7 @@ impl RefinerConfig {
                 return bad(field, "must be finite and >= 0");
             }
         }
-        if self
-            .class_weights
-            .iter()
-            .any(|w| !(w.is_finite() && *w >= 0.0))
-        {
+        if self.class_weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
             return bad("class_weights", "must be finite and >= 0");
         }
         if !(self.lambda_up > 1.0 && self.lambda_up.is_finite()) {
@@ -217,9 +201,7 @@ impl RefinerConfig {
         if self.lambda_min > self.lambda_max {
             return bad("lambda_min", "must not exceed lambda_max");
         }
-        if (self.dt_s * crate::refine::N_STEPS as f32)
-            > self.frame_dt_s * N_PRED_FRAMES as f32 + 1e-3
-        {
+        if (self.dt_s * N_STEPS as f32) > self.frame_dt_s * N_PRED_FRAMES as f32 + 1e-3 {
             return bad("dt_s", "the plan must not outlast the last occupancy frame");
         }
         Ok(())

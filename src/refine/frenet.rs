@@ -7,7 +7,7 @@
 //! ends the line continues straight along the end tangents, so a route shorter than
 //! S·Δs (100 m by default) still gives S stations, and points behind the start project to s < 0.
 
-use crate::refine::N_STEPS;
+use crate::shapes::N_STEPS;
 
 /// Why a route cannot be turned into a reference line.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -92,9 +92,8 @@ impl ReferenceLine {
                 (f64::from(a[1]) + t * f64::from(b[1] - a[1])) as f32,
             ]
         };
-        let points: Vec<[f32; 2]> = (0..n_stations)
-            .map(|i| eval(s_origin + i as f64 * f64::from(ds)))
-            .collect();
+        let points: Vec<[f32; 2]> =
+            (0..n_stations).map(|i| eval(s_origin + i as f64 * f64::from(ds))).collect();
         // Tangents by central differences of the resampled points (one-sided at the ends),
         // evaluated half a station either side so the ends are not special.
         let h = f64::from(ds) * 0.5;
@@ -103,11 +102,7 @@ impl ReferenceLine {
                 let arc = s_origin + i as f64 * f64::from(ds);
                 let v = sub(eval(arc + h), eval(arc - h));
                 let n = dot(v, v).sqrt();
-                if n > 0.0 {
-                    [v[0] / n, v[1] / n]
-                } else {
-                    [1.0, 0.0]
-                }
+                if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] }
             })
             .collect();
         let heading: Vec<f32> = tangents.iter().map(|t| t[1].atan2(t[0])).collect();
@@ -122,12 +117,7 @@ impl ReferenceLine {
                 wrap_angle(heading[b] - heading[a]) / ((b - a) as f32 * ds)
             })
             .collect();
-        Ok(Self {
-            ds,
-            points,
-            tangents,
-            curvature,
-        })
+        Ok(Self { ds, points, tangents, curvature })
     }
 
     /// Stations S.
@@ -142,21 +132,14 @@ impl ReferenceLine {
 
     /// Per station (x, y, t_x, t_y): the layout of the `frenet_gather` geometry buffer.
     pub fn geometry(&self) -> impl Iterator<Item = [f32; 4]> + '_ {
-        self.points
-            .iter()
-            .zip(&self.tangents)
-            .map(|(p, t)| [p[0], p[1], t[0], t[1]])
+        self.points.iter().zip(&self.tangents).map(|(p, t)| [p[0], p[1], t[0], t[1]])
     }
 
     /// Fractional station index of arc length `s` and the two stations around it (clamped).
     fn locate(&self, s: f32) -> (usize, f32) {
         let x = s / self.ds;
         let last = self.len() - 2;
-        let i = if x <= 0.0 {
-            0
-        } else {
-            (x.floor() as usize).min(last)
-        };
+        let i = if x <= 0.0 { 0 } else { (x.floor() as usize).min(last) };
         (i, x - i as f32)
     }
 
@@ -221,10 +204,7 @@ impl ReferenceLine {
                 best = (dist2, (i as f32 + t) * self.ds, d);
             }
         }
-        FrenetPoint {
-            s: best.1,
-            d: best.2,
-        }
+        FrenetPoint { s: best.1, d: best.2 }
     }
 
     /// Frenet → Cartesian position r(s) + d·n(s).
@@ -240,11 +220,7 @@ impl ReferenceLine {
         let (p, t, k) = self.frame_at(s);
         let base = t[1].atan2(t[0]);
         let along = s_dot * (1.0 - k * d);
-        let rel = if along.hypot(d_dot) < 0.1 {
-            0.0
-        } else {
-            d_dot.atan2(along.max(0.0))
-        };
+        let rel = if along.hypot(d_dot) < 0.1 { 0.0 } else { d_dot.atan2(along.max(0.0)) };
         [p[0] - d * t[1], p[1] + d * t[0], wrap_angle(base + rel)]
     }
 
@@ -257,13 +233,7 @@ impl ReferenceLine {
         // Ego heading is 0 in its own frame, so the relative angle is −(route heading).
         let rel = -t[1].atan2(t[0]);
         let scale = 1.0 / (1.0 - k * fp.d).max(0.1);
-        (
-            fp.s,
-            fp.d,
-            speed * rel.cos() * scale,
-            speed * rel.sin(),
-            accel * rel.cos() * scale,
-        )
+        (fp.s, fp.d, speed * rel.cos() * scale, speed * rel.sin(), accel * rel.cos() * scale)
     }
 
     /// Projects the 50 plan points; returns (ŝ_k, d̂_k).

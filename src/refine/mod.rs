@@ -16,30 +16,14 @@ pub mod cpu;
 pub mod frenet;
 pub mod problem;
 
-pub use batch::{
-    ComputeDevice, RefineBatch, RefineProblem, RefineTimings, RefinedBatch, RefinedPlan, Refiner,
-};
+pub use batch::{RefineBatch, RefineProblem, RefineTimings, RefinedBatch, RefinedPlan, Refiner};
 pub use config::RefinerConfig;
 pub use frenet::{FrenetError, ReferenceLine};
 
-/// Plan steps (10 Hz for 5 s), fixed by the network's plan head.
-pub const N_STEPS: usize = 50;
+use crate::shapes::N_STEPS;
+
 /// Optimisation variables: ṡ_0..ṡ_49 then ḋ_0..ḋ_49.
 pub const N_VARS: usize = 2 * N_STEPS;
-/// Occupancy frames on the Frenet grid: the current observed one and 5 predicted (t = 1..5 s).
-pub const N_FRAMES: usize = 6;
-/// Predicted occupancy frames of the network.
-pub const N_PRED_FRAMES: usize = 5;
-/// Classes of the predicted occupancy: vehicle, pedestrian, cyclist, occluded.
-pub const N_CLASSES: usize = 4;
-/// Classes of the current observed occupancy: vehicle, pedestrian, cyclist.
-pub const N_CURRENT_CLASSES: usize = 3;
-/// Pixels per occupancy frame (128 x 128).
-pub const GRID_PIXELS: usize = 128 * 128;
-/// f32 values of predicted occupancy per problem: [4 classes][5 frames][128][128].
-pub const OCCUPANCY_LEN: usize = N_CLASSES * N_PRED_FRAMES * GRID_PIXELS;
-/// f32 values of current observed occupancy per problem: [3 classes][128][128].
-pub const CURRENT_LEN: usize = N_CURRENT_CLASSES * GRID_PIXELS;
 /// Residual blocks.
 pub const N_BLOCKS: usize = 10;
 
@@ -83,6 +67,21 @@ impl Block {
         Block::ImitationD,
         Block::Reverse,
     ];
+
+    /// The blocks of the s-part (variables ṡ): progress, accel, jerk, red light, safety,
+    /// imitation along the route, reverse.
+    pub const S_PART: [Block; 7] = [
+        Block::Progress,
+        Block::Accel,
+        Block::Jerk,
+        Block::RedLight,
+        Block::Safety,
+        Block::ImitationS,
+        Block::Reverse,
+    ];
+
+    /// The blocks of the d-part (variables ḋ): lateral acceleration, route, imitation across.
+    pub const D_PART: [Block; 3] = [Block::LatAccel, Block::Route, Block::ImitationD];
 
     /// Snake-case name used in reports.
     pub fn name(self) -> &'static str {
@@ -157,6 +156,6 @@ pub enum RefineError {
         got: usize,
     },
     /// The GPU path failed (validation error, lost device, failed readback).
-    #[error("refiner gpu: {0}")]
-    Gpu(String),
+    #[error("refiner on the gpu")]
+    Gpu(#[source] crate::gpu::GpuRunError),
 }

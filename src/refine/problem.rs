@@ -45,7 +45,8 @@
 //! The hinges (red light, safety, reverse) give piecewise-constant slopes (generalised Jacobian).
 
 use crate::gpu::layout::{GnParams, GnProblem};
-use crate::refine::{N_BLOCKS, N_STEPS, N_VARS};
+use crate::refine::{Block, N_BLOCKS, N_VARS};
+use crate::shapes::N_STEPS;
 
 /// Everything one problem's residuals read, besides the variables.
 #[derive(Clone, Copy, Debug)]
@@ -117,21 +118,17 @@ fn residuals_and_slopes(
         } else {
             f64::from(q.a0)
         };
-        let dd1 = if k >= 1 {
-            u[N_STEPS + k - 1]
-        } else {
-            f64::from(q.dd0)
-        };
-        r[0][k] = f64::from(p.w_progress) * (sd - f64::from(q.v_limit));
-        r[1][k] = f64::from(p.w_accel) * acc;
-        r[2][k] = f64::from(p.w_jerk) * (acc - acc1) / dt;
-        r[3][k] = f64::from(p.w_lat_accel) * (dd - dd1) / dt;
-        r[4][k] = f64::from(p.w_route) * d;
-        g[4][k] = f64::from(p.w_route);
+        let dd1 = if k >= 1 { u[N_STEPS + k - 1] } else { f64::from(q.dd0) };
+        r[Block::Progress as usize][k] = f64::from(p.w_progress) * (sd - f64::from(q.v_limit));
+        r[Block::Accel as usize][k] = f64::from(p.w_accel) * acc;
+        r[Block::Jerk as usize][k] = f64::from(p.w_jerk) * (acc - acc1) / dt;
+        r[Block::LatAccel as usize][k] = f64::from(p.w_lat_accel) * (dd - dd1) / dt;
+        r[Block::Route as usize][k] = f64::from(p.w_route) * d;
+        g[Block::Route as usize][k] = f64::from(p.w_route);
         let pen = s + front - s_stop;
         if red && pen > 0.0 {
-            r[5][k] = f64::from(p.w_red_light) * pen;
-            g[5][k] = f64::from(p.w_red_light);
+            r[Block::RedLight as usize][k] = f64::from(p.w_red_light) * pen;
+            g[Block::RedLight as usize][k] = f64::from(p.w_red_light);
         }
         let (f0, alpha) = frame_weight(k, p.dt, p.frame_dt, p.n_frames);
         let alpha = f64::from(alpha);
@@ -139,17 +136,19 @@ fn residuals_and_slopes(
         let ds = f64::from(p.station_spacing_m);
         let (c0, dc0) = safety_frame_f64(&v.pq[f0 * stride..(f0 + 1) * stride], sf, ds);
         let (c1, dc1) = safety_frame_f64(&v.pq[(f0 + 1) * stride..(f0 + 2) * stride], sf, ds);
-        r[6][k] = f64::from(p.w_safety) * ((1.0 - alpha) * c0 + alpha * c1);
-        g[6][k] = if s >= f64::from(q.s0) {
+        r[Block::Safety as usize][k] = f64::from(p.w_safety) * ((1.0 - alpha) * c0 + alpha * c1);
+        g[Block::Safety as usize][k] = if s >= f64::from(q.s0) {
             f64::from(p.w_safety) * ((1.0 - alpha) * dc0 + alpha * dc1)
         } else {
             0.0
         };
-        r[7][k] = f64::from(p.w_imitation_s) * (s - f64::from(v.targets[k][0]));
-        g[7][k] = f64::from(p.w_imitation_s);
-        r[8][k] = f64::from(p.w_imitation_d) * (d - f64::from(v.targets[k][1]));
-        g[8][k] = f64::from(p.w_imitation_d);
-        r[9][k] = f64::from(p.w_reverse) * sd.min(0.0);
+        r[Block::ImitationS as usize][k] =
+            f64::from(p.w_imitation_s) * (s - f64::from(v.targets[k][0]));
+        g[Block::ImitationS as usize][k] = f64::from(p.w_imitation_s);
+        r[Block::ImitationD as usize][k] =
+            f64::from(p.w_imitation_d) * (d - f64::from(v.targets[k][1]));
+        g[Block::ImitationD as usize][k] = f64::from(p.w_imitation_d);
+        r[Block::Reverse as usize][k] = f64::from(p.w_reverse) * sd.min(0.0);
     }
     (r, g)
 }
@@ -161,36 +160,36 @@ pub fn jacobian(v: &ProblemView<'_>, u: &[f64; N_VARS]) -> Vec<f64> {
     let dt = f64::from(p.dt);
     let (_, g) = residuals_and_slopes(v, u);
     let mut j = vec![0.0; N_BLOCKS * N_STEPS * N_VARS];
-    let at = |b: usize, k: usize, i: usize| (b * N_STEPS + k) * N_VARS + i;
+    let at = |b: Block, k: usize, i: usize| (b as usize * N_STEPS + k) * N_VARS + i;
     for k in 0..N_STEPS {
-        j[at(0, k, k)] = f64::from(p.w_progress);
+        j[at(Block::Progress, k, k)] = f64::from(p.w_progress);
         let a = f64::from(p.w_accel) / dt;
-        j[at(1, k, k)] = a;
+        j[at(Block::Accel, k, k)] = a;
         if k >= 1 {
-            j[at(1, k, k - 1)] = -a;
+            j[at(Block::Accel, k, k - 1)] = -a;
         }
         let c = f64::from(p.w_jerk) / (dt * dt);
-        j[at(2, k, k)] = c;
+        j[at(Block::Jerk, k, k)] = c;
         if k >= 1 {
-            j[at(2, k, k - 1)] = -2.0 * c;
+            j[at(Block::Jerk, k, k - 1)] = -2.0 * c;
         }
         if k >= 2 {
-            j[at(2, k, k - 2)] = c;
+            j[at(Block::Jerk, k, k - 2)] = c;
         }
         let la = f64::from(p.w_lat_accel) / dt;
-        j[at(3, k, N_STEPS + k)] = la;
+        j[at(Block::LatAccel, k, N_STEPS + k)] = la;
         if k >= 1 {
-            j[at(3, k, N_STEPS + k - 1)] = -la;
+            j[at(Block::LatAccel, k, N_STEPS + k - 1)] = -la;
         }
         for i in 0..=k {
-            j[at(4, k, N_STEPS + i)] = g[4][k] * dt;
-            j[at(5, k, i)] = g[5][k] * dt;
-            j[at(6, k, i)] = g[6][k] * dt;
-            j[at(7, k, i)] = g[7][k] * dt;
-            j[at(8, k, N_STEPS + i)] = g[8][k] * dt;
+            j[at(Block::Route, k, N_STEPS + i)] = g[Block::Route as usize][k] * dt;
+            j[at(Block::RedLight, k, i)] = g[Block::RedLight as usize][k] * dt;
+            j[at(Block::Safety, k, i)] = g[Block::Safety as usize][k] * dt;
+            j[at(Block::ImitationS, k, i)] = g[Block::ImitationS as usize][k] * dt;
+            j[at(Block::ImitationD, k, N_STEPS + i)] = g[Block::ImitationD as usize][k] * dt;
         }
         if u[k] < 0.0 {
-            j[at(9, k, k)] = f64::from(p.w_reverse);
+            j[at(Block::Reverse, k, k)] = f64::from(p.w_reverse);
         }
     }
     j

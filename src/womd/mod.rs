@@ -1,9 +1,9 @@
 //! Waymo Open Motion Dataset I/O: the `Scenario` protobuf messages, TFRecord framing, the
-//! per-scenario summary behind `opgp inspect`, and the synthetic scenario generator ([`synth`]).
+//! per-scenario summary behind `opgp inspect`. The synthetic scenario generator that writes this
+//! format is [`crate::synth`].
 
 pub mod proto;
 pub mod summary;
-pub mod synth;
 pub mod tfrecord;
 
 pub use proto::Scenario;

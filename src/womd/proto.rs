@@ -191,7 +191,10 @@ pub mod traffic_signal_lane_state {
         /// Red in any form (stop, arrow stop, flashing stop): vehicles must not pass the stop
         /// point.
         pub fn is_stop(self) -> bool {
-            matches!(self, Self::LaneStateStop | Self::LaneStateArrowStop | Self::LaneStateFlashingStop)
+            matches!(
+                self,
+                Self::LaneStateStop | Self::LaneStateArrowStop | Self::LaneStateFlashingStop
+            )
         }
     }
 }

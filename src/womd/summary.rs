@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 
-use super::proto::{map_feature::FeatureData, track::ObjectType, Scenario};
+use super::proto::{Scenario, map_feature::FeatureData, track::ObjectType};
 
 /// Tracks per object type.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]

@@ -231,7 +231,11 @@ impl<R: Read> RecordReader<R> {
                     Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                     Err(source) => {
                         self.buf.truncate(old);
-                        return Err(TfRecordError::Io { path: self.path.clone(), offset: self.offset, source });
+                        return Err(TfRecordError::Io {
+                            path: self.path.clone(),
+                            offset: self.offset,
+                            source,
+                        });
                     }
                 }
             };
@@ -257,7 +261,12 @@ impl<R: Read> RecordReader<R> {
             return Ok(None);
         }
         if got < header_len {
-            let e = TfRecordError::Truncated { path, offset: start, needed: HEADER_BYTES, available: got as u64 };
+            let e = TfRecordError::Truncated {
+                path,
+                offset: start,
+                needed: HEADER_BYTES,
+                available: got as u64,
+            };
             return Err((e, Resync::Stop));
         }
         let header = &self.buf[self.pos..self.pos + header_len];
@@ -265,23 +274,35 @@ impl<R: Read> RecordReader<R> {
         let stored = u32::from_le_bytes(header[8..12].try_into().expect("4-byte slice"));
         let computed = masked_crc(&len_bytes);
         if stored != computed {
-            return Err((TfRecordError::LengthCrc { path, offset: start, stored, computed }, Resync::Scan));
+            return Err((
+                TfRecordError::LengthCrc { path, offset: start, stored, computed },
+                Resync::Scan,
+            ));
         }
         let length = u64::from_le_bytes(len_bytes);
         let limit = self.options.max_record_bytes;
         if length > limit {
-            return Err((TfRecordError::TooLarge { path, offset: start, length, limit }, Resync::Scan));
+            return Err((
+                TfRecordError::TooLarge { path, offset: start, length, limit },
+                Resync::Scan,
+            ));
         }
         let needed = HEADER_BYTES + length + FOOTER_BYTES;
         if let Some(total) = self.total {
             let available = total.saturating_sub(start);
             if needed > available {
-                return Err((TfRecordError::Truncated { path, offset: start, needed, available }, Resync::Scan));
+                return Err((
+                    TfRecordError::Truncated { path, offset: start, needed, available },
+                    Resync::Scan,
+                ));
             }
         }
         // `length <= max_record_bytes`, which fits in memory by construction.
         let whole = usize::try_from(needed).map_err(|_| {
-            (TfRecordError::TooLarge { path: path.clone(), offset: start, length, limit }, Resync::Scan)
+            (
+                TfRecordError::TooLarge { path: path.clone(), offset: start, length, limit },
+                Resync::Scan,
+            )
         })?;
         let got = self.ensure(whole).map_err(|e| (e, Resync::Stop))?;
         if got < whole {
@@ -371,7 +392,11 @@ impl<R: Read> RecordReader<R> {
             match Scenario::decode(record.payload.as_slice()) {
                 Ok(s) => return Some(Ok((record.offset, s))),
                 Err(source) => {
-                    let e = TfRecordError::Decode { path: self.path.clone(), offset: record.offset, source };
+                    let e = TfRecordError::Decode {
+                        path: self.path.clone(),
+                        offset: record.offset,
+                        source,
+                    };
                     if !self.options.skip_corrupt {
                         self.done = true;
                         return Some(Err(e));
@@ -424,11 +449,20 @@ pub struct ScenarioStream {
 impl ScenarioStream {
     /// Streams the given files in order.
     pub fn new(paths: Vec<PathBuf>, options: ReaderOptions) -> Self {
-        Self { paths: paths.into_iter(), current: None, options, skipped: Vec::new(), failed: false }
+        Self {
+            paths: paths.into_iter(),
+            current: None,
+            options,
+            skipped: Vec::new(),
+            failed: false,
+        }
     }
 
     /// Expands `patterns` (paths or globs, see [`expand_paths`]) and streams them.
-    pub fn open(patterns: &[impl AsRef<str>], options: ReaderOptions) -> Result<Self, TfRecordError> {
+    pub fn open(
+        patterns: &[impl AsRef<str>],
+        options: ReaderOptions,
+    ) -> Result<Self, TfRecordError> {
         Ok(Self::new(expand_paths(patterns)?, options))
     }
 
@@ -464,7 +498,8 @@ impl Iterator for ScenarioStream {
             let (reader, index) = self.current.as_mut().expect("set above");
             match reader.next_scenario() {
                 Some(Ok((offset, s))) => {
-                    let src = ScenarioSource { path: reader.path().to_path_buf(), offset, index: *index };
+                    let src =
+                        ScenarioSource { path: reader.path().to_path_buf(), offset, index: *index };
                     *index += 1;
                     return Some(Ok((src, s)));
                 }
@@ -550,7 +585,10 @@ impl<W: Write> RecordWriter<W> {
 
 /// Reads every scenario of one file into memory (for small files and tests; use
 /// [`ScenarioStream`] for shard sets).
-pub fn read_scenarios(path: impl AsRef<Path>, options: ReaderOptions) -> Result<Vec<Scenario>, TfRecordError> {
+pub fn read_scenarios(
+    path: impl AsRef<Path>,
+    options: ReaderOptions,
+) -> Result<Vec<Scenario>, TfRecordError> {
     let mut r = RecordReader::open(path, options)?;
     let mut out = Vec::new();
     while let Some(item) = r.next_scenario() {

@@ -7,11 +7,13 @@
 
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{
-    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, output, submit_and_read, uniform, upload, validated,
+    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, output, submit_and_read, uniform, upload,
+    validated,
 };
 use crate::gpu::layout::{FrenetParams, WG_SIZE};
 use crate::gpu::shaders::ShaderId;
-use crate::refine::{CURRENT_LEN, OCCUPANCY_LEN, RefineError};
+use crate::refine::RefineError;
+use crate::shapes::{CURRENT_LEN, OCCUPANCY_LEN};
 
 /// The `frenet_gather` pipeline.
 pub struct FrenetGatherKernel {
@@ -82,11 +84,9 @@ impl FrenetGatherKernel {
             .clamp(1, u64::from(MAX_WORKGROUPS_PER_DIM)) as usize;
         validated(ctx, "frenet_gather", || {
             let geo = upload(&ctx.device, "opgp.geometry", geometry);
-            let mut enc = ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("opgp.frenet_gather"),
-                });
+            let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("opgp.frenet_gather"),
+            });
             let mut outs = Vec::new();
             for lo in (0..b).step_by(chunk.max(1)) {
                 let hi = (lo + chunk).min(b);
@@ -120,10 +120,7 @@ impl FrenetGatherKernel {
             }
             let sources: Vec<(&wgpu::Buffer, u64)> = outs.iter().map(|(b, n)| (b, *n)).collect();
             let bytes = submit_and_read(ctx, enc, &sources)?;
-            Ok(bytes
-                .iter()
-                .flat_map(|v| bytemuck::pod_collect_to_vec::<u8, f32>(v))
-                .collect())
+            Ok(bytes.iter().flat_map(|v| bytemuck::pod_collect_to_vec::<u8, f32>(v)).collect())
         })
     }
 }

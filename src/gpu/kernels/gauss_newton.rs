@@ -9,7 +9,8 @@
 
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{
-    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, output, submit_and_read, uniform, upload, validated,
+    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, output, submit_and_read, uniform, upload,
+    validated,
 };
 use crate::gpu::layout::{GnParams, GnProblem, GnSummary, WG_SIZE};
 use crate::gpu::shaders::ShaderId;
@@ -97,11 +98,7 @@ impl GaussNewtonKernel {
                 upload(d, "opgp.pq", pq),
                 upload(d, "opgp.flags", flags),
                 output(d, "opgp.u_out", (b * N_VARS * 4) as u64),
-                output(
-                    d,
-                    "opgp.summary",
-                    (b * std::mem::size_of::<GnSummary>()) as u64,
-                ),
+                output(d, "opgp.summary", (b * std::mem::size_of::<GnSummary>()) as u64),
                 output(d, "opgp.gn_scratch", Self::scratch_bytes(b)),
             ];
             let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
@@ -111,9 +108,7 @@ impl GaussNewtonKernel {
                 ctx,
                 &mut enc,
                 params,
-                [
-                    &bufs[0], &bufs[1], &bufs[2], &bufs[3], &bufs[4], &bufs[5], &bufs[6], &bufs[7],
-                ],
+                [&bufs[0], &bufs[1], &bufs[2], &bufs[3], &bufs[4], &bufs[5], &bufs[6], &bufs[7]],
                 None,
             );
             let bytes = submit_and_read(
@@ -124,10 +119,7 @@ impl GaussNewtonKernel {
                     (&bufs[6], (b * std::mem::size_of::<GnSummary>()) as u64),
                 ],
             )?;
-            Ok((
-                bytemuck::pod_collect_to_vec(&bytes[0]),
-                bytemuck::pod_collect_to_vec(&bytes[1]),
-            ))
+            Ok((bytemuck::pod_collect_to_vec(&bytes[0]), bytemuck::pod_collect_to_vec(&bytes[1])))
         })
     }
 }

@@ -18,12 +18,11 @@ pub use occupancy_cost::OccupancyCostKernel;
 
 use wgpu::util::DeviceExt;
 
-use crate::gpu::GpuContext;
 use crate::gpu::layout::{GnProblem, GnSummary, WG_SIZE};
 use crate::gpu::shaders::ShaderId;
-use crate::refine::{
-    CURRENT_LEN, N_FRAMES, N_STEPS, N_VARS, OCCUPANCY_LEN, RefineError, RefinerConfig,
-};
+use crate::gpu::{GpuContext, GpuRunError};
+use crate::refine::{N_VARS, RefineError, RefinerConfig};
+use crate::shapes::{CURRENT_LEN, N_FRAMES, N_STEPS, OCCUPANCY_LEN};
 
 /// Most workgroups per dispatch dimension (WebGPU default, lavapipe's limit).
 pub const MAX_WORKGROUPS_PER_DIM: u32 = 65_535;
@@ -141,7 +140,11 @@ pub(crate) fn bind_group(
         .enumerate()
         .map(|(i, r)| wgpu::BindGroupEntry { binding: i as u32, resource: r.clone() })
         .collect();
-    device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(label), layout, entries: &entries })
+    device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some(label),
+        layout,
+        entries: &entries,
+    })
 }
 
 /// An uninitialised storage buffer of `bytes` (≥ 16) that can be copied from.
@@ -163,11 +166,7 @@ pub(crate) fn submit_and_read(
     mut encoder: wgpu::CommandEncoder,
     sources: &[(&wgpu::Buffer, u64)],
 ) -> Result<Vec<Vec<u8>>, RefineError> {
-    let total: u64 = sources
-        .iter()
-        .map(|(_, n)| n.next_multiple_of(4))
-        .sum::<u64>()
-        .max(4);
+    let total: u64 = sources.iter().map(|(_, n)| n.next_multiple_of(4)).sum::<u64>().max(4);
     let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
         label: Some("opgp.readback"),
         size: total,
@@ -189,13 +188,12 @@ pub(crate) fn submit_and_read(
     });
     ctx.device
         .poll(wgpu::PollType::wait_indefinitely())
-        .map_err(|e| RefineError::Gpu(format!("poll: {e}")))?;
+        .map_err(|e| RefineError::Gpu(GpuRunError::Poll(e)))?;
     rx.recv()
-        .map_err(|e| RefineError::Gpu(format!("map callback dropped: {e}")))?
-        .map_err(|e| RefineError::Gpu(format!("map: {e}")))?;
-    let view = slice
-        .get_mapped_range()
-        .map_err(|e| RefineError::Gpu(format!("mapped range: {e:?}")))?;
+        .map_err(|e| RefineError::Gpu(GpuRunError::MapDropped(e)))?
+        .map_err(|e| RefineError::Gpu(GpuRunError::Map(e)))?;
+    let view =
+        slice.get_mapped_range().map_err(|e| RefineError::Gpu(GpuRunError::MappedRange(e)))?;
     let mut out = Vec::with_capacity(sources.len());
     let mut offset = 0usize;
     for (_, n) in sources {
@@ -216,7 +214,10 @@ pub(crate) fn validated<T>(
     let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
     let out = f();
     if let Some(e) = pollster::block_on(scope.pop()) {
-        return Err(RefineError::Gpu(format!("{what}: {e}")));
+        return Err(RefineError::Gpu(GpuRunError::Validation {
+            what: what.to_string(),
+            source: e,
+        }));
     }
     out
 }
@@ -271,12 +272,7 @@ struct Timestamps {
 
 impl Timestamps {
     fn new(ctx: &GpuContext, passes: usize) -> Option<Self> {
-        if !ctx
-            .device
-            .features()
-            .contains(wgpu::Features::TIMESTAMP_QUERY)
-            || passes == 0
-        {
+        if !ctx.device.features().contains(wgpu::Features::TIMESTAMP_QUERY) || passes == 0 {
             return None;
         }
         let count = (2 * passes) as u32;
@@ -291,11 +287,7 @@ impl Timestamps {
             usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
         });
-        Some(Self {
-            set,
-            resolve,
-            kinds: Vec::with_capacity(passes),
-        })
+        Some(Self { set, resolve, kinds: Vec::with_capacity(passes) })
     }
 
     /// The timestamp writes of the next pass, which runs kernel `kind`.
@@ -411,16 +403,11 @@ impl RefineKernels {
         let targets = upload(dev, "opgp.targets", inp.targets);
         let u_init = upload(dev, "opgp.u_init", inp.u_init);
         let u_out = output(dev, "opgp.u_out", (b * N_VARS * 4) as u64);
-        let summary = output(
-            dev,
-            "opgp.summary",
-            (b * std::mem::size_of::<GnSummary>()) as u64,
-        );
+        let summary = output(dev, "opgp.summary", (b * std::mem::size_of::<GnSummary>()) as u64);
         let scratch = output(dev, "opgp.gn_scratch", GaussNewtonKernel::scratch_bytes(b));
         let mut ts = Timestamps::new(ctx, 2 * n_chunks + 1);
-        let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("opgp.refine"),
-        });
+        let mut enc = dev
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("opgp.refine") });
         for c in 0..n_chunks {
             let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(b));
             let occ = upload(
@@ -428,11 +415,7 @@ impl RefineKernels {
                 "opgp.occupancy",
                 &inp.occupancy[lo * OCCUPANCY_LEN..hi * OCCUPANCY_LEN],
             );
-            let cur = upload(
-                dev,
-                "opgp.current",
-                &inp.current[lo * CURRENT_LEN..hi * CURRENT_LEN],
-            );
+            let cur = upload(dev, "opgp.current", &inp.current[lo * CURRENT_LEN..hi * CURRENT_LEN]);
             let fp = cfg.frenet_params((hi - lo) as u32, lo as u32);
             self.gather.encode(
                 ctx,
@@ -460,9 +443,7 @@ impl RefineKernels {
             ctx,
             &mut enc,
             &gp,
-            [
-                &problems, &targets, &u_init, &pq, &flags, &u_out, &summary, &scratch,
-            ],
+            [&problems, &targets, &u_init, &pq, &flags, &u_out, &summary, &scratch],
             ts.as_mut().map(|t| t.next(2)),
         );
         let mut sources = vec![

@@ -6,8 +6,8 @@
 
 use crate::gpu::GpuContext;
 use crate::gpu::kernels::{
-    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, max_binding, output, submit_and_read, uniform, upload,
-    validated,
+    MAX_WORKGROUPS_PER_DIM, bind_group, make_pipeline, max_binding, output, submit_and_read,
+    uniform, upload, validated,
 };
 use crate::gpu::layout::FrenetParams;
 use crate::gpu::shaders::ShaderId;
@@ -90,11 +90,9 @@ impl OccupancyCostKernel {
             let pq = output(&ctx.device, "opgp.pq", (b * f_n * (s_n + 1) * 8) as u64);
             let i_safe = output(&ctx.device, "opgp.i_safe", (b * f_n * 4) as u64);
             let flags = output(&ctx.device, "opgp.flags", (b * f_n * 4) as u64);
-            let mut enc = ctx
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("opgp.occupancy_cost"),
-                });
+            let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("opgp.occupancy_cost"),
+            });
             let mut inputs = Vec::new();
             for lo in (0..b).step_by(chunk) {
                 let hi = (lo + chunk).min(b);

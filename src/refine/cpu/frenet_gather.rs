@@ -12,7 +12,7 @@
 
 use crate::gpu::layout::FrenetParams;
 use crate::refine::cpu::floor_f32;
-use crate::refine::{N_CLASSES, N_CURRENT_CLASSES, N_PRED_FRAMES};
+use crate::shapes::{N_CLASSES, N_CURRENT_CLASSES, N_PRED_FRAMES};
 
 /// The one pixel mapping of the refiner (mirrored by `pixel_of` in `shaders/common.wgsl`):
 /// ego-frame point (x forward, y left, metres) → index `row * size + col` of the nearest pixel,
@@ -52,9 +52,7 @@ pub fn frenet_gather(
     let f_n = params.n_frames as usize;
     let px = (params.grid_size * params.grid_size) as usize;
     let lam = params.class_weights;
-    let offsets: Vec<f32> = (0..params.n_lateral)
-        .map(|j| lateral_offset(params, j))
-        .collect();
+    let offsets: Vec<f32> = (0..params.n_lateral).map(|j| lateral_offset(params, j)).collect();
     for b in 0..params.n_problems as usize {
         let geo = &geometry[(params.problem_offset as usize + b) * s_n..][..s_n];
         let occ =

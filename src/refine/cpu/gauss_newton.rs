@@ -17,7 +17,8 @@
 use crate::gpu::layout::{GnParams, GnProblem, GnSummary};
 use crate::refine::cpu::ceil_f32;
 use crate::refine::problem::{ProblemView, frame_weight, red_light_active};
-use crate::refine::{N_BLOCKS, N_STEPS, N_VARS, Termination};
+use crate::refine::{Block, N_BLOCKS, N_VARS, Termination};
+use crate::shapes::N_STEPS;
 
 const N: usize = N_STEPS;
 
@@ -36,21 +37,18 @@ pub fn gauss_newton(
     let f_n = params.n_frames as usize;
     let stride = f_n * (params.n_stations as usize + 1);
     for b in 0..params.n_problems as usize {
-        let t: &[[f32; 2]; N] = targets[b * N..(b + 1) * N]
-            .try_into()
-            .expect("targets has B*50 rows");
-        let u0: &[f32; N_VARS] = u_init[b * N_VARS..(b + 1) * N_VARS]
-            .try_into()
-            .expect("u_init has B*100");
+        let t: &[[f32; 2]; N] =
+            targets[b * N..(b + 1) * N].try_into().expect("targets has B*50 rows");
+        let u0: &[f32; N_VARS] =
+            u_init[b * N_VARS..(b + 1) * N_VARS].try_into().expect("u_init has B*100");
         let view = ProblemView {
             params,
             problem: &problems[b],
             targets: t,
             pq: &pq[b * stride..(b + 1) * stride],
         };
-        let out: &mut [f32; N_VARS] = (&mut u_out[b * N_VARS..(b + 1) * N_VARS])
-            .try_into()
-            .expect("u_out has B*100");
+        let out: &mut [f32; N_VARS] =
+            (&mut u_out[b * N_VARS..(b + 1) * N_VARS]).try_into().expect("u_out has B*100");
         summary[b] = solve(&view, &flags[b * f_n..(b + 1) * f_n], u0, out);
     }
 }
@@ -95,28 +93,14 @@ pub fn solve(
     let q = v.problem;
     out.copy_from_slice(u_init);
     let mut summary = GnSummary::default();
-    let scalars = [
-        q.s0,
-        q.d0,
-        q.v0,
-        q.a0,
-        q.dd0,
-        q.v_limit,
-        q.s_red,
-        q.ego_front_m,
-    ];
+    let scalars = [q.s0, q.d0, q.v0, q.a0, q.dd0, q.v_limit, q.s_red, q.ego_front_m];
     let finite = scalars.iter().all(|x| x.is_finite())
         && u_init.iter().all(|x| x.is_finite())
-        && v.targets
-            .iter()
-            .all(|t| t[0].is_finite() && t[1].is_finite())
+        && v.targets.iter().all(|t| t[0].is_finite() && t[1].is_finite())
         && flags.iter().all(|&f| f == 0);
     if q.status != 0 || !finite {
-        summary.termination = if q.status != 0 {
-            q.status
-        } else {
-            Termination::NonFiniteInput.code()
-        };
+        summary.termination =
+            if q.status != 0 { q.status } else { Termination::NonFiniteInput.code() };
         return summary;
     }
     let mut us = [0.0f32; N];
@@ -127,16 +111,8 @@ pub fn solve(
     let cs = eval_s(v, &us, &mut costs, None);
     let cd = eval_d(v, &ud, &mut costs, None);
     summary.initial_cost = cs + cd;
-    let mut sub_s = Sub {
-        lambda: p.lambda_init,
-        cost: cs,
-        done: false,
-    };
-    let mut sub_d = Sub {
-        lambda: p.lambda_init,
-        cost: cd,
-        done: false,
-    };
+    let mut sub_s = Sub { lambda: p.lambda_init, cost: cs, done: false };
+    let mut sub_d = Sub { lambda: p.lambda_init, cost: cd, done: false };
     let mut sc = Scratch::new();
     let mut iterations = 0;
     for _ in 0..p.max_iterations {
@@ -158,12 +134,9 @@ pub fn solve(
     eval_d(v, &ud, &mut costs, None);
     summary.costs = costs;
     summary.iterations = iterations;
-    summary.termination = if sub_s.done && sub_d.done {
-        Termination::Converged
-    } else {
-        Termination::MaxIterations
-    }
-    .code();
+    summary.termination =
+        if sub_s.done && sub_d.done { Termination::Converged } else { Termination::MaxIterations }
+            .code();
     summary
 }
 
@@ -304,44 +277,29 @@ pub(crate) fn eval_s(
         s += dt * sd;
         let sd1 = if k >= 1 { us[k - 1] } else { q.v0 };
         let acc = (sd - sd1) / dt;
-        let acc1 = if k >= 1 {
-            (sd1 - if k >= 2 { us[k - 2] } else { q.v0 }) / dt
-        } else {
-            q.a0
-        };
+        let acc1 = if k >= 1 { (sd1 - if k >= 2 { us[k - 2] } else { q.v0 }) / dt } else { q.a0 };
         let r0 = p.w_progress * (sd - q.v_limit);
         let r1 = p.w_accel * acc;
         let r2 = p.w_jerk * (acc - acc1) / dt;
         let pen = s + q.ego_front_m - s_stop;
-        let (r5, g5) = if red && pen > 0.0 {
-            (p.w_red_light * pen, p.w_red_light)
-        } else {
-            (0.0, 0.0)
-        };
+        let (r5, g5) =
+            if red && pen > 0.0 { (p.w_red_light * pen, p.w_red_light) } else { (0.0, 0.0) };
         let (f0, alpha) = frame_weight(k, dt, p.frame_dt, p.n_frames);
         let sf = s.max(q.s0) + q.ego_front_m + p.safety_offset_m;
         let (c0, dc0) = safety_frame(v.pq, f0 * stride, stride, sf, p.station_spacing_m);
         let (c1, dc1) = safety_frame(v.pq, (f0 + 1) * stride, stride, sf, p.station_spacing_m);
         let r6 = p.w_safety * ((1.0 - alpha) * c0 + alpha * c1);
-        let g6 = if s >= q.s0 {
-            p.w_safety * ((1.0 - alpha) * dc0 + alpha * dc1)
-        } else {
-            0.0
-        };
+        let g6 = if s >= q.s0 { p.w_safety * ((1.0 - alpha) * dc0 + alpha * dc1) } else { 0.0 };
         let r7 = p.w_imitation_s * (s - v.targets[k][0]);
         let g7 = p.w_imitation_s;
-        let (r9, g9) = if sd < 0.0 {
-            (p.w_reverse * sd, p.w_reverse)
-        } else {
-            (0.0, 0.0)
-        };
-        c[0] += r0 * r0;
-        c[1] += r1 * r1;
-        c[2] += r2 * r2;
-        c[5] += r5 * r5;
-        c[6] += r6 * r6;
-        c[7] += r7 * r7;
-        c[9] += r9 * r9;
+        let (r9, g9) = if sd < 0.0 { (p.w_reverse * sd, p.w_reverse) } else { (0.0, 0.0) };
+        c[Block::Progress as usize] += r0 * r0;
+        c[Block::Accel as usize] += r1 * r1;
+        c[Block::Jerk as usize] += r2 * r2;
+        c[Block::RedLight as usize] += r5 * r5;
+        c[Block::Safety as usize] += r6 * r6;
+        c[Block::ImitationS as usize] += r7 * r7;
+        c[Block::Reverse as usize] += r9 * r9;
         if let Some(l) = lin.as_deref_mut() {
             l.g2[k] = g5 * g5 + g6 * g6 + g7 * g7;
             l.gr[k] = g5 * r5 + g6 * r6 + g7 * r7;
@@ -352,9 +310,10 @@ pub(crate) fn eval_s(
         }
     }
     let mut total = 0.0;
-    for blk in [0, 1, 2, 5, 6, 7, 9] {
-        costs[blk] += 0.5 * c[blk];
-        total += 0.5 * c[blk];
+    for blk in Block::S_PART {
+        let i = blk as usize;
+        costs[i] += 0.5 * c[i];
+        total += 0.5 * c[i];
     }
     total
 }
@@ -378,9 +337,9 @@ pub(crate) fn eval_d(
         let r3 = p.w_lat_accel * (dd - dd1) / dt;
         let r4 = p.w_route * d;
         let r8 = p.w_imitation_d * (d - v.targets[k][1]);
-        c[3] += r3 * r3;
-        c[4] += r4 * r4;
-        c[8] += r8 * r8;
+        c[Block::LatAccel as usize] += r3 * r3;
+        c[Block::Route as usize] += r4 * r4;
+        c[Block::ImitationD as usize] += r8 * r8;
         if let Some(l) = lin.as_deref_mut() {
             l.g2[k] = p.w_route * p.w_route + p.w_imitation_d * p.w_imitation_d;
             l.gr[k] = p.w_route * r4 + p.w_imitation_d * r8;
@@ -391,9 +350,10 @@ pub(crate) fn eval_d(
         }
     }
     let mut total = 0.0;
-    for blk in [3, 4, 8] {
-        costs[blk] += 0.5 * c[blk];
-        total += 0.5 * c[blk];
+    for blk in Block::D_PART {
+        let i = blk as usize;
+        costs[i] += 0.5 * c[i];
+        total += 0.5 * c[i];
     }
     total
 }

@@ -1,0 +1,180 @@
+//! The `opgp` binary end to end: exit codes, JSON contracts, one-line errors.
+
+use crate::common::womd as common_womd;
+
+use std::process::Command;
+
+fn opgp(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_opgp")).args(args).output().expect("run opgp");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn inspect_json_on_the_real_scenario() {
+    let Some(real) = common_womd::real_scenario("inspect_json_on_the_real_scenario") else {
+        return;
+    };
+    let (ok, stdout, stderr) = opgp(&["inspect", "--json", real.to_str().expect("utf-8 path")]);
+    assert!(ok, "{stderr}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON line");
+    assert_eq!(v["scenario_id"], "637f20cafde22ff8");
+    assert_eq!(
+        v["tracks"],
+        serde_json::json!({"vehicle": 70, "pedestrian": 10, "cyclist": 3, "other": 0})
+    );
+    assert_eq!(v["map_features"]["lane"], 199);
+    assert_eq!(v["lane_states"], 1092);
+}
+
+#[test]
+fn inspect_corrupt_input_fails_with_one_line_naming_file_and_offset() {
+    let Some(real) = common_womd::real_scenario("inspect_corrupt_input") else { return };
+    let good = std::fs::read(&real).expect("read");
+    let mut bad = good.clone();
+    bad[5000] ^= 0x40;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let flip = dir.path().join("flip.tfrecord");
+    std::fs::write(&flip, [good.as_slice(), bad.as_slice()].concat()).expect("write");
+    let (ok, stdout, stderr) = opgp(&["inspect", "--json", flip.to_str().expect("utf-8")]);
+    assert!(!ok);
+    assert_eq!(stdout.lines().count(), 1, "the good record is still reported");
+    let err_lines: Vec<&str> = stderr.lines().collect();
+    assert_eq!(err_lines.len(), 1, "{stderr}");
+    assert!(
+        err_lines[0].contains("flip.tfrecord")
+            && err_lines[0].contains("952963")
+            && err_lines[0].contains("CRC")
+    );
+
+    let mixed = dir.path().join("mixed.tfrecord");
+    std::fs::write(&mixed, [good.as_slice(), bad.as_slice(), good.as_slice()].concat())
+        .expect("write");
+    let (ok, stdout, stderr) =
+        opgp(&["inspect", "--json", "--skip-corrupt", mixed.to_str().expect("utf-8")]);
+    assert!(ok, "{stderr}");
+    assert_eq!(stdout.lines().count(), 2);
+    assert!(stderr.contains("1 corrupt records skipped"), "{stderr}");
+}
+
+#[test]
+fn inspect_missing_file_is_a_clear_error() {
+    let (ok, _, stderr) = opgp(&["inspect", "/nonexistent/shard-*.tfrecord"]);
+    assert!(!ok);
+    assert!(stderr.starts_with("error: /nonexistent/shard-*.tfrecord: no such file"), "{stderr}");
+}
+
+#[test]
+fn info_reports_adapters_and_backend() {
+    let (ok, stdout, stderr) = opgp(&["info"]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.contains("adapters found:") && stdout.contains("--device auto: network: burn-"),
+        "{stdout}"
+    );
+}
+
+/// The bundled synthetic validation shard.
+fn bundled_shard() -> String {
+    format!("{}/assets/data/val/synth-00000-of-00001.tfrecord", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `eval --json` on a cache made by `preprocess`: the documented JSON contract, report files,
+/// and `--render-worst` pictures drawn from the cached samples; the same numbers as on the
+/// TFRecord it came from.
+#[test]
+fn eval_on_a_cache_prints_the_tables_and_draws_the_most_changed_scenes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    let (ok, _, err) =
+        opgp(&["preprocess", "--input", &bundled_shard(), "--out", cache.to_str().expect("utf-8")]);
+    assert!(ok, "preprocess: {err}");
+    let out = dir.path().join("eval");
+    let (ok, json, err) = opgp(&[
+        "eval",
+        "--data",
+        cache.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--json",
+        "--render-worst",
+        "2",
+    ]);
+    assert!(ok, "eval: {err}");
+    let v: serde_json::Value =
+        serde_json::from_str(json.trim().lines().last().expect("one JSON line")).expect("JSON");
+    for method in ["vanilla_il", "opgp"] {
+        for key in [
+            "collision_rate",
+            "off_route_rate",
+            "red_light_rate",
+            "jerk",
+            "acc",
+            "lat_acc",
+            "l2_1s",
+            "l2_3s",
+            "l2_5s",
+        ] {
+            assert!(v["planning"][method][key].is_number(), "planning.{method}.{key} in {json}");
+        }
+    }
+    for class in ["vehicle", "pedestrian", "cyclist", "occluded"] {
+        assert!(
+            v["occupancy"][class]["auc"].is_number()
+                && v["occupancy"][class]["soft_iou"].is_number(),
+            "occupancy.{class}"
+        );
+    }
+    assert_eq!(v["scenes"], 24);
+    assert!(out.join("report.md").is_file() && out.join("report.json").is_file());
+    let pictures: Vec<_> = std::fs::read_dir(&out)
+        .expect("out dir")
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("worst-"))
+        .collect();
+    assert_eq!(pictures.len(), 2, "two pictures; stderr: {err}");
+    for p in &pictures {
+        let bytes = std::fs::read(p.path()).expect("png");
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    }
+    let from_records = dir.path().join("eval-records");
+    let (ok, json2, err) = opgp(&[
+        "eval",
+        "--data",
+        &bundled_shard(),
+        "--out",
+        from_records.to_str().expect("utf-8"),
+        "--json",
+    ]);
+    assert!(ok, "eval on records: {err}");
+    let w: serde_json::Value =
+        serde_json::from_str(json2.trim().lines().last().expect("one JSON line")).expect("JSON");
+    assert_eq!(v["planning"], w["planning"]);
+    assert_eq!(v["occupancy"], w["occupancy"]);
+}
+
+/// A checkpoint that is not there is one clear line, not a panic.
+#[test]
+fn eval_with_a_missing_checkpoint_is_a_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let missing = dir.path().join("no-such-run");
+    let (ok, _, err) = opgp(&[
+        "eval",
+        "--checkpoint",
+        missing.to_str().expect("utf-8"),
+        "--data",
+        &bundled_shard(),
+        "--out",
+        dir.path().join("o").to_str().expect("utf-8"),
+    ]);
+    assert!(!ok);
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("error"))
+        .unwrap_or_else(|| panic!("an error line in {err}"));
+    assert!(line.contains("no-such-run"), "{line}");
+    assert!(!err.contains("panicked"), "{err}");
+}

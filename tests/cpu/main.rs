@@ -1,0 +1,22 @@
+//! Every CPU test in one binary (each test binary links burn and wgpu, which costs minutes on
+//! two cores): I/O, features, metrics, cache, synth, the refiner's CPU twins, the network,
+//! training, evaluation and the CLI. Real-data tests skip where `../shared/womd` is absent.
+#![allow(
+    deprecated,
+    reason = "burn 0.22 deprecates Device::ndarray for flex, which we do not build"
+)]
+
+#[path = "../common/mod.rs"]
+mod common;
+
+mod cache;
+mod cli;
+mod eval;
+mod features;
+mod model;
+mod occupancy_metrics;
+mod planning_metrics;
+mod refine;
+mod synth;
+mod train;
+mod womd_io;

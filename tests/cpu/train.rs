@@ -1,0 +1,289 @@
+//! `opgp train` as a library: the schedule, the validation split, the sample → tensor layout,
+//! determinism, checkpoints and resume, on a small synthetic cache.
+
+use std::path::Path;
+
+use crate::common::rng as common_rng;
+use common_rng::rng_lock;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use opgp::cache::ShardWriter;
+use opgp::features::{FeatureConfig, Sample, build_sample};
+use opgp::model::Opgp;
+use opgp::model::batching::{POSITION_SCALE, ego_state, host_batch};
+use opgp::model::{OpgpConfig, TrainConfig};
+use opgp::synth::{SynthConfig, generate};
+use opgp::train::{
+    TrainOptions, batch_gradients, is_validation, learning_rate, load_run, train, train_on,
+};
+
+fn samples(n: u64) -> Vec<Sample> {
+    let cfg = FeatureConfig::opgp();
+    let synth = SynthConfig::default();
+    (0..n).filter_map(|i| build_sample(&generate(&synth, 5, i), &cfg, 10).ok()).collect()
+}
+
+fn write_cache(dir: &Path, samples: &[Sample]) {
+    std::fs::create_dir_all(dir).expect("cache dir");
+    let mut w = ShardWriter::create(&dir.join("s.opgc"), &FeatureConfig::opgp()).expect("shard");
+    for s in samples {
+        w.push(s).expect("push");
+    }
+    w.finish().expect("finish");
+}
+
+fn tiny() -> OpgpConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
+    let mut cfg = OpgpConfig::from_file(path).expect("tiny config");
+    cfg.train.batch_size = 3;
+    cfg.train.val_fraction = 0.0;
+    cfg
+}
+
+#[test]
+fn learning_rate_follows_cosine_with_warm_restarts() {
+    let c = TrainConfig { lr: 1e-3, lr_min: 1e-5, restart_epochs: 2.0, ..TrainConfig::default() };
+    assert!((learning_rate(&c, 0.0) - 1e-3).abs() < 1e-15);
+    // Half a cycle: the mean of the two ends.
+    assert!((learning_rate(&c, 1.0) - (1e-3 + 1e-5) / 2.0).abs() < 1e-12);
+    // A quarter: lr_min + (lr - lr_min)(1 + cos(pi/4))/2.
+    let want = 1e-5 + (1e-3 - 1e-5) * (1.0 + std::f64::consts::FRAC_1_SQRT_2) / 2.0;
+    assert!((learning_rate(&c, 0.5) - want).abs() < 1e-12);
+    // Warm restart at every multiple of restart_epochs.
+    assert!((learning_rate(&c, 4.0) - 1e-3).abs() < 1e-15);
+    assert!(learning_rate(&c, 1.999) < 1.1e-5);
+}
+
+#[test]
+fn validation_split_is_stable_and_has_the_requested_size() {
+    let ids: Vec<String> = (0..4000).map(|i| format!("{i:016x}")).collect();
+    let n = ids.iter().filter(|id| is_validation(id, 0.1)).count();
+    assert!((340..460).contains(&n), "{n} of 4000 held out for fraction 0.1");
+    assert!(ids.iter().all(|id| !is_validation(id, 0.0)));
+    assert!(ids.iter().all(|id| is_validation(id, 1.0)));
+    let again = ids.iter().filter(|id| is_validation(id, 0.1)).count();
+    assert_eq!(n, again);
+}
+
+#[test]
+fn samples_become_the_network_layout() {
+    let s = &samples(2)[0];
+    let cfg = tiny();
+    let (hi, ht) = host_batch(&[s], &cfg.input).expect("layout matches the config");
+    let g = cfg.input.grid;
+    assert_eq!(hi.visual.len(), cfg.input.visual_channels * g * g);
+    // The ego state is the SDC's last history step, unscaled and reordered to (x, y, heading, vx, vy).
+    let t = cfg.input.history_steps - 1;
+    let st = &s.agents.states[t * 5..t * 5 + 5];
+    assert_eq!(ego_state(s, &cfg.input), [st[0], st[1], st[4], st[2], st[3]]);
+    assert_eq!(&hi.ego_state[..], &[st[0], st[1], st[4], st[2], st[3]]);
+    // Agent inputs are scaled: the first feature is x / 20 m.
+    assert_eq!(hi.agents[t * cfg.input.agent_features], st[0] * POSITION_SCALE);
+    // Class 3 (occluded) is the union of the three classes' occluded planes.
+    let n = g * g;
+    let frames = cfg.input.occupancy_frames;
+    for k in 0..frames {
+        let occ = &ht.occupancy[(3 * frames + k) * n..(3 * frames + k + 1) * n];
+        for cell in (0..n).step_by(97) {
+            let want = (0..3).any(|c| s.occluded.get(k * 3 + c, cell / g, cell % g));
+            assert_eq!(occ[cell] != 0.0, want, "frame {k} cell {cell}");
+        }
+        // Observed vehicles at frame k.
+        let veh = &ht.occupancy[k * n..(k + 1) * n];
+        assert_eq!(veh.iter().filter(|&&v| v != 0.0).count(), s.observed.count(k * 3));
+    }
+    assert_eq!(ht.ego_future, s.ego_future);
+}
+
+#[test]
+fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
+    let _rng = rng_lock();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    write_cache(&cache, &samples(6));
+    let opts = |out: &str, epochs: usize, resume: bool| {
+        let mut config = tiny();
+        config.train.epochs = epochs;
+        config.train.seed = 3;
+        TrainOptions {
+            config,
+            cache: cache.clone(),
+            features: FeatureConfig::opgp(),
+            val_cache: None,
+            out: dir.path().join(out),
+            resume,
+            progress: false,
+        }
+    };
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let device = burn::tensor::Device::ndarray();
+    let a = train(&opts("a", 2, false), &device).expect("train a");
+    let b = train(&opts("b", 2, false), &device).expect("train b");
+    let losses =
+        |h: &[opgp::train::EpochMetrics]| h.iter().map(|m| m.train_loss).collect::<Vec<_>>();
+    assert_eq!(losses(&a), losses(&b), "same seed, same loss curve");
+    assert!(a[1].train_loss < a[0].train_loss, "the loss falls: {:?}", losses(&a));
+    // One epoch, stop, resume to two: the same curve as the uninterrupted run.
+    train(&opts("c", 1, false), &device).expect("train c, epoch 1");
+    let c = train(&opts("c", 2, true), &device).expect("resume c");
+    assert_eq!(losses(&c), losses(&a), "resume continues the schedule and the optimiser state");
+    assert_eq!(c[1].step, a[1].step);
+    let csv = std::fs::read_to_string(dir.path().join("c/metrics.csv")).expect("csv");
+    assert_eq!(csv.lines().count(), 3, "header + one row per epoch:\n{csv}");
+    assert!(csv.lines().next().is_some_and(|h| h.contains("train_loss")));
+    // The checkpoint loads back as a network.
+    let (_, cfg) = load_run(&dir.path().join("c"), &device).expect("load the run");
+    assert_eq!(cfg.train.seed, 3);
+}
+
+/// Every gradient value of `model`'s parameters, in visiting order.
+fn flat_grads(model: &Opgp, grads: &GradientsParams) -> Vec<f32> {
+    struct Flat<'a>(&'a GradientsParams, Vec<f32>);
+    impl ModuleVisitor for Flat<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.0.get::<D>(param.id) {
+                self.1.extend(g.into_data().try_to_vec::<f32>().expect("f32 gradient"));
+            }
+        }
+    }
+    let mut v = Flat(grads, Vec::new());
+    model.visit(&mut v);
+    v.1
+}
+
+/// Data parallelism: two replicas on a batch of three different samples (split 2 + 1) give
+/// the single-device gradient and losses (each part's loss scaled by its share; an unscaled
+/// sum, a wrong split or a replica fed the whole batch would not), with the flow term off,
+/// the one loss whose normaliser is per part.
+#[test]
+fn data_parallel_gradients_equal_the_single_device_gradients() {
+    let _rng = rng_lock();
+    let mut cfg = tiny();
+    cfg.loss.flow_weight = 0.0;
+    let all = samples(3);
+    assert_eq!(all.len(), 3);
+    assert!(
+        all.iter().all(|s| s.ego_future_valid.iter().all(|&v| v != 0)),
+        "equal plan normalisers"
+    );
+    let batch: Vec<&Sample> = all.iter().collect();
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let cpu = burn::tensor::Device::ndarray();
+    let ad = cpu.clone().autodiff();
+    ad.seed(7);
+    let model = Opgp::new(&cfg, &ad).expect("model");
+    let (g1, v1) =
+        batch_gradients(&model, &cfg, &batch, std::slice::from_ref(&ad), 0).expect("one device");
+    let (g2, v2) =
+        batch_gradients(&model, &cfg, &batch, &[ad.clone(), ad.clone()], 0).expect("two devices");
+    let (a, b) = (flat_grads(&model, &g1), flat_grads(&model, &g2));
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() > 10_000, "{} gradient values", a.len());
+    let scale = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let worst = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(scale > 0.0 && worst <= 1e-4 * scale, "max |Δgrad| {worst} vs max |grad| {scale}");
+    for (x, y) in v1.iter().zip(&v2) {
+        assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "losses {v1:?} vs {v2:?}");
+    }
+    // `train_on` two devices: the same schedule, a falling loss, and deterministic even with
+    // dropout. (Its curve is close to, not equal to, the one-device curve: the flow loss is
+    // normalised per part, and dropout draws other masks.)
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    write_cache(&cache, &samples(6));
+    // Dropout on: its masks come from burn's one generator, reseeded per step and replica.
+    let opts = |out: &str| TrainOptions {
+        config: OpgpConfig {
+            dropout: 0.1,
+            train: TrainConfig { epochs: 2, seed: 3, ..tiny().train },
+            ..tiny()
+        },
+        cache: cache.clone(),
+        features: FeatureConfig::opgp(),
+        val_cache: None,
+        out: dir.path().join(out),
+        resume: false,
+        progress: false,
+    };
+    let one = train(&opts("one"), &cpu).expect("one device");
+    let two = train_on(&opts("two"), &[cpu.clone(), cpu.clone()]).expect("two devices");
+    let again = train_on(&opts("again"), &[cpu.clone(), cpu.clone()]).expect("two devices again");
+    assert_eq!(
+        two.iter().map(|m| m.step).collect::<Vec<_>>(),
+        one.iter().map(|m| m.step).collect::<Vec<_>>()
+    );
+    assert!(
+        two[1].train_loss < two[0].train_loss,
+        "{} then {}",
+        two[0].train_loss,
+        two[1].train_loss
+    );
+    assert_eq!(
+        two.iter().map(|m| m.train_loss).collect::<Vec<_>>(),
+        again.iter().map(|m| m.train_loss).collect::<Vec<_>>()
+    );
+}
+
+/// The shipped tiny model (assets/models/tiny, trained on `opgp synth --seed 1` scenes) against
+/// simple baselines on the bundled validation shard (`--seed 20230505`, never trained on):
+/// Waymo's vehicle occupancy PR-AUC above "current occupancy stays where it is", and the
+/// top-scoring plan's error below a constant-velocity extrapolation of the ego.
+#[test]
+fn shipped_tiny_model_beats_the_constant_velocity_baseline() {
+    let _rng = rng_lock();
+    use opgp::eval::{
+        ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1, ShardSpec,
+        evaluate,
+    };
+    use opgp::refine::{Refiner, RefinerConfig};
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let device = burn::tensor::Device::ndarray();
+    let net = NetworkStage1::load(&root.join("assets/models/tiny"), device)
+        .expect("the shipped model loads");
+    let input = EvalInput::TfRecord {
+        files: vec![root.join("assets/data/val/synth-00000-of-00001.tfrecord")],
+        features: FeatureConfig::opgp(),
+    };
+    let refiner = Refiner::new(RefinerConfig::default(), None).expect("refiner");
+    let opts = EvalOptions {
+        shard: ShardSpec { index: 0, count: 1 },
+        batch_items: 8,
+        out_dir: None,
+        resume: false,
+        skip_corrupt: false,
+        device: "cpu".into(),
+        config: EvalConfig::default(),
+    };
+    let report = |s: &dyn opgp::eval::Stage1| {
+        let out = evaluate(&input, s, &refiner, &opts).expect("evaluate");
+        let json = EvalReport::new(&out.partial.accumulator, "cpu", &s.name()).to_json();
+        serde_json::from_str::<serde_json::Value>(&json).expect("json")
+    };
+    let (n, cv) = (report(&net), report(&ConstantVelocity));
+    let auc =
+        |r: &serde_json::Value| r["occupancy"]["vehicle"]["auc"].as_f64().expect("vehicle auc");
+    let l2 = |r: &serde_json::Value, k: &str| r["planning"]["vanilla_il"][k].as_f64().expect("l2");
+    eprintln!(
+        "vehicle AUC {:.3} vs {:.3}; L2 3 s {:.2} vs {:.2}, 5 s {:.2} vs {:.2}",
+        auc(&n),
+        auc(&cv),
+        l2(&n, "l2_3s"),
+        l2(&cv, "l2_3s"),
+        l2(&n, "l2_5s"),
+        l2(&cv, "l2_5s")
+    );
+    assert!(auc(&n) > auc(&cv), "vehicle occupancy PR-AUC {} <= persistence {}", auc(&n), auc(&cv));
+    assert!(l2(&n, "l2_3s") < l2(&cv, "l2_3s") && l2(&n, "l2_5s") < l2(&cv, "l2_5s"));
+}
