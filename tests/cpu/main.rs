@@ -17,6 +17,7 @@ mod model;
 mod occupancy_metrics;
 mod planning_metrics;
 mod refine;
+mod stats;
 mod synth;
 mod train;
 mod womd_io;
