@@ -28,7 +28,7 @@ fn t_interval_matches_hand_values() {
     // t(0.975, 1) = tan(0.475π) = 12.7062; values {0, 2}: mean 1, s = √2, s/√2 = 1.
     assert!(close(t_quantile_975(1), (0.475 * std::f64::consts::PI).tan(), 1e-6));
     // t(0.975, 2): for 2 dof the CDF inverts in closed form, t = (2p−1)·√(2/(1−(2p−1)²)).
-    let a = 2.0 * 0.975 - 1.0;
+    let a: f64 = 2.0 * 0.975 - 1.0;
     assert!(close(t_quantile_975(2), a * (2.0 / (1.0 - a * a)).sqrt(), 1e-6));
     assert!(close(t_quantile_975(2), 4.302_653, 1e-5));
     let [lo, hi] = t_interval_95(2, 2.0, 4.0);
