@@ -83,8 +83,14 @@ pub fn learning_rate(cfg: &TrainConfig, epoch: f64) -> f64 {
 
 /// True when a sample belongs to the validation split (a stable hash of its scenario id).
 pub fn is_validation(scenario_id: &str, fraction: f64) -> bool {
+    // Synthetic ids carry their family as a prefix (`synth-<family>-<hex>`); the split hashes
+    // the hex part only, so it is the same as for the bare 16-digit ids of older data.
+    let key = match crate::synth::family_of(scenario_id) {
+        Some(_) => scenario_id.rsplit('-').next().unwrap_or(scenario_id),
+        None => scenario_id,
+    };
     // FNV-1a: stable across platforms and Rust versions, unlike `DefaultHasher`.
-    let h = scenario_id
+    let h = key
         .bytes()
         .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
     (h % 10_000) as f64 / 10_000.0 < fraction

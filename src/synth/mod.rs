@@ -156,9 +156,26 @@ fn splitmix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The 16-hex-digit scenario id of scene `index` under `seed`.
-pub fn scenario_id(seed: u64, index: u64) -> String {
-    format!("{:016x}", splitmix(splitmix(seed) ^ index.wrapping_mul(0xd6e8_feb8_6659_fd93)))
+/// The scenario id of scene `index` under `seed`, of family `family`:
+/// `synth-<family>-<16 hex digits>`. The prefix tells synthetic scenes from real WOMD ones
+/// (whose ids are 16 hex digits) and names the family, so evaluation can break its tables
+/// down by family ([`family_of`]) without knowing how the data was made.
+pub fn scenario_id(seed: u64, index: u64, family: Family) -> String {
+    let hash = splitmix(splitmix(seed) ^ index.wrapping_mul(0xd6e8_feb8_6659_fd93));
+    format!("{SYNTH_ID_PREFIX}{family}-{hash:016x}")
+}
+
+/// Prefix of every synthetic scenario id.
+pub const SYNTH_ID_PREFIX: &str = "synth-";
+
+/// The family of a synthetic scenario from its id ([`scenario_id`]); `None` for any other id
+/// (a real WOMD scenario).
+pub fn family_of(scenario_id: &str) -> Option<Family> {
+    let rest = scenario_id.strip_prefix(SYNTH_ID_PREFIX)?;
+    let (name, hash) = rest.rsplit_once('-')?;
+    (hash.len() == 16 && hash.chars().all(|c| c.is_ascii_hexdigit()))
+        .then(|| name.parse().ok())
+        .flatten()
 }
 
 /// Generates scene `index` of `seed`. `config` must have passed [`SynthConfig::validate`].
@@ -169,7 +186,7 @@ pub fn generate(config: &SynthConfig, seed: u64, index: u64) -> Scenario {
     let knobs = scene::Knobs { interaction_prob: config.interaction_prob, t_current };
     let scene = families::build(family, &mut rng, knobs);
     let poses = sim::simulate(&scene.map, &scene.specs, &config.sim, config.steps);
-    output::assemble(&scene, &poses, &mut rng, config, scenario_id(seed, index))
+    output::assemble(&scene, &poses, &mut rng, config, scenario_id(seed, index, family))
 }
 
 /// File name of shard `k` of `n`: `synth-00000-of-00004.tfrecord`.
@@ -235,9 +252,13 @@ mod tests {
 
     #[test]
     fn ids_and_ranges() {
-        assert_eq!(scenario_id(7, 0).len(), 16);
-        assert_ne!(scenario_id(7, 0), scenario_id(7, 1));
-        assert_ne!(scenario_id(7, 0), scenario_id(8, 0));
+        let id = scenario_id(7, 0, Family::TJunction);
+        assert!(id.starts_with("synth-t-junction-") && id.len() == 17 + 16, "{id}");
+        assert_eq!(family_of(&id), Some(Family::TJunction));
+        assert_eq!(family_of("637f20cafde22ff8"), None, "a real WOMD id");
+        assert_eq!(family_of("synth-roundabout-0123456789abcdef"), None);
+        assert_ne!(scenario_id(7, 0, Family::Fork), scenario_id(7, 1, Family::Fork));
+        assert_ne!(scenario_id(7, 0, Family::Fork), scenario_id(8, 0, Family::Fork));
         assert_eq!(shard_ranges(10, 4), vec![0..2, 2..5, 5..7, 7..10]);
         assert_eq!(shard_name(3, 4), "synth-00003-of-00004.tfrecord");
         assert_eq!("T-Junction".parse::<Family>().ok(), Some(Family::TJunction));

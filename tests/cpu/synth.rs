@@ -8,7 +8,7 @@ use std::path::Path;
 
 use glam::DVec2;
 use opgp::synth::{
-    Family, SynthConfig, check::Figures, generate, scenario_id, shard_name, write_shards,
+    Family, SynthConfig, check::Figures, family_of, generate, scenario_id, shard_name, write_shards,
 };
 use opgp::womd::ScenarioSummary;
 use opgp::womd::proto::{
@@ -140,7 +140,7 @@ fn womd_layout_and_summary() {
         );
         assert_eq!(s.timestamps_seconds[90], 9.0);
         let id = s.scenario_id();
-        assert!(id.len() == 16 && id.chars().all(|c| c.is_ascii_hexdigit()), "{id}");
+        assert!(family_of(id).is_some(), "{id}: a synthetic id names its family");
         let sdc = &s.tracks[s.sdc_track_index() as usize];
         assert_eq!(sdc.object_type(), ObjectType::TypeVehicle);
         assert!(sdc.states.iter().all(|st| st.valid()), "the SDC is always observed");
@@ -303,7 +303,7 @@ fn deterministic_bytes_and_seed_sensitivity() {
     .collect();
     assert_eq!(all.len(), 13);
     assert_eq!(all[7].encode_to_vec(), generate(&cfg, 5, 7).encode_to_vec());
-    assert_eq!(all[7].scenario_id(), scenario_id(5, 7));
+    assert_eq!(all[7].scenario_id(), scenario_id(5, 7, cfg.family_for(7)));
     // Another seed: different scenes, different ids.
     write_shards(&cfg, c.path(), 13, 6, 3, &|_| {}).expect("c");
     let fc = read_dir_bytes(c.path());
@@ -326,4 +326,21 @@ fn family_names_and_selection() {
     assert_eq!(cfg.family_for(3), Family::Fork);
     let s = generate(&cfg, 1, 0);
     assert!(ScenarioSummary::of(&s).tracks.pedestrian >= 5);
+}
+
+#[test]
+fn family_ids_keep_the_training_split_of_bare_ids() {
+    // The hashed validation split of `opgp train` sees the same key in `synth-<family>-<hex>`
+    // as in the bare 16-hex-digit ids the generator wrote before the family went into the id.
+    let cfg = SynthConfig::default();
+    let mut val = 0;
+    for i in 0..400u64 {
+        let id = scenario_id(11, i, cfg.family_for(i));
+        let bare = id.rsplit('-').next().expect("hex part");
+        assert_eq!(bare.len(), 16);
+        let v = opgp::train::is_validation(&id, 0.1);
+        assert_eq!(v, opgp::train::is_validation(bare, 0.1), "{id}");
+        val += usize::from(v);
+    }
+    assert!((20..=60).contains(&val), "{val} of 400 in a 10 % split");
 }
