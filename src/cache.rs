@@ -30,8 +30,9 @@ pub use codec::{decode_sample, encode_sample};
 
 /// File magic.
 pub const MAGIC: &[u8; 8] = b"OPGPCACH";
-/// Format version; bump on any layout change.
-pub const VERSION: u32 = 1;
+/// Format version; bump on any layout or meaning change. 2: samples carry the other agents'
+/// future boxes, and the red-light station follows the signals of the route's own lanes.
+pub const VERSION: u32 = 2;
 /// Shard file extension.
 pub const EXTENSION: &str = "opgc";
 const HEADER: usize = 48;

@@ -5,10 +5,11 @@
 //!   plain bit packing and still decodes at memory speed.
 //! - Sparse flow: dims, count, then per cell a LEB128 delta of the flat index and (dx, dy) i8.
 //! - Vectors: u32 length + raw f32 / u8 / i32.
+//! - Future boxes: per agent its size and class, per step validity and an i16-quantised pose.
 
 use crate::features::route::RefRoute;
 use crate::features::vectors::{AgentVectors, CrosswalkVectors, LaneVectors};
-use crate::features::{BitPlanes, FlowPlanes, Sample};
+use crate::features::{BitPlanes, FlowPlanes, FutureBoxes, Sample};
 
 #[derive(Default)]
 struct Enc {
@@ -59,6 +60,29 @@ impl Enc {
         }
         self.bytes(&mask);
         self.bytes(&nz);
+    }
+    /// Future boxes: A, F, then per agent length, width (f32), class (u8), and per step the
+    /// validity and the pose as i16 codes (see [`FutureBoxes`]).
+    fn boxes(&mut self, b: &FutureBoxes) {
+        self.len(b.len());
+        self.len(b.steps);
+        for (a, (size, class)) in b.size.iter().zip(&b.class).enumerate() {
+            self.b.extend_from_slice(&size[0].to_le_bytes());
+            self.b.extend_from_slice(&size[1].to_le_bytes());
+            self.b.push(*class);
+            for k in 0..b.steps {
+                let i = a * b.steps + k;
+                self.b.push(b.valid[i]);
+                let p = b.pose[i];
+                for c in [
+                    FutureBoxes::position_code(p[0]),
+                    FutureBoxes::position_code(p[1]),
+                    FutureBoxes::heading_code(p[2]),
+                ] {
+                    self.b.extend_from_slice(&c.to_le_bytes());
+                }
+            }
+        }
     }
     fn flow(&mut self, f: &FlowPlanes) {
         self.len(f.planes);
@@ -161,6 +185,32 @@ impl Dec<'_> {
         }
         Ok(BitPlanes { planes, height, width, bits })
     }
+    fn boxes(&mut self) -> R<FutureBoxes> {
+        let (n, steps) = (self.len()?, self.len()?);
+        let cells = n.checked_mul(steps).ok_or("future boxes overflow")?;
+        if cells.checked_mul(7).is_none_or(|b| b > self.b.len() - self.pos) {
+            return Err(format!("{n} x {steps} future boxes do not fit in the record"));
+        }
+        let mut b = FutureBoxes { steps, ..FutureBoxes::default() };
+        for _ in 0..n {
+            let f = self.take(9)?;
+            let l = f32::from_le_bytes([f[0], f[1], f[2], f[3]]);
+            let w = f32::from_le_bytes([f[4], f[5], f[6], f[7]]);
+            b.size.push([l, w]);
+            b.class.push(f[8]);
+            for _ in 0..steps {
+                let c = self.take(7)?;
+                let code = |i: usize| i16::from_le_bytes([c[i], c[i + 1]]);
+                b.valid.push(c[0]);
+                b.pose.push([
+                    FutureBoxes::position_of(code(1)),
+                    FutureBoxes::position_of(code(3)),
+                    FutureBoxes::heading_of(code(5)),
+                ]);
+            }
+        }
+        Ok(b)
+    }
     fn flow(&mut self) -> R<FlowPlanes> {
         let (planes, height, width, n) = (self.len()?, self.len()?, self.len()?, self.len()?);
         let mut f = FlowPlanes {
@@ -211,6 +261,7 @@ pub fn encode_sample(s: &Sample) -> Vec<u8> {
     e.bytes(&s.crosswalks.valid);
     e.f32s(&s.ego_future);
     e.bytes(&s.ego_future_valid);
+    e.boxes(&s.future_boxes);
     let r = &s.route;
     e.f32s(&[r.spacing_m]);
     e.u32(r.ego_index);
@@ -241,6 +292,7 @@ pub fn decode_sample(bytes: &[u8]) -> Result<Sample, String> {
     let lanes = LaneVectors { points: d.f32s()?, valid: d.bytes()? };
     let crosswalks = CrosswalkVectors { points: d.f32s()?, valid: d.bytes()? };
     let (ego_future, ego_future_valid) = (d.f32s()?, d.bytes()?);
+    let future_boxes = d.boxes()?;
     let spacing_m = *d.f32s()?.first().ok_or("missing route spacing")?;
     let ego_index = d.u32()?;
     let red = d.u32()?;
@@ -275,6 +327,7 @@ pub fn decode_sample(bytes: &[u8]) -> Result<Sample, String> {
         ego_future_mask,
         ego_future,
         ego_future_valid,
+        future_boxes,
         route,
     })
 }

@@ -1,8 +1,8 @@
 //! [`EvalAccumulator`]: Table I and Table II sums, exact under merge.
 //!
-//! Every sum is an integer: counts are `u64`, metric values are added in 2⁻⁴⁰ fixed point
-//! (`i128`, values clamped to ±10⁹ first), occupancy uses the bucketed PR-AUC counts and
-//! fixed-point soft-IoU sums of [`crate::metrics::occupancy`]. Integer addition is associative
+//! Every sum is an integer: counts are `u64`, planning metrics are fixed-point moments
+//! ([`super::exact`]), occupancy uses the bucketed PR-AUC counts and fixed-point soft-IoU sums
+//! of [`crate::metrics::occupancy`]. Integer addition is associative
 //! and commutative, so merging shard accumulators in any order gives exactly the accumulator
 //! of one unsharded run, and the report JSON is bit-identical. (The quantisation, 10⁻¹² m, is
 //! far below f32 precision of the per-sample metrics.)
@@ -13,112 +13,18 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::Sample;
 use crate::metrics::occupancy::{PrAuc, SoftIou, bucket};
-use crate::metrics::planning::{self, GtOccupancy, PlanningMetrics, PlanningSample};
+use crate::metrics::planning::{
+    self, Box2, Comfort, GtOccupancy, PlanningMetrics, PlanningSample, displacement_errors,
+};
 use crate::refine::{RefinedPlan, Termination};
 use crate::shapes::{GRID_PIXELS, N_PRED_FRAMES, N_STEPS};
 
+pub use super::exact::{
+    Count, Discordance, ExactComfort, ExactPlanning, FIX, Moments, fix, fixed_mean,
+};
 use super::stage1::{Plan, Stage1Output};
 use super::stage2::{ego_size, route_polyline};
 use super::{EvalConfig, EvalError};
-
-/// Fixed-point scale of metric sums (2⁴⁰).
-pub const FIX: f64 = (1u64 << 40) as f64;
-/// Values are clamped to ±this before fixing, so no sum can overflow.
-const CLAMP: f64 = 1e9;
-
-/// A value in 2⁻⁴⁰ fixed point.
-pub fn fix(v: f32) -> i128 {
-    (f64::from(v).clamp(-CLAMP, CLAMP) * FIX).round() as i128
-}
-
-/// Sum / count as f64 (0 when the count is 0).
-pub fn fixed_mean(sum: i128, n: u64) -> f64 {
-    if n == 0 { 0.0 } else { sum as f64 / FIX / n as f64 }
-}
-
-/// Exact sums of [`PlanningMetrics`] for one method (Table I row).
-#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ExactPlanning {
-    /// Scenes.
-    pub n: u64,
-    /// Σ L2 at 1/3/5 s (fixed point) over scenes whose ground truth is valid there.
-    pub l2_sum: [i128; 3],
-    /// Counts of `l2_sum`.
-    pub l2_n: [u64; 3],
-    /// Σ ADE (fixed point).
-    pub ade_sum: i128,
-    /// Count of `ade_sum`.
-    pub ade_n: u64,
-    /// Scenes with a collision.
-    pub collisions: u64,
-    /// Plans off route.
-    pub off_route: u64,
-    /// Plans off route whose ground truth is on route.
-    pub off_route_gt_ok: u64,
-    /// Ground truths on route.
-    pub gt_on_route: u64,
-    /// Plans through a red light.
-    pub red_light: u64,
-    /// Plans through a red light where the logged human does not run it.
-    pub red_light_gt_ok: u64,
-    /// Ground truths without a red-light violation.
-    pub gt_no_red_light: u64,
-    /// Σ |acc|, |jerk|, |lat acc| (fixed point).
-    pub comfort_sum: [i128; 3],
-    /// Scenes with finite comfort values.
-    pub comfort_n: u64,
-}
-
-impl ExactPlanning {
-    /// Adds one scene.
-    pub fn add(&mut self, m: &PlanningMetrics) {
-        self.n += 1;
-        for i in 0..3 {
-            if m.l2_m[i].is_finite() {
-                self.l2_sum[i] += fix(m.l2_m[i]);
-                self.l2_n[i] += 1;
-            }
-        }
-        if m.ade_m.is_finite() {
-            self.ade_sum += fix(m.ade_m);
-            self.ade_n += 1;
-        }
-        self.collisions += u64::from(m.collision);
-        self.off_route += u64::from(m.off_route);
-        self.gt_on_route += u64::from(!m.gt_off_route);
-        self.off_route_gt_ok += u64::from(m.off_route && !m.gt_off_route);
-        self.red_light += u64::from(m.red_light);
-        self.gt_no_red_light += u64::from(!m.gt_red_light);
-        self.red_light_gt_ok += u64::from(m.red_light && !m.gt_red_light);
-        let c = [m.accel, m.jerk, m.lat_accel];
-        if c.iter().all(|v| v.is_finite()) {
-            for (s, v) in self.comfort_sum.iter_mut().zip(c) {
-                *s += fix(v);
-            }
-            self.comfort_n += 1;
-        }
-    }
-
-    /// Adds another shard's sums.
-    pub fn merge(&mut self, o: &Self) {
-        self.n += o.n;
-        for i in 0..3 {
-            self.l2_sum[i] += o.l2_sum[i];
-            self.l2_n[i] += o.l2_n[i];
-            self.comfort_sum[i] += o.comfort_sum[i];
-        }
-        self.ade_sum += o.ade_sum;
-        self.ade_n += o.ade_n;
-        self.comfort_n += o.comfort_n;
-        self.collisions += o.collisions;
-        self.off_route += o.off_route;
-        self.off_route_gt_ok += o.off_route_gt_ok;
-        self.gt_on_route += o.gt_on_route;
-        self.red_light += o.red_light;
-        self.red_light_gt_ok += o.red_light_gt_ok;
-        self.gt_no_red_light += o.gt_no_red_light;
-    }
-}
 
 /// PR-AUC and soft-IoU sums of one occupancy frame.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -247,6 +153,31 @@ pub struct ChangedScene {
     pub change_m: f32,
 }
 
+/// Table I sums of one group of scenes (a family, in `planning_by_family`).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GroupPlanning {
+    /// Scenes.
+    pub scenes: u64,
+    /// The top-scoring network plan.
+    pub vanilla_il: ExactPlanning,
+    /// The refined plan.
+    pub opgp: ExactPlanning,
+}
+
+impl GroupPlanning {
+    fn merge(&mut self, o: &Self) {
+        self.scenes += o.scenes;
+        self.vanilla_il.merge(&o.vanilla_il);
+        self.opgp.merge(&o.opgp);
+    }
+}
+
+/// The family label of a scene for `planning_by_family`: the synthetic family its id names
+/// ([`crate::synth::family_of`]), or `real` for any other (a WOMD scenario).
+pub fn scene_family(scenario_id: &str) -> String {
+    crate::synth::family_of(scenario_id).map_or_else(|| "real".to_string(), |f| f.to_string())
+}
+
 /// Everything an evaluation adds up; merge shards with [`EvalAccumulator::merge`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalAccumulator {
@@ -258,6 +189,19 @@ pub struct EvalAccumulator {
     pub vanilla_il: ExactPlanning,
     /// The refined plan.
     pub opgp: ExactPlanning,
+    /// Comfort of the logged future (the paper's "Vanilla-Test" row).
+    pub log: ExactComfort,
+    /// Collisions (grid rule), Vanilla-IL first and OPGP second.
+    pub paired_collision: Discordance,
+    /// Collisions (box rule), Vanilla-IL first and OPGP second.
+    pub paired_collision_box: Discordance,
+    /// Scenes whose top-scoring mode is the min-FDE mode (of those with a valid 5 s log).
+    pub top1_min_fde: Count,
+    /// Scenes whose logged SDC size was missing, zero or negative, so the collision rules
+    /// used [`EvalConfig::default_sdc_size_m`].
+    pub sdc_size_defaulted: u64,
+    /// Table I per family (`real` for WOMD scenes).
+    pub by_family: BTreeMap<String, GroupPlanning>,
     /// Table II.
     pub occupancy: OccupancyTable,
     /// Refiner outcomes.
@@ -276,6 +220,12 @@ impl EvalAccumulator {
             skipped: BTreeMap::new(),
             vanilla_il: ExactPlanning::default(),
             opgp: ExactPlanning::default(),
+            log: ExactComfort::default(),
+            paired_collision: Discordance::default(),
+            paired_collision_box: Discordance::default(),
+            top1_min_fde: Count::default(),
+            sdc_size_defaulted: 0,
+            by_family: BTreeMap::new(),
             occupancy: OccupancyTable::default(),
             refine: RefineStats::default(),
             most_changed: Vec::new(),
@@ -305,6 +255,17 @@ impl EvalAccumulator {
         self.scenes += 1;
         self.vanilla_il.add(&m_il);
         self.opgp.add(&m_op);
+        self.log.add(truth.log_comfort());
+        self.paired_collision.add(m_il.collision, m_op.collision);
+        self.paired_collision_box.add(m_il.collision_box, m_op.collision_box);
+        if let Some(hit) = truth.top1_is_min_fde(out.plans_of(b), out.top_mode(b)) {
+            self.top1_min_fde.add(hit);
+        }
+        self.sdc_size_defaulted += u64::from(truth.size_defaulted);
+        let g = self.by_family.entry(scene_family(&sample.scenario_id)).or_default();
+        g.scenes += 1;
+        g.vanilla_il.add(&m_il);
+        g.opgp.add(&m_op);
         self.occupancy.add(sample, out.occupancy_of(b), cfg.mask_ego_occupancy);
         match refined.termination {
             Termination::Converged => self.refine.converged += 1,
@@ -348,6 +309,14 @@ impl EvalAccumulator {
         }
         self.vanilla_il.merge(&o.vanilla_il);
         self.opgp.merge(&o.opgp);
+        self.log.merge(&o.log);
+        self.paired_collision.merge(&o.paired_collision);
+        self.paired_collision_box.merge(&o.paired_collision_box);
+        self.top1_min_fde.merge(&o.top1_min_fde);
+        self.sdc_size_defaulted += o.sdc_size_defaulted;
+        for (k, g) in &o.by_family {
+            self.by_family.entry(k.clone()).or_default().merge(g);
+        }
         self.occupancy.merge(&o.occupancy);
         self.refine.converged += o.refine.converged;
         self.refine.max_iterations += o.refine.max_iterations;
@@ -382,20 +351,25 @@ pub fn collision_grid(sample: &Sample) -> Vec<f32> {
     out
 }
 
-/// What Table I scores a plan against in one scene (built once, used for both methods).
+/// What Table I scores a plan against in one scene (built once, used for every method).
 pub struct SceneTruth {
     route: Vec<[f32; 2]>,
     gt: Plan,
     gt_valid: [bool; N_STEPS],
     grid: Vec<f32>,
+    boxes: Vec<Vec<Box2>>,
     size: [f32; 2],
+    grid_box: [f32; 2],
+    /// The SDC's logged size was unusable and [`EvalConfig::default_sdc_size_m`] was used.
+    pub size_defaulted: bool,
     red_light_station_m: Option<f32>,
     min_cells: usize,
 }
 
 impl SceneTruth {
-    /// The scene's route, logged future, collision grid and collision box (SDC size plus the
-    /// configured margins).
+    /// The scene's route, logged future, collision grid, other agents' logged boxes per step,
+    /// and the SDC's size (its logged size; the documented default where that is missing,
+    /// zero or negative).
     pub fn of(sample: &Sample, cfg: &EvalConfig) -> Result<Self, EvalError> {
         if sample.observed.plane_len() != GRID_PIXELS {
             return Err(EvalError::Config(
@@ -406,13 +380,26 @@ impl SceneTruth {
             EvalError::Config(format!("scene metrics on a scene without a route ({r})"))
         })?;
         let (gt, gt_valid) = ground_truth(sample);
-        let size = ego_size(sample);
+        let logged = ego_size(sample);
+        let size_defaulted = !logged.iter().all(|v| v.is_finite() && *v > 0.0);
+        let size = if size_defaulted { cfg.default_sdc_size_m } else { logged };
+        let fb = &sample.future_boxes;
+        let boxes = (0..N_STEPS.min(fb.steps))
+            .map(|k| {
+                (0..fb.len())
+                    .filter_map(|a| fb.at(a, k).map(|p| Box2::at_pose(p, fb.size[a])))
+                    .collect()
+            })
+            .collect();
         Ok(Self {
             route,
             gt,
             gt_valid,
             grid: collision_grid(sample),
-            size: [size[0] + cfg.collision_margin_m[0], size[1] + cfg.collision_margin_m[1]],
+            boxes,
+            size,
+            grid_box: [size[0] + cfg.collision_margin_m[0], size[1] + cfg.collision_margin_m[1]],
+            size_defaulted,
             red_light_station_m: sample.route.red_light_s(),
             min_cells: cfg.collision_min_cells,
         })
@@ -427,9 +414,29 @@ impl SceneTruth {
             route: &self.route,
             red_light_station_m: self.red_light_station_m,
             ego_size_m: self.size,
+            collision_box_m: self.grid_box,
             gt_occupancy: Some(GtOccupancy { grid: &self.grid, min_cells: self.min_cells }),
-            gt_boxes: None,
+            gt_boxes: Some(&self.boxes),
         })
+    }
+
+    /// Comfort of the logged future, where all of its steps are valid.
+    pub fn log_comfort(&self) -> Option<Comfort> {
+        self.gt_valid.iter().all(|&v| v).then(|| planning::comfort(&self.gt))
+    }
+
+    /// Whether mode `top` of `plans` has the smallest L2 error at 5 s (the first minimum);
+    /// `None` where the log is invalid at 5 s or no plan is finite there.
+    pub fn top1_is_min_fde(&self, plans: &[Plan], top: usize) -> Option<bool> {
+        let fde = |p: &Plan| displacement_errors(p, &self.gt, &self.gt_valid).0[2];
+        let mut best: Option<(usize, f32)> = None;
+        for (i, p) in plans.iter().enumerate() {
+            let e = fde(p);
+            if e.is_finite() && best.is_none_or(|(_, b)| e < b) {
+                best = Some((i, e));
+            }
+        }
+        best.map(|(i, _)| i == top)
     }
 }
 

@@ -14,6 +14,11 @@ pub struct EvalConfig {
     /// (1.0, 0.5): the code's fixed box is 5.286 + 1 by 2.332 + 0.5, the Waymo SDC's size plus
     /// these margins; we add them to the scene's own SDC size.
     pub collision_margin_m: [f32; 2],
+    /// SDC length and width for the collision rules where the scene's logged size is
+    /// missing, zero, negative or not finite, metres. Default (5.286, 2.332): the Waymo SDC's
+    /// size, the fixed box the published metric code uses for every scene. Such scenes are
+    /// counted in `sdc_size_defaulted`.
+    pub default_sdc_size_m: [f32; 2],
     /// Remove the SDC's own cells from the observed targets of Table II. Default true: the
     /// network is trained on ego-masked targets (`model::loss`). The released metric code does
     /// not mask Table II. (The collision check always masks them, as the code does: the ego
@@ -42,6 +47,7 @@ impl Default for EvalConfig {
         Self {
             collision_min_cells: 3,
             collision_margin_m: [1.0, 0.5],
+            default_sdc_size_m: [5.286, 2.332],
             mask_ego_occupancy: true,
             fallback_speed_limit_factor: 1.0,
             keep_most_changed: 16,
@@ -57,6 +63,9 @@ impl EvalConfig {
         let bad = |m: &str| Err(super::EvalError::Config(m.to_string()));
         if self.collision_margin_m.iter().any(|m| !m.is_finite() || *m < 0.0) {
             return bad("collision_margin_m must be finite and >= 0");
+        }
+        if self.default_sdc_size_m.iter().any(|m| !m.is_finite() || *m <= 0.0) {
+            return bad("default_sdc_size_m must be finite and > 0");
         }
         if !(0.0..=1.0).contains(&self.occupancy_threshold) {
             return bad("occupancy_threshold must be in [0, 1]");

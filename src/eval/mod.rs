@@ -5,8 +5,9 @@
 //!   sample), and [`ConstantVelocity`], a network-free baseline used as reference and in tests.
 //! - [`stage2`]: samples + stage-1 output → [`crate::refine::RefineBatch`] (top-scoring plan,
 //!   reference route, ego state, predicted and current occupancy) → the refiner.
-//! - [`accumulate`]: [`EvalAccumulator`], exact under merge (integer counts, 2⁻⁴⁰ fixed-point
-//!   sums, bucketed PR-AUC), so N merged shards give bit-identical numbers to one run.
+//! - [`accumulate`]: [`EvalAccumulator`], exact under merge (integer counts, fixed-point
+//!   moments from [`exact`], bucketed PR-AUC), so N merged shards give bit-identical numbers
+//!   to one run, intervals included.
 //! - [`report`]: the JSON object (`planning.vanilla_il`, `planning.opgp`, `occupancy`, …) and
 //!   Markdown tables next to the paper's numbers.
 //! - [`picture`]: a scene with its network plans, refined plan and logged future (PNG).
@@ -19,6 +20,7 @@
 
 pub mod accumulate;
 pub mod config;
+pub mod exact;
 pub mod network;
 pub mod partial;
 pub mod picture;

@@ -3,22 +3,31 @@
 //!
 //! Rates are fractions in JSON and percentages in Markdown. Off-route and red-light rates are
 //! relative to the logged human, as the paper reports them: #(plan violates ∧ log does not) /
-//! #(log does not); the plain rates are kept as `*_all`.
+//! #(log does not); the plain rates are kept as `*_all`. Every rate and mean has its 95 %
+//! interval in `ci95` (Wilson for rates, Student's t for means; [`crate::metrics::stats`]),
+//! and Markdown shows `value ± half-width`. `planning.paired` compares OPGP with Vanilla-IL
+//! scene by scene (McNemar's exact test), `planning.log` is the logged future's comfort, and
+//! `planning_by_family` breaks Table I down by scene family.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use super::accumulate::{
-    EvalAccumulator, ExactPlanning, FrameScore, OCCUPANCY_CLASSES, fixed_mean,
-};
+use super::accumulate::{EvalAccumulator, FrameScore, OCCUPANCY_CLASSES};
+use super::exact::{Count, Discordance, ExactComfort, ExactPlanning, unscored};
 
-/// One row of Table I.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+/// One row of Table I. Rates are fractions; `ci95` holds the 95 % interval of every rate
+/// (Wilson) and mean (Student's t, from Σx and Σx²) under the metric's own name; `unscored`
+/// counts, per metric and reason, the scenes that have no value for it (they are not in that
+/// metric's denominator).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanningRow {
-    /// Scenes with a collision / scenes.
+    /// Scenes with a collision (grid rule, paper-comparable) / scenes.
     pub collision_rate: f64,
+    /// Scenes with a collision (box rule: the ego box against every logged agent box at
+    /// every 0.1 s step) / scenes.
+    pub collision_rate_box: f64,
     /// Off route where the log is on route / log on route.
     pub off_route_rate: f64,
     /// Through a red light where the log is not / log not through a red light.
@@ -27,8 +36,10 @@ pub struct PlanningRow {
     pub jerk: f64,
     /// Mean |longitudinal acceleration|, m/s².
     pub acc: f64,
-    /// Mean |lateral acceleration|, m/s².
+    /// Mean |lateral acceleration|, DIPP's definition, m/s².
     pub lat_acc: f64,
+    /// Mean |acceleration · normal| (with the centripetal part), m/s².
+    pub lat_acc_normal: f64,
     /// Mean L2 error at 1 s, m.
     pub l2_1s: f64,
     /// Mean L2 error at 3 s, m.
@@ -43,37 +54,189 @@ pub struct PlanningRow {
     pub red_light_rate_all: f64,
     /// Scenes.
     pub scenes: u64,
-    /// Scenes with a collision.
+    /// Scenes with a collision (grid rule).
     pub collisions: u64,
+    /// Scenes with a collision (box rule).
+    pub collisions_box: u64,
+    /// Plans with a non-finite value (counted as collisions and off route).
+    pub invalid_plans: u64,
+    /// Fraction of scenes whose top-scoring mode is the min-FDE mode (Vanilla-IL only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub top1_min_fde_rate: Option<f64>,
+    /// 95 % intervals, by metric name.
+    pub ci95: BTreeMap<String, [f64; 2]>,
+    /// Scenes without a value, by metric and reason.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub unscored: BTreeMap<String, BTreeMap<String, u64>>,
+}
+
+/// Names of the comfort metrics in [`ExactPlanning::comfort`] order.
+const COMFORT: [&str; 4] = ["acc", "jerk", "lat_acc", "lat_acc_normal"];
+/// Names of the L2 metrics in [`ExactPlanning::l2`] order.
+const L2: [&str; 3] = ["l2_1s", "l2_3s", "l2_5s"];
+
+fn add_unscored(
+    out: &mut BTreeMap<String, BTreeMap<String, u64>>,
+    metric: &str,
+    why: &str,
+    n: u64,
+) {
+    if n > 0 {
+        out.entry(metric.to_string()).or_default().insert(why.to_string(), n);
+    }
 }
 
 impl PlanningRow {
-    /// Means and rates of exact sums (0 where a denominator is 0).
+    /// Means, rates and intervals of exact sums (0 where a denominator is 0).
     pub fn of(p: &ExactPlanning) -> Self {
-        let rate = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+        let all = |k: u64| Count { k, n: p.n };
+        let rates = [
+            ("collision_rate", all(p.collisions)),
+            ("collision_rate_box", all(p.collisions_box)),
+            ("off_route_rate", p.off_route_rel),
+            ("red_light_rate", p.red_light_rel),
+            ("off_route_rate_all", all(p.off_route)),
+            ("red_light_rate_all", all(p.red_light)),
+        ];
+        let means = L2
+            .iter()
+            .zip(&p.l2)
+            .chain(std::iter::once((&"ade", &p.ade)))
+            .chain(COMFORT.iter().zip(&p.comfort));
+        let mut ci95 = BTreeMap::new();
+        for (name, c) in &rates {
+            ci95.insert(name.to_string(), c.ci95());
+        }
+        for (name, m) in means {
+            ci95.insert(name.to_string(), m.ci95());
+        }
+        let mut unscored = BTreeMap::new();
+        for (i, name) in L2.iter().enumerate() {
+            add_unscored(&mut unscored, name, unscored::INVALID_PLAN, p.invalid_plans);
+            add_unscored(&mut unscored, name, unscored::GT_INVALID, p.l2_gt_invalid[i]);
+        }
+        add_unscored(&mut unscored, "ade", unscored::INVALID_PLAN, p.invalid_plans);
+        add_unscored(&mut unscored, "ade", unscored::GT_INVALID, p.ade_gt_invalid);
+        for name in COMFORT {
+            add_unscored(&mut unscored, name, unscored::INVALID_PLAN, p.invalid_plans);
+        }
         Self {
-            collision_rate: rate(p.collisions, p.n),
-            off_route_rate: rate(p.off_route_gt_ok, p.gt_on_route),
-            red_light_rate: rate(p.red_light_gt_ok, p.gt_no_red_light),
-            jerk: fixed_mean(p.comfort_sum[1], p.comfort_n),
-            acc: fixed_mean(p.comfort_sum[0], p.comfort_n),
-            lat_acc: fixed_mean(p.comfort_sum[2], p.comfort_n),
-            l2_1s: fixed_mean(p.l2_sum[0], p.l2_n[0]),
-            l2_3s: fixed_mean(p.l2_sum[1], p.l2_n[1]),
-            l2_5s: fixed_mean(p.l2_sum[2], p.l2_n[2]),
-            ade: fixed_mean(p.ade_sum, p.ade_n),
-            off_route_rate_all: rate(p.off_route, p.n),
-            red_light_rate_all: rate(p.red_light, p.n),
+            collision_rate: rates[0].1.rate(),
+            collision_rate_box: rates[1].1.rate(),
+            off_route_rate: rates[2].1.rate(),
+            red_light_rate: rates[3].1.rate(),
+            acc: p.comfort[0].mean(),
+            jerk: p.comfort[1].mean(),
+            lat_acc: p.comfort[2].mean(),
+            lat_acc_normal: p.comfort[3].mean(),
+            l2_1s: p.l2[0].mean(),
+            l2_3s: p.l2[1].mean(),
+            l2_5s: p.l2[2].mean(),
+            ade: p.ade.mean(),
+            off_route_rate_all: rates[4].1.rate(),
+            red_light_rate_all: rates[5].1.rate(),
             scenes: p.n,
             collisions: p.collisions,
+            collisions_box: p.collisions_box,
+            invalid_plans: p.invalid_plans,
+            top1_min_fde_rate: None,
+            ci95,
+            unscored,
+        }
+    }
+
+    /// The interval of `metric`, if the row has one.
+    pub fn ci(&self, metric: &str) -> Option<[f64; 2]> {
+        self.ci95.get(metric).copied()
+    }
+}
+
+/// The comfort of the logged future (the paper's "Vanilla-Test" row): a human reference for
+/// the plans' comfort numbers.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LogRow {
+    /// Mean |longitudinal jerk|, m/s³.
+    pub jerk: f64,
+    /// Mean |longitudinal acceleration|, m/s².
+    pub acc: f64,
+    /// Mean |lateral acceleration|, DIPP's definition, m/s².
+    pub lat_acc: f64,
+    /// Mean |acceleration · normal|, m/s².
+    pub lat_acc_normal: f64,
+    /// Scenes scored (logged future valid at all 50 steps).
+    pub scenes: u64,
+    /// 95 % intervals (Student's t).
+    pub ci95: BTreeMap<String, [f64; 2]>,
+    /// Scenes not scored, by metric and reason.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub unscored: BTreeMap<String, BTreeMap<String, u64>>,
+}
+
+impl LogRow {
+    /// The row of exact sums.
+    pub fn of(c: &ExactComfort) -> Self {
+        let mut unscored = BTreeMap::new();
+        for name in COMFORT {
+            add_unscored(&mut unscored, name, unscored::LOG_INCOMPLETE, c.incomplete);
+        }
+        Self {
+            acc: c.comfort[0].mean(),
+            jerk: c.comfort[1].mean(),
+            lat_acc: c.comfort[2].mean(),
+            lat_acc_normal: c.comfort[3].mean(),
+            scenes: c.comfort[0].n,
+            ci95: COMFORT.iter().zip(&c.comfort).map(|(n, m)| (n.to_string(), m.ci95())).collect(),
+            unscored,
         }
     }
 }
 
-/// Table I: the two methods.
+/// The scene-paired comparison of OPGP against Vanilla-IL for one event.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PairedRow {
+    /// Scenes where Vanilla-IL has the event and OPGP not.
+    pub removed: u64,
+    /// Scenes where OPGP has it and Vanilla-IL not.
+    pub added: u64,
+    /// McNemar's exact two-sided p-value of `removed` against `added`.
+    pub p_value: f64,
+}
+
+impl PairedRow {
+    /// The row of discordant counts (Vanilla-IL first).
+    pub fn of(d: &Discordance) -> Self {
+        Self { removed: d.first_only, added: d.second_only, p_value: d.p_value() }
+    }
+}
+
+/// Paired comparisons, OPGP against Vanilla-IL.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PairedTable {
+    /// Collisions, grid rule.
+    pub collision: PairedRow,
+    /// Collisions, box rule.
+    pub collision_box: PairedRow,
+}
+
+/// Table I: the two methods, the log's comfort and the paired comparison.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanningTable {
     /// The top-scoring network plan, unrefined.
+    pub vanilla_il: PlanningRow,
+    /// The refined plan.
+    pub opgp: PlanningRow,
+    /// The logged future's comfort.
+    pub log: LogRow,
+    /// OPGP against Vanilla-IL, scene by scene.
+    pub paired: PairedTable,
+}
+
+/// Table I of one family of scenes.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FamilyRow {
+    /// Scenes of the family.
+    pub scenes: u64,
+    /// The top-scoring network plan.
     pub vanilla_il: PlanningRow,
     /// The refined plan.
     pub opgp: PlanningRow,
@@ -138,6 +301,10 @@ pub struct RefineSummary {
 pub struct EvalReport {
     /// Table I.
     pub planning: PlanningTable,
+    /// Table I by scene family (synthetic families by name, `real` for WOMD scenes).
+    pub planning_by_family: BTreeMap<String, FamilyRow>,
+    /// Scenes whose SDC size was missing, zero or negative (the default size was used).
+    pub sdc_size_defaulted: u64,
     /// Table II, by class: `vehicle`, `pedestrian`, `cyclist`, `occluded`.
     pub occupancy: BTreeMap<String, OccupancyRow>,
     /// Which device ran stage 2 (and stage 1).
@@ -165,9 +332,30 @@ impl EvalReport {
         let r = &acc.refine;
         Self {
             planning: PlanningTable {
-                vanilla_il: PlanningRow::of(&acc.vanilla_il),
+                vanilla_il: PlanningRow {
+                    top1_min_fde_rate: Some(acc.top1_min_fde.rate()),
+                    ..PlanningRow::of(&acc.vanilla_il)
+                },
                 opgp: PlanningRow::of(&acc.opgp),
+                log: LogRow::of(&acc.log),
+                paired: PairedTable {
+                    collision: PairedRow::of(&acc.paired_collision),
+                    collision_box: PairedRow::of(&acc.paired_collision_box),
+                },
             },
+            planning_by_family: acc
+                .by_family
+                .iter()
+                .map(|(name, g)| {
+                    let row = FamilyRow {
+                        scenes: g.scenes,
+                        vanilla_il: PlanningRow::of(&g.vanilla_il),
+                        opgp: PlanningRow::of(&g.opgp),
+                    };
+                    (name.clone(), row)
+                })
+                .collect(),
+            sdc_size_defaulted: acc.sdc_size_defaulted,
             occupancy,
             device: device.to_string(),
             stage1: stage1.to_string(),
@@ -207,42 +395,7 @@ impl EvalReport {
             self.scenes,
             skipped_text(&self.skipped)
         );
-        let _ = writeln!(
-            s,
-            "Table I: open-loop planning (rates in %, comfort in m/s² and m/s³, errors in m)\n"
-        );
-        let _ = writeln!(
-            s,
-            "| method | collision % | off-route % | red-light % | jerk | acc | lat acc | err 1 s | err 3 s | err 5 s |"
-        );
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
-        for (name, p) in PAPER_TABLE_I {
-            let _ = writeln!(
-                s,
-                "| {name} (paper) | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-                p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8]
-            );
-        }
-        for (name, r) in [("Vanilla-IL", &self.planning.vanilla_il), ("OPGP", &self.planning.opgp)]
-        {
-            let _ = writeln!(
-                s,
-                "| {name} (this run) | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
-                100.0 * r.collision_rate,
-                100.0 * r.off_route_rate,
-                100.0 * r.red_light_rate,
-                r.jerk,
-                r.acc,
-                r.lat_acc,
-                r.l2_1s,
-                r.l2_3s,
-                r.l2_5s
-            );
-        }
-        let _ = writeln!(
-            s,
-            "\nOff-route and red-light rates count only scenes where the logged human does not violate (as the paper); collisions are against ground-truth occupancy under the SDC box at t = 1..5 s (the code's rule: more than `collision_min_cells` cells)."
-        );
+        self.table_i_markdown(&mut s);
         let _ = writeln!(
             s,
             "\nTable II: occupancy (Waymo PR-AUC and soft-IoU, mean over t = 1..5 s frames with true occupancy)\n"
@@ -269,6 +422,110 @@ impl EvalReport {
             }
         }
         s
+    }
+}
+
+impl EvalReport {
+    /// Table I, the log row, the paired comparison and the per-family table in Markdown.
+    fn table_i_markdown(&self, s: &mut String) {
+        let _ = writeln!(
+            s,
+            "Table I: open-loop planning (rates in %, comfort in m/s² and m/s³, errors in m; this run: value ± half-width of the 95 % interval)\n"
+        );
+        let _ = writeln!(
+            s,
+            "| method | collision % | collision % (box) | off-route % | red-light % | jerk | acc | lat acc | err 1 s | err 3 s | err 5 s |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+        for (name, p) in PAPER_TABLE_I {
+            let _ = writeln!(
+                s,
+                "| {name} (paper) | {} | | {} | {} | {} | {} | {} | {} | {} | {} |",
+                p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8]
+            );
+        }
+        let p = &self.planning;
+        for (name, r) in [("Vanilla-IL", &p.vanilla_il), ("OPGP", &p.opgp)] {
+            let pct = |m: &str, v: f64| with_ci(100.0 * v, r.ci(m).map(|c| c.map(|x| 100.0 * x)));
+            let val = |m: &str, v: f64| with_ci(v, r.ci(m));
+            let _ = writeln!(
+                s,
+                "| {name} (this run) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                pct("collision_rate", r.collision_rate),
+                pct("collision_rate_box", r.collision_rate_box),
+                pct("off_route_rate", r.off_route_rate),
+                pct("red_light_rate", r.red_light_rate),
+                val("jerk", r.jerk),
+                val("acc", r.acc),
+                val("lat_acc", r.lat_acc),
+                val("l2_1s", r.l2_1s),
+                val("l2_3s", r.l2_3s),
+                val("l2_5s", r.l2_5s)
+            );
+        }
+        let l = &p.log;
+        let ci = |m: &str| l.ci95.get(m).copied();
+        let _ = writeln!(
+            s,
+            "| Log (the logged future; paper: Vanilla-Test) | | | | | {} | {} | {} | | | |",
+            with_ci(l.jerk, ci("jerk")),
+            with_ci(l.acc, ci("acc")),
+            with_ci(l.lat_acc, ci("lat_acc"))
+        );
+        let _ = writeln!(
+            s,
+            "\nOff-route and red-light rates count only scenes where the logged human does not violate (as the paper). Collisions: the published grid rule (ground-truth occupancy under the SDC box plus margins at t = 1..5 s, more than `collision_min_cells` cells) and the box rule (the SDC box against every logged agent box at every 0.1 s step). Lateral acceleration is DIPP's (lateral speed against the plan's heading)."
+        );
+        let (c, b) = (&p.paired.collision, &p.paired.collision_box);
+        let _ = writeln!(
+            s,
+            "\nOPGP vs Vanilla-IL, scene by scene (McNemar's exact test): grid rule {} collisions removed, {} added, p = {:.3}; box rule {} removed, {} added, p = {:.3}.",
+            c.removed, c.added, c.p_value, b.removed, b.added, b.p_value
+        );
+        if let Some(t) = p.vanilla_il.top1_min_fde_rate {
+            let _ = writeln!(
+                s,
+                "The top-scoring mode is the min-FDE mode in {:.1} % of scenes.",
+                100.0 * t
+            );
+        }
+        if self.sdc_size_defaulted > 0 {
+            let _ = writeln!(
+                s,
+                "{} scenes had no usable SDC size; the collision rules used the default size.",
+                self.sdc_size_defaulted
+            );
+        }
+        if !self.planning_by_family.is_empty() {
+            let _ = writeln!(s, "\nTable I by family (rates in %, errors in m)\n");
+            let _ = writeln!(
+                s,
+                "| family | scenes | collision % IL / OPGP | collision % (box) IL / OPGP | err 5 s IL / OPGP |"
+            );
+            let _ = writeln!(s, "|---|---|---|---|---|");
+            for (name, f) in &self.planning_by_family {
+                let (i, o) = (&f.vanilla_il, &f.opgp);
+                let _ = writeln!(
+                    s,
+                    "| {name} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.2} / {:.2} |",
+                    f.scenes,
+                    100.0 * i.collision_rate,
+                    100.0 * o.collision_rate,
+                    100.0 * i.collision_rate_box,
+                    100.0 * o.collision_rate_box,
+                    i.l2_5s,
+                    o.l2_5s
+                );
+            }
+        }
+    }
+}
+
+/// `value ± half-width` of a 95 % interval (3 decimals), or the value alone.
+fn with_ci(v: f64, ci: Option<[f64; 2]>) -> String {
+    match ci {
+        Some([lo, hi]) => format!("{v:.3} ± {:.3}", 0.5 * (hi - lo)),
+        None => format!("{v:.3}"),
     }
 }
 

@@ -6,12 +6,14 @@
 //! - [`raster`]: Waymo-exact box-sampling rasteriser (occupancy, backward flow, ego masks) and
 //!   the road-graph raster;
 //! - [`vectors`]: agent histories, the SDC's route lanes and nearby crosswalks as vectors;
+//! - [`boxes`]: the other agents' logged future boxes (the box collision rule);
 //! - [`route`]: the SDC's reference route (cubic spline through the lane graph, 0.1 m stations);
 //! - [`sample`]: [`Sample`], the struct the network, the refiner and the cache share.
 //!
 //! Every number lives in [`FeatureConfig`] ([`config`]), with presets [`FeatureConfig::opgp`]
 //! and [`FeatureConfig::challenge`].
 
+pub mod boxes;
 pub mod config;
 pub mod error;
 pub mod frame;
@@ -23,6 +25,7 @@ pub mod sample;
 pub mod spline;
 pub mod vectors;
 
+pub use boxes::FutureBoxes;
 pub use config::{FeatureConfig, GridConfig, RouteConfig, VectorConfig};
 pub use error::FeatureError;
 pub use frame::EgoFrame;

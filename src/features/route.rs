@@ -13,7 +13,9 @@
 //! Per station: position and yaw in the ego frame, curvature, the speed limit of the lane the
 //! station was built from, and whether it lies inside a crosswalk. The red-light stop station
 //! is the first station at or ahead of the SDC within `red_light_radius_m` of the stop point of
-//! a lane whose signal is red at the anchor step. Unlike the code's single `info` column (where
+//! a lane **of the route** (matched by lane id: a lane the route's control points came from)
+//! whose signal is red at the anchor step; signals of other lanes (a red left-turn arrow
+//! beside a straight route) do not apply. Unlike the code's single `info` column (where
 //! a speed limit of 0 or 1 m/s collides with the red / crosswalk codes), these are separate.
 
 use serde::{Deserialize, Serialize};
@@ -216,8 +218,17 @@ fn sample_route(
         ego_index: cfg.stations_behind as u32,
         ..Default::default()
     };
-    let reds: Vec<(f64, f64)> =
-        map.lanes.iter().filter(|l| is_red(l.signal)).filter_map(|l| l.stop_point).collect();
+    // Only a signal that controls a lane of the route stops the SDC (WOMD's lane state names
+    // the lane it controls): a red left arrow on the turn lane beside a straight route, with
+    // the through light green, is not the route's red light.
+    let on_route: std::collections::HashSet<usize> = knot_lane.iter().copied().collect();
+    let reds: Vec<(f64, f64)> = map
+        .lanes
+        .iter()
+        .enumerate()
+        .filter(|(i, l)| on_route.contains(i) && is_red(l.signal))
+        .filter_map(|(_, l)| l.stop_point)
+        .collect();
     let mut red_best: Option<(u32, f64)> = None;
     let mut world: Vec<(f64, f64)> = Vec::with_capacity(n);
     for i in 0..n {

@@ -9,6 +9,7 @@
 
 use crate::womd::proto::Scenario;
 
+use super::boxes::{FutureBoxes, future_boxes};
 use super::frame::EgoFrame;
 use super::lanes::LaneMap;
 use super::raster::{BitPlanes, FlowPlanes, rasterise};
@@ -64,6 +65,8 @@ pub struct Sample {
     pub ego_future: Vec<f32>,
     /// `[F]`, 1 where the logged state is valid.
     pub ego_future_valid: Vec<u8>,
+    /// Every other agent's logged box over the `F` future steps (the box collision rule).
+    pub future_boxes: FutureBoxes,
     /// Reference route (`[N]` stations).
     pub route: RefRoute,
 }
@@ -155,6 +158,7 @@ pub fn build_sample(
     let (h, w) = (cfg.grid.height, cfg.grid.width);
     let (ego_future, ego_future_valid) =
         ego_future(scenario, &frame, sdc, anchor, cfg.future_steps);
+    let future_boxes = future_boxes(scenario, &frame, sdc, anchor, cfg.future_steps);
     Ok(Sample {
         scenario_id: scenario.scenario_id().to_string(),
         anchor_step: anchor as u32,
@@ -172,6 +176,7 @@ pub fn build_sample(
         ego_future_mask: r.ego_future,
         ego_future,
         ego_future_valid,
+        future_boxes,
         route,
     })
 }

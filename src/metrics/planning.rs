@@ -1,15 +1,27 @@
-//! Planning metrics (the paper's Table I) on one refined plan of 50 steps at 10 Hz.
+//! Planning metrics (the paper's Table I) on one plan of 50 steps at 10 Hz.
 //!
-//! Per sample ([`evaluate`]): L2 error at 1/3/5 s and ADE against the ground truth; collision
-//! of the ego box with ground-truth occupancy (at t = 1..5 s) or with ground-truth boxes (every
-//! step); off-route (a plan point more than 5 m from the route); red-light violation (the ego
-//! passes the stop station while the light is red); mean |longitudinal acceleration|, |jerk| and
-//! |lateral acceleration|. Fixes of the released code (OPGP-REFERENCE.md §7.1, §13 #17-19):
-//! errors are per sample (not a min over the batch); the red-light check projects the plan onto
-//! the route and compares with the stop station (DIPP logic); comfort uses the plan's own
-//! heading channel. Lateral acceleration is the acceleration vector (second difference of the
-//! positions) projected on the plan's normal, which includes the centripetal part v²κ; the
-//! released formula (displacement heading) gives 0 by construction.
+//! Per sample ([`evaluate`]):
+//! - L2 error at 1/3/5 s and ADE against the logged future (per sample, not a min over the
+//!   batch: the released code's bug, OPGP-REFERENCE.md §7.1).
+//! - Collision, two rules. `collision` is the published grid rule: more than `min_cells`
+//!   ground-truth occupied cells (all classes, observed and occluded, the SDC's own cells
+//!   removed) under the ego box plus margins at t = 1..5 s ([`collides_with_occupancy`]);
+//!   paper-comparable. `collision_box` is the oriented ego box (the SDC's logged size, no
+//!   margin) against every valid logged box of every other agent, all classes, at every 0.1 s
+//!   step ([`collides_with_boxes`]).
+//! - Off-route: a plan point more than 5 m from the route.
+//! - Red light: the ego's reference point passes the stop station of a red signal that
+//!   controls a lane of the route (DIPP's logic; the station comes from
+//!   [`crate::features::route`], which matches signals to the route's lanes by id).
+//! - Comfort: mean |longitudinal acceleration| and |jerk| (second differences of the positions
+//!   projected on the plan's heading channel); `lat_acc` is DIPP's definition (the released
+//!   formula gives 0 by construction): the lateral speed v_lat = −v_x·sin θ + v_y·cos θ of the
+//!   49 position differences against the trajectory's own heading channel θ (at each
+//!   difference's end point), then mean |Δv_lat / dt|. `lat_acc_normal` is the acceleration
+//!   vector projected on the plan's normal, which includes the centripetal part v²κ.
+//! - A plan with a non-finite value is `invalid`: it counts as a collision (both rules) and as
+//!   off-route, and its errors and comfort are not scored (counted as unscored by the
+//!   accumulator, never silently dropped).
 //!
 //! Per-scene [`PlanningMetrics`] are summed exactly (integer and fixed-point sums, so sharded
 //! evaluation merges to the single run's numbers) by `eval::ExactPlanning`. Off-route and
@@ -101,8 +113,10 @@ pub struct PlanningSample<'a> {
     pub route: &'a [[f32; 2]],
     /// Stop-line arc length along the route from the ego's projection, if a red light applies.
     pub red_light_station_m: Option<f32>,
-    /// Ego length and width, metres.
+    /// Ego length and width, metres (the box rule).
     pub ego_size_m: [f32; 2],
+    /// Ego length and width plus the grid rule's margins, metres.
+    pub collision_box_m: [f32; 2],
     /// Ground-truth occupancy, if available.
     pub gt_occupancy: Option<GtOccupancy<'a>>,
     /// Ground-truth boxes of other agents per step, if available.
@@ -112,13 +126,15 @@ pub struct PlanningSample<'a> {
 /// Metrics of one sample.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanningMetrics {
-    /// L2 error at 1, 3, 5 s (NaN where the ground truth is invalid).
+    /// L2 error at 1, 3, 5 s (NaN where the ground truth is invalid or the plan invalid).
     pub l2_m: [f32; 3],
-    /// Mean L2 error over valid steps (NaN if none).
+    /// Mean L2 error over valid steps (NaN if none, or for an invalid plan).
     pub ade_m: f32,
-    /// The ego box hits ground-truth occupancy or a box.
+    /// The grid rule: the ego box plus margins covers more than `min_cells` occupied cells.
     pub collision: bool,
-    /// Some plan point is more than 5 m from the route.
+    /// The box rule: the ego box overlaps a logged agent box at some 0.1 s step.
+    pub collision_box: bool,
+    /// Some plan point is more than 5 m from the route (or the plan is invalid).
     pub off_route: bool,
     /// The ground truth itself is off route (for the relative rate).
     pub gt_off_route: bool,
@@ -126,12 +142,35 @@ pub struct PlanningMetrics {
     pub red_light: bool,
     /// The ground truth passes it (for the relative rate).
     pub gt_red_light: bool,
+    /// The plan has a non-finite value.
+    pub invalid: bool,
+    /// Comfort of the plan (NaN for an invalid plan).
+    pub comfort: Comfort,
+}
+
+/// Comfort of a 50-step trajectory ([`comfort`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Comfort {
     /// Mean |longitudinal acceleration|, m/s².
-    pub accel: f32,
+    pub acc: f32,
     /// Mean |longitudinal jerk|, m/s³.
     pub jerk: f32,
-    /// Mean |lateral acceleration|, m/s².
-    pub lat_accel: f32,
+    /// Mean |lateral acceleration| by DIPP's definition (lateral speed against the heading
+    /// channel), m/s².
+    pub lat_acc: f32,
+    /// Mean |acceleration vector · plan normal| (includes the centripetal part), m/s².
+    pub lat_acc_normal: f32,
+}
+
+impl Comfort {
+    /// Every value NaN (an invalid plan).
+    pub const NAN: Comfort =
+        Comfort { acc: f32::NAN, jerk: f32::NAN, lat_acc: f32::NAN, lat_acc_normal: f32::NAN };
+
+    /// The values in report order: acc, jerk, lat_acc, lat_acc_normal.
+    pub fn values(&self) -> [f32; 4] {
+        [self.acc, self.jerk, self.lat_acc, self.lat_acc_normal]
+    }
 }
 
 /// L2 errors at steps 9, 29, 49 and the ADE over valid steps.
@@ -199,10 +238,10 @@ pub fn red_light_violation(
     station.is_some_and(|s| traj.iter().any(|p| station_along(route, [p[0], p[1]]) > s))
 }
 
-/// Mean |a_lon|, |jerk_lon|, |a_lat| with the acceleration vector (second differences of the
-/// positions, the ego at the origin at t = 0 and at rest relative to the first step)
-/// projected on the plan's heading.
-pub fn comfort(plan: &[[f32; 3]; N_STEPS]) -> (f32, f32, f32) {
+/// Comfort of a trajectory (see the module docs): from its 49 position differences, the
+/// acceleration vector projected on the heading channel (acc, and its difference, jerk) and
+/// on the normal (`lat_acc_normal`), and DIPP's lateral acceleration (`lat_acc`).
+pub fn comfort(plan: &[[f32; 3]; N_STEPS]) -> Comfort {
     let pos = |k: usize| [plan[k][0], plan[k][1]];
     // Velocities between consecutive plan points (49 of them, as the code does).
     let v: Vec<[f32; 2]> = (1..N_STEPS)
@@ -216,11 +255,26 @@ pub fn comfort(plan: &[[f32; 3]; N_STEPS]) -> (f32, f32, f32) {
         a_lon.push(a[0] * h.cos() + a[1] * h.sin());
         a_lat.push(-a[0] * h.sin() + a[1] * h.cos());
     }
+    // DIPP: lateral speed of difference k (plan points k → k+1) against θ of point k + 1.
+    let v_lat: Vec<f32> = v
+        .iter()
+        .enumerate()
+        .map(|(k, vk)| {
+            let h = plan[k + 1][2];
+            -vk[0] * h.sin() + vk[1] * h.cos()
+        })
+        .collect();
+    let dipp_lat: Vec<f32> = v_lat.windows(2).map(|w| (w[1] - w[0]) / PLAN_DT_S).collect();
     let mean_abs = |x: &[f32]| {
         if x.is_empty() { 0.0 } else { x.iter().map(|v| v.abs()).sum::<f32>() / x.len() as f32 }
     };
     let jerk: Vec<f32> = a_lon.windows(2).map(|w| (w[1] - w[0]) / PLAN_DT_S).collect();
-    (mean_abs(&a_lon), mean_abs(&jerk), mean_abs(&a_lat))
+    Comfort {
+        acc: mean_abs(&a_lon),
+        jerk: mean_abs(&jerk),
+        lat_acc: mean_abs(&dipp_lat),
+        lat_acc_normal: mean_abs(&a_lat),
+    }
 }
 
 /// Whether more than `occ.min_cells` occupied cells lie under the ego box at any of the five
@@ -267,21 +321,36 @@ pub fn collides_with_boxes(
 
 /// All metrics of one sample.
 pub fn evaluate(s: &PlanningSample<'_>) -> PlanningMetrics {
+    let gt_off_route = off_route(s.gt, s.route);
+    let gt_red_light = red_light_violation(s.gt, s.route, s.red_light_station_m);
+    if !s.plan.iter().flatten().all(|v| v.is_finite()) {
+        // Nothing about a non-finite plan can be trusted: the worst outcome on every rule.
+        return PlanningMetrics {
+            l2_m: [f32::NAN; 3],
+            ade_m: f32::NAN,
+            collision: true,
+            collision_box: true,
+            off_route: true,
+            gt_off_route,
+            red_light: false,
+            gt_red_light,
+            invalid: true,
+            comfort: Comfort::NAN,
+        };
+    }
     let (l2_m, ade_m) = displacement_errors(s.plan, s.gt, s.gt_valid);
-    let (accel, jerk, lat_accel) = comfort(s.plan);
-    let collision =
-        s.gt_occupancy.is_some_and(|o| collides_with_occupancy(s.plan, s.ego_size_m, &o))
-            || s.gt_boxes.is_some_and(|b| collides_with_boxes(s.plan, s.ego_size_m, b));
     PlanningMetrics {
         l2_m,
         ade_m,
-        collision,
+        collision: s
+            .gt_occupancy
+            .is_some_and(|o| collides_with_occupancy(s.plan, s.collision_box_m, &o)),
+        collision_box: s.gt_boxes.is_some_and(|b| collides_with_boxes(s.plan, s.ego_size_m, b)),
         off_route: off_route(s.plan, s.route),
-        gt_off_route: off_route(s.gt, s.route),
+        gt_off_route,
         red_light: red_light_violation(s.plan, s.route, s.red_light_station_m),
-        gt_red_light: red_light_violation(s.gt, s.route, s.red_light_station_m),
-        accel,
-        jerk,
-        lat_accel,
+        gt_red_light,
+        invalid: false,
+        comfort: comfort(s.plan),
     }
 }

@@ -17,7 +17,7 @@ use opgp::eval::{
 };
 use opgp::features::{BitPlanes, FeatureConfig, Sample, build_sample};
 use opgp::metrics::occupancy::{PrAuc, SoftIou};
-use opgp::metrics::planning::PlanningMetrics;
+use opgp::metrics::planning::{Comfort, PlanningMetrics};
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::womd::Scenario;
 use opgp::womd::tfrecord::{ReaderOptions, RecordWriter, read_scenarios};
@@ -94,7 +94,7 @@ fn exact_planning_sums_are_hand_derived_and_order_free() {
         collision,
         red_light: red,
         gt_red_light: gt_red,
-        jerk,
+        comfort: Comfort { jerk, ..Default::default() },
         ..Default::default()
     };
     let ms = [

@@ -395,3 +395,102 @@ fn roadgraph_draws_segments() {
     assert_eq!(rg.count(0), 128, "one cell wide");
     assert_eq!(rg.count(8), 0, "no green lanes");
 }
+
+/// A signalised junction whose through lane and left-turn lane start at the same stop line
+/// (x = 0), as WOMD's junction lanes do. The SDC drives straight from x = −25 m through the
+/// junction on lanes 1 → 2 → 4; lane 3 turns left. `through` and `left` are the two lanes'
+/// signal states (WOMD codes: 1 arrow stop, 4 stop, 6 go), both with their stop point at the
+/// shared start (0, 0).
+fn junction(through: i32, left: i32) -> opgp::womd::Scenario {
+    use opgp::womd::proto::{
+        DynamicMapState, LaneCenter, MapFeature, MapPoint, TrafficSignalLaneState,
+        map_feature::FeatureData,
+    };
+    let lane = |id: i64, pts: Vec<(f64, f64)>, entry: Vec<i64>, exit: Vec<i64>| MapFeature {
+        id: Some(id),
+        feature_data: Some(FeatureData::Lane(LaneCenter {
+            speed_limit_mph: Some(25.0),
+            r#type: Some(2),
+            polyline: pts.into_iter().map(|(x, y)| MapPoint::new(x, y, 0.0)).collect(),
+            entry_lanes: entry,
+            exit_lanes: exit,
+            ..Default::default()
+        })),
+    };
+    let line = |x0: f64, x1: f64| {
+        let n = ((x1 - x0) / 0.5).round() as usize;
+        (0..=n).map(|i| (x0 + 0.5 * i as f64, 0.0)).collect::<Vec<_>>()
+    };
+    // Left turn: a quarter circle of radius 12 m from (0, 0), heading +x, turning left.
+    let arc = (0..=40)
+        .map(|i| {
+            let th = std::f64::consts::FRAC_PI_2 * f64::from(i) / 40.0;
+            (12.0 * th.sin(), 12.0 * (1.0 - th.cos()))
+        })
+        .collect();
+    let signal = |lane: i64, state: i32| TrafficSignalLaneState {
+        lane: Some(lane),
+        state: Some(state),
+        stop_point: Some(MapPoint::new(0.0, 0.0, 0.0)),
+    };
+    let mut sc = straight_scene(10.0, vec![]);
+    for (t, st) in sc.tracks[0].states.iter_mut().enumerate() {
+        st.center_x = Some(-25.0 + 10.0 * (t as f64 - 10.0) * 0.1);
+    }
+    sc.map_features = vec![
+        lane(1, line(-150.0, 0.0), vec![], vec![2, 3]),
+        lane(2, line(0.0, 30.0), vec![1], vec![4]),
+        lane(3, arc, vec![1], vec![]),
+        lane(4, line(30.0, 300.0), vec![2], vec![]),
+    ];
+    sc.dynamic_map_states = (0..91)
+        .map(|_| DynamicMapState { lane_states: vec![signal(2, through), signal(3, left)] })
+        .collect();
+    sc
+}
+
+/// The red light is the signal of a lane the route follows (matched by lane id): a red left
+/// arrow beside a green through light puts no red light on a straight route, while a red
+/// through light stops it at the stop line, 25 m ahead.
+#[test]
+fn red_light_is_the_signal_of_a_route_lane() {
+    let cfg = small_cfg();
+    let green_through = build_sample(&junction(6, 1), &cfg, 10).expect("sample");
+    assert_eq!(green_through.route.red_light_s(), None, "a red left arrow is not the route's");
+    let red_through = build_sample(&junction(4, 6), &cfg, 10).expect("sample");
+    let red = red_through.route.red_light_s().expect("the through light is red");
+    assert!((red - 25.0).abs() < 0.11, "red light at {red} m");
+}
+
+/// Future boxes: every other agent's logged pose at each of the 50 future steps, in the ego
+/// frame, quantised to 1/64 m; invalid steps are invalid; the SDC is not among them.
+#[test]
+fn future_boxes_follow_the_log() {
+    // A car 20 m ahead at 5 m/s along +x, invisible for the first 3 future steps.
+    let states = (0..91)
+        .map(|t| {
+            if (11..14).contains(&t) {
+                missing()
+            } else {
+                state(20.0 + 5.0 * (t as f64 - 10.0) * 0.1, 0.3, 0.1, 4.0, 1.9, 5.0, 0.0)
+            }
+        })
+        .collect();
+    let sc = straight_scene(10.0, vec![track(7, 1, states)]);
+    let s = build_sample(&sc, &small_cfg(), 10).expect("sample");
+    let b = &s.future_boxes;
+    assert_eq!((b.len(), b.steps), (1, 50));
+    assert_eq!((b.size[0], b.class[0]), ([4.0, 1.9], 0));
+    for k in 0..50 {
+        let want_x = 20.0 + 5.0 * (k + 1) as f32 * 0.1;
+        match b.at(0, k) {
+            None => assert!(k < 3, "step {k} should be valid"),
+            Some(p) => {
+                assert!(k >= 3, "step {k} should be invalid");
+                assert!((p[0] - want_x).abs() <= 1.0 / 128.0 + 1e-4, "x {} vs {want_x}", p[0]);
+                assert!((p[1] - 0.3).abs() <= 1.0 / 128.0 && (p[2] - 0.1).abs() < 1e-4);
+                assert_eq!(p[0] * 64.0, (p[0] * 64.0).round(), "quantised to 1/64 m");
+            }
+        }
+    }
+}

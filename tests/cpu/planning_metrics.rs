@@ -36,20 +36,117 @@ fn displacement_errors_of_a_constant_offset_are_five() {
 }
 
 #[test]
-fn comfort_of_constant_acceleration_and_of_a_circle() {
+fn comfort_of_constant_acceleration_of_a_circle_and_of_a_drift() {
     // x = v t + a t²/2: second differences are exactly a, jerk 0, no lateral part.
-    let (acc, jerk, lat) = comfort(&straight(5.0, 2.0));
-    assert!((acc - 2.0).abs() < 1e-2 && jerk.abs() < 0.1 && lat.abs() < 1e-3, "{acc} {jerk} {lat}");
-    // Circle of radius 20 m at 10 m/s with the heading along the tangent: |a_lat| = v²/R = 5.
+    let c = comfort(&straight(5.0, 2.0));
+    assert!((c.acc - 2.0).abs() < 1e-2 && c.jerk.abs() < 0.1, "{c:?}");
+    assert!(c.lat_acc.abs() < 1e-3 && c.lat_acc_normal.abs() < 1e-3, "{c:?}");
+    // Circle of radius 20 m at 10 m/s with the heading along the tangent: the acceleration's
+    // normal part is v²/R = 5. DIPP's lateral acceleration is 0: each chord k → k+1 makes the
+    // constant angle −Δθ/2 with θ_{k+1}, so the lateral speed is constant.
     let (r, v) = (20.0f32, 10.0f32);
     let mut plan = [[0.0f32; 3]; N_STEPS];
     for (k, p) in plan.iter_mut().enumerate() {
         let th = v * (k + 1) as f32 * PLAN_DT_S / r;
         *p = [r * th.sin(), r * (1.0 - th.cos()), th];
     }
-    let (acc, _, lat) = comfort(&plan);
-    assert!((lat - v * v / r).abs() < 0.1, "lateral {lat}");
-    assert!(acc < 0.2, "longitudinal {acc}");
+    let c = comfort(&plan);
+    assert!((c.lat_acc_normal - v * v / r).abs() < 0.1, "normal {}", c.lat_acc_normal);
+    assert!(c.lat_acc < 0.05, "DIPP {}", c.lat_acc);
+    assert!(c.acc < 0.2, "longitudinal {}", c.acc);
+    // Drifting left at constant lateral acceleration 1.5 m/s² while the heading channel stays
+    // 0 (x = 10 t, y = 0.75 t²): the lateral speed against the heading is ẏ, so DIPP's value
+    // is exactly 1.5, and so is the normal component.
+    let mut drift = [[0.0f32; 3]; N_STEPS];
+    for (k, p) in drift.iter_mut().enumerate() {
+        let t = (k + 1) as f32 * PLAN_DT_S;
+        *p = [10.0 * t, 0.75 * t * t, 0.0];
+    }
+    let c = comfort(&drift);
+    assert!((c.lat_acc - 1.5).abs() < 1e-2 && (c.lat_acc_normal - 1.5).abs() < 1e-2, "{c:?}");
+}
+
+#[test]
+fn a_non_finite_plan_is_a_collision_and_off_route_and_is_not_scored() {
+    let gt = straight(10.0, 0.0);
+    let mut plan = gt;
+    plan[7][1] = f32::NAN;
+    let valid = [true; N_STEPS];
+    let m = evaluate(&PlanningSample {
+        plan: &plan,
+        gt: &gt,
+        gt_valid: &valid,
+        route: &ROUTE,
+        red_light_station_m: None,
+        ego_size_m: [4.8, 2.0],
+        collision_box_m: [5.8, 2.5],
+        gt_occupancy: None,
+        gt_boxes: None,
+    });
+    assert!(m.invalid && m.collision && m.collision_box && m.off_route && !m.gt_off_route);
+    assert!(m.l2_m.iter().all(|v| v.is_nan()) && m.comfort.acc.is_nan());
+    let mut a = ExactPlanning::default();
+    a.add(&m);
+    a.add(&evaluate(&PlanningSample { plan: &gt, ..sample_of(&gt, &valid) }));
+    let r = PlanningRow::of(&a);
+    assert_eq!((r.invalid_plans, r.collisions, r.collisions_box), (1, 1, 1));
+    assert_eq!((r.collision_rate, r.off_route_rate_all), (0.5, 0.5));
+    // Its errors and comfort are left out of the means, and counted as unscored.
+    assert!(r.l2_5s == 0.0 && r.jerk < 0.01, "the valid plan is the log: 0 error, no jerk");
+    assert_eq!(r.unscored["l2_5s"]["invalid_plan"], 1);
+    assert_eq!(r.unscored["jerk"]["invalid_plan"], 1);
+}
+
+/// Every field of a `PlanningSample` on the test route, for `plan` against itself.
+fn sample_of<'a>(plan: &'a [[f32; 3]; N_STEPS], valid: &'a [bool; N_STEPS]) -> PlanningSample<'a> {
+    PlanningSample {
+        plan,
+        gt: plan,
+        gt_valid: valid,
+        route: &ROUTE,
+        red_light_station_m: None,
+        ego_size_m: [4.8, 2.0],
+        collision_box_m: [5.8, 2.5],
+        gt_occupancy: None,
+        gt_boxes: None,
+    }
+}
+
+#[test]
+fn intervals_are_wilson_and_t_from_the_sums() {
+    use opgp::metrics::stats::{t_interval_95, wilson_95};
+    let gt = straight(10.0, 0.0);
+    let valid = [true; N_STEPS];
+    let mut a = ExactPlanning::default();
+    // Four plans offset sideways by 0, 1, 2, 3 m (all within 5 m of the route): L2 at 5 s is
+    // 0..3, mean 1.5. A 2 m wide box at y = 3.5 at step 20 meets the two outermost ones.
+    for dy in [0.0f32, 1.0, 2.0, 3.0] {
+        let mut plan = gt;
+        for p in plan.iter_mut() {
+            p[1] += dy;
+        }
+        let mut boxes = vec![Vec::new(); N_STEPS];
+        boxes[20].push(Box2 { x: gt[20][0], y: 3.5, heading: 0.0, length: 4.0, width: 2.0 });
+        let m = evaluate(&PlanningSample {
+            gt: &gt,
+            gt_boxes: Some(&boxes),
+            ..sample_of(&plan, &valid)
+        });
+        assert_eq!(m.collision_box, dy >= 2.0, "dy {dy}: ego |y − 3.5| ≤ 2 overlaps");
+        a.add(&m);
+    }
+    let r = PlanningRow::of(&a);
+    assert_eq!(r.collision_rate_box, 0.5);
+    assert_eq!(r.ci95["collision_rate_box"], wilson_95(2, 4));
+    assert!((r.l2_5s - 1.5).abs() < 1e-9);
+    // Σx = 6, Σx² = 14 for the values 0, 1, 2, 3.
+    let [lo, hi] = r.ci95["l2_5s"];
+    let [wlo, whi] = t_interval_95(4, 6.0, 14.0);
+    assert!((lo - wlo).abs() < 1e-6 && (hi - whi).abs() < 1e-6, "{lo} {hi} vs {wlo} {whi}");
+    for (k, [lo, hi]) in &r.ci95 {
+        let v = serde_json::to_value(&r).expect("json")[k.as_str()].as_f64().expect("number");
+        assert!(*lo <= v + 1e-12 && v <= *hi + 1e-12, "{k}: {v} outside [{lo}, {hi}]");
+    }
 }
 
 #[test]
@@ -125,6 +222,7 @@ fn accumulator_rates_and_merge() {
             route: &ROUTE,
             red_light_station_m: Some(30.0),
             ego_size_m: [4.8, 2.0],
+            collision_box_m: [5.8, 2.5],
             gt_occupancy: None,
             gt_boxes: None,
         })
@@ -136,7 +234,7 @@ fn accumulator_rates_and_merge() {
     let mut b = ExactPlanning::default();
     b.add(&m_off);
     b.add(&m_off);
-    let mut all = a;
+    let mut all = a.clone();
     all.merge(&b);
     let mut seq = ExactPlanning::default();
     for m in [m_ok, m_off, m_off] {
