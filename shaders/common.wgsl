@@ -1,31 +1,28 @@
 // Shared structs and helpers of the refiner kernels (prepended to each kernel's source).
-// Keep in sync with src/gpu/layout.rs (structs) and src/refine/cpu/* (helpers of the same names).
+// Keep in sync with src/refine/layout.rs (structs) and src/refine/cpu/* (helpers of the same
+// names).
 
 const WG_SIZE: u32 = 64u;
 const N_STEPS: u32 = 50u;
 const N_BLOCKS: u32 = 10u;
-const N_CURRENT_CLASSES: u32 = 3u;
-const N_CLASSES: u32 = 4u;
-const N_PRED_FRAMES: u32 = 5u;
 
-// Keep in sync with FrenetParams in src/gpu/layout.rs.
+// Keep in sync with FrenetParams in src/refine/layout.rs.
 struct FrenetParams {
     n_problems: u32,
     problem_offset: u32,
     n_stations: u32,
     n_lateral: u32,
     station_spacing_m: f32,
-    lateral_spacing_m: f32,
     grid_size: u32,
     n_frames: u32,
     pixels_per_m: f32,
     sdc_row: f32,
     sdc_col: f32,
     epsilon: f32,
-    class_weights: vec4<f32>,
+    _pad: u32,
 }
 
-// Keep in sync with GnParams in src/gpu/layout.rs.
+// Keep in sync with GnParams in src/refine/layout.rs.
 struct GnParams {
     n_problems: u32,
     max_iterations: u32,
@@ -45,7 +42,7 @@ struct GnParams {
     w_imitation_s: f32,
     w_imitation_d: f32,
     w_reverse: f32,
-    red_light_margin_m: f32,
+    red_light_offset_m: f32,
     lambda_init: f32,
     lambda_up: f32,
     lambda_down: f32,
@@ -57,7 +54,7 @@ struct GnParams {
     phase: u32,
 }
 
-// Keep in sync with GnProblem in src/gpu/layout.rs.
+// Keep in sync with GnProblem in src/refine/layout.rs.
 struct GnProblem {
     s0: f32,
     d0: f32,
@@ -67,13 +64,13 @@ struct GnProblem {
     v_limit: f32,
     s_red: f32,
     ego_front_m: f32,
+    ego_rear_m: f32,
+    lateral_spacing_m: f32,
     has_red: u32,
     status: u32,
-    _pad0: u32,
-    _pad1: u32,
 }
 
-// Keep in sync with GnSummary in src/gpu/layout.rs.
+// Keep in sync with GnSummary in src/refine/layout.rs.
 struct GnSummary {
     costs: array<f32, 10>,
     initial_cost: f32,
@@ -96,9 +93,10 @@ fn pixel_of(p: FrenetParams, x: f32, y: f32) -> i32 {
     return -1;
 }
 
-// Lateral offset of cell j. Mirrors refine::cpu::frenet_gather::lateral_offset.
-fn lateral_offset(p: FrenetParams, j: u32) -> f32 {
-    return (f32(j) - 0.5 * (f32(p.n_lateral) - 1.0)) * p.lateral_spacing_m;
+// Lateral offset of cell j in a corridor of `spacing`. Mirrors
+// refine::cpu::frenet_gather::lateral_offset.
+fn lateral_offset(p: FrenetParams, spacing: f32, j: u32) -> f32 {
+    return (f32(j) - 0.5 * (f32(p.n_lateral) - 1.0)) * spacing;
 }
 
 // NaN or ±inf, tested on the bits so that no fast-math assumption can fold it away.

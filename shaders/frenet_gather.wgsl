@@ -1,42 +1,47 @@
-// frenet_gather: occupancy (network layout) -> class-weighted c_ogm on the Frenet grid.
-// Dispatch (ceil(S*D / WG_SIZE), F, n_problems); mirrors refine::cpu::frenet_gather.
-// All storage is read_write: the occupancy may live in a burn-pooled buffer shared with outputs.
+// frenet_gather: stage-2 occupancy (u8, packed four per u32) -> the corridor's column masses
+// C_f(i) = sum over the D lateral cells of the occupancy at the nearest pixel, / 255.
+// Dispatch (ceil(S / WG_SIZE), n_problems, 1): one invocation per station and problem, all six
+// frames at once (the pixel is the same). Integer sums, so the CPU twin
+// (refine::cpu::frenet_gather) agrees bit for bit. All storage is read_write (it may alias a
+// burn-pooled buffer).
 
 @group(0) @binding(0) var<uniform> params: FrenetParams;
-@group(0) @binding(1) var<storage, read_write> geometry: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read_write> occupancy: array<f32>;
-@group(0) @binding(3) var<storage, read_write> current: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c_ogm: array<f32>;
+@group(0) @binding(1) var<storage, read_write> problems: array<GnProblem>;
+@group(0) @binding(2) var<storage, read_write> geometry: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> occupancy: array<u32>;
+@group(0) @binding(4) var<storage, read_write> mass: array<f32>;
+
+const MAX_FRAMES: u32 = 8u;
 
 @compute @workgroup_size(WG_SIZE)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let n_cells = params.n_stations * params.n_lateral;
-    let cell = gid.x;
-    let f = gid.y;
-    let b = gid.z;
-    if (cell >= n_cells || f >= params.n_frames || b >= params.n_problems) {
+    let i = gid.x;
+    let b = gid.y;
+    if (i >= params.n_stations || b >= params.n_problems) {
         return;
     }
-    let i = cell / params.n_lateral;
-    let j = cell % params.n_lateral;
-    let g = geometry[(params.problem_offset + b) * params.n_stations + i];
-    let d = lateral_offset(params, j);
-    let x = g.x - d * g.w;
-    let y = g.y + d * g.z;
-    let pix = pixel_of(params, x, y);
-    var c = 0.0;
-    if (pix >= 0) {
+    let s_n = params.n_stations;
+    let f_n = min(params.n_frames, MAX_FRAMES);
+    let g = params.problem_offset + b;
+    let prob = problems[g];
+    var sums: array<u32, 8>;
+    if (prob.status == 0u) {
+        let geo = geometry[g * s_n + i];
         let px = params.grid_size * params.grid_size;
-        let p = u32(pix);
-        if (f == 0u) {
-            for (var u = 0u; u < N_CURRENT_CLASSES; u++) {
-                c += params.class_weights[u] * current[(b * N_CURRENT_CLASSES + u) * px + p];
+        for (var j = 0u; j < params.n_lateral; j++) {
+            let d = lateral_offset(params, prob.lateral_spacing_m, j);
+            let pix = pixel_of(params, geo.x - d * geo.w, geo.y + d * geo.z);
+            if (pix < 0) {
+                continue;
             }
-        } else {
-            for (var u = 0u; u < N_CLASSES; u++) {
-                c += params.class_weights[u] * occupancy[((b * N_CLASSES + u) * N_PRED_FRAMES + f - 1u) * px + p];
+            let p = u32(pix);
+            for (var f = 0u; f < f_n; f++) {
+                let byte = (b * f_n + f) * px + p;
+                sums[f] += (occupancy[byte / 4u] >> (8u * (byte % 4u))) & 0xffu;
             }
         }
     }
-    c_ogm[((b * params.n_frames + f) * params.n_stations + i) * params.n_lateral + j] = c;
+    for (var f = 0u; f < f_n; f++) {
+        mass[(g * f_n + f) * s_n + i] = f32(sums[f]) / 255.0;
+    }
 }

@@ -1,44 +1,62 @@
-// gauss_newton: damped Gauss-Newton on (s_dot, d_dot), every iteration on the device.
-// Dispatch (ceil(B / WG_SIZE), 1, 1) once per phase (see main), one invocation per problem; mirrors
-// refine::cpu::gauss_newton (same loops, same operation order; see that module for the math).
-// The two 50 x 50 subsystems (s and d) are solved one after the other with their own damping.
+// gauss_newton: damped Gauss-Newton in positions (p = s_k, q = d_k), banded normal equations.
+// Dispatch (ceil(B / WG_SIZE), 1, 1) once per phase: 0 init (the linear d-part's one solve and
+// the s-part's start), 1 one damped s-iteration (dispatched max_iterations times), 2 finish.
+// One invocation per problem; mirrors refine::cpu::gauss_newton (same loops, same operation
+// order; see that module and refine::problem for the math). The solver state that survives
+// between dispatches is a structure of arrays in `sc` (value v of problem b at v * B + b, so a
+// warp's loads are coalesced); the band, gradient and trial live in private memory.
 
 @group(0) @binding(0) var<uniform> params: GnParams;
 @group(0) @binding(1) var<storage, read_write> problems: array<GnProblem>;
 @group(0) @binding(2) var<storage, read_write> targets: array<vec2<f32>>;
-@group(0) @binding(3) var<storage, read_write> u_init: array<f32>;
-@group(0) @binding(4) var<storage, read_write> pq: array<vec2<f32>>;
-@group(0) @binding(5) var<storage, read_write> flags: array<u32>;
-@group(0) @binding(6) var<storage, read_write> u_out: array<f32>;
+@group(0) @binding(3) var<storage, read_write> pq: array<vec2<f32>>;
+@group(0) @binding(4) var<storage, read_write> next: array<u32>;
+@group(0) @binding(5) var<storage, read_write> x_init: array<f32>;
+@group(0) @binding(6) var<storage, read_write> x_out: array<f32>;
 @group(0) @binding(7) var<storage, read_write> summary: array<GnSummary>;
-// [B][SCRATCH] per-problem working memory: the 50 x 50 normal-equation matrix, the 50-vectors
-// below and the solver state, which must survive between the per-iteration dispatches. (On
-// hardware GPUs 12 KB of private arrays per invocation would spill to memory anyway.)
-@group(0) @binding(8) var<storage, read_write> sc: array<f32>;
-const SCRATCH: u32 = 3160u;
-// Solver state per problem: λ_s, cost_s, done_s, λ_d, cost_d, done_d, iterations, initial cost, active.
-const O_STATE: u32 = 3150u;
-const O_BV: u32 = 2500u;
-const O_COL: u32 = 2550u;
-const O_XV: u32 = 2600u;
-const O_TRIAL: u32 = 2650u;
-const O_US: u32 = 2700u;
-const O_UD: u32 = 2750u;
-const O_EV: u32 = 2800u;
-const O_L_G2: u32 = 2850u;
-const O_L_GR: u32 = 2900u;
-const O_L_DIAG: u32 = 2950u;
-const O_L_DIAG_B: u32 = 3000u;
-const O_L_BAND1: u32 = 3050u;
-const O_L_BAND2: u32 = 3100u;
+// [2N] rows of the constant bands (s part, then d part): (H[i][i], H[i][i-1], H[i][i-2], H[i][i-3]).
+@group(0) @binding(8) var<storage, read_write> hconst: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> sc: array<f32>;
 
 const N: u32 = 50u;
+// Slots of the state: p (N), q (N), then scalars. Keep in sync with GN_SLOTS in
+// src/refine/gpu/gauss_newton.rs.
+const S_P: u32 = 0u;
+const S_Q: u32 = 50u;
+const S_LAMBDA: u32 = 100u;
+const S_COST: u32 = 101u;
+const S_ACTIVE: u32 = 102u;
+const S_TERM: u32 = 103u;
+const S_ITER: u32 = 104u;
+const S_INIT_COST: u32 = 105u;
+const S_COST_D: u32 = 106u;
 
-var<private> hb: u32;
-var<private> costs: array<f32, 10>;
+// Termination codes (refine::Termination::code).
+const T_CONVERGED: u32 = 0u;
+const T_MAX_ITERATIONS: u32 = 1u;
+const T_NON_FINITE: u32 = 2u;
+const T_STALLED: u32 = 3u;
+
 var<private> prob: GnProblem;
 var<private> tgt_base: u32;
-var<private> pq_base: u32;
+var<private> tab_base: u32;
+// The iterate being evaluated, its gradient and band, a factor, and the step.
+var<private> ev: array<f32, 50>;
+var<private> grad: array<f32, 50>;
+var<private> band: array<vec4<f32>, 50>;
+var<private> fac: array<vec4<f32>, 50>;
+var<private> step: array<f32, 50>;
+var<private> scosts: array<f32, 7>;
+// The s-part's residuals per block and step, the slopes of red light and safety, and where
+// the reverse block is active (eval_s).
+var<private> res: array<array<f32, 50>, 7>;
+var<private> slopes: array<array<f32, 50>, 2>;
+var<private> backs: array<bool, 50>;
+var<private> dcosts: array<f32, 3>;
+
+fn slot(v: u32, b: u32) -> u32 {
+    return v * params.n_problems + b;
+}
 
 fn frame_weight(k: u32) -> vec2<f32> {
     let tau = (f32(k + 1u) * params.dt) / params.frame_dt;
@@ -46,262 +64,438 @@ fn frame_weight(k: u32) -> vec2<f32> {
     return vec2<f32>(f32(f0), tau - f32(f0));
 }
 
+// The plan step at frame f's time (t_k = f * frame_dt), -1 for frame 0 (now) and frames past
+// the plan. Mirrors refine::problem::frame_step.
+fn frame_step(f: u32) -> i32 {
+    let k = i32(floor(f32(f) * params.frame_dt / params.dt + 0.5)) - 1;
+    if (f == 0u || k < 0 || k >= i32(N)) {
+        return -1;
+    }
+    return k;
+}
+
 fn red_light_active() -> bool {
     return prob.has_red != 0u && prob.s_red >= prob.s0 + prob.ego_front_m;
 }
 
-fn safety_frame(base: u32, stride: u32, s: f32) -> vec2<f32> {
-    // Float → u32 of NaN or out-of-range values is undefined in SPIR-V, so clamp with NaN
-    // going to 0 first, as Rust's saturating `as` does in the twin.
+// clamp(ceil(s / ds), 0, S). Float -> u32 of NaN or out-of-range values is undefined in SPIR-V,
+// so NaN goes to 0 first, as Rust's saturating `as` does in the twin.
+fn stations_behind(s: f32) -> u32 {
     var x = ceil(s / params.station_spacing_m);
     if (!(x > 0.0)) { x = 0.0; }
-    x = min(x, f32(stride - 1u));
-    let n = u32(x);
-    let e = pq[base + n];
-    return vec2<f32>(s * e.x - e.y, e.x);
+    x = min(x, f32(params.n_stations));
+    return u32(x);
 }
 
-// s-part residuals of `u` (us or trial); fills l_* when `lin`, adds to `costs` when `write`.
-fn eval_s(lin: bool, write: bool) -> f32 {
+// (c_f, dc_f/dx) of the frame whose tables start at `base`: front at x, the obstacle counted
+// from station i0. Mirrors refine::cpu::gauss_newton::safety_frame.
+fn safety_frame(base: u32, x: f32, i0: u32) -> vec2<f32> {
+    let n = stations_behind(x);
+    if (n <= i0) {
+        return vec2<f32>(0.0, 0.0);
+    }
+    let a = pq[base + n];
+    let b = pq[base + i0];
+    let dp = a.x - b.x;
+    return vec2<f32>(x * dp - (a.y - b.y), dp);
+}
+
+// Stencils on the variables k - 3..k, weights included (refine::cpu::gauss_newton::Stencils).
+fn st_speed(w: f32) -> vec4<f32> {
+    return vec4<f32>(0.0, 0.0, -w / params.dt, w / params.dt);
+}
+fn st_accel(w: f32) -> vec4<f32> {
+    let c = w / (params.dt * params.dt);
+    return vec4<f32>(0.0, c, -2.0 * c, c);
+}
+fn st_jerk() -> vec4<f32> {
+    let c = params.w_jerk / (params.dt * params.dt * params.dt);
+    return vec4<f32>(-c, 3.0 * c, -3.0 * c, c);
+}
+
+fn add_grad(k: u32, c: vec4<f32>, r: f32) {
+    for (var m = 0u; m < 4u; m++) {
+        if (k + m >= 3u && c[m] != 0.0) {
+            grad[k + m - 3u] += c[m] * r;
+        }
+    }
+}
+
+fn add_row(k: u32, c: vec4<f32>) {
+    for (var m1 = 0u; m1 < 4u; m1++) {
+        if (k + m1 < 3u || c[m1] == 0.0) {
+            continue;
+        }
+        let row = k + m1 - 3u;
+        for (var m2 = 0u; m2 <= m1; m2++) {
+            if (k + m2 >= 3u && c[m2] != 0.0) {
+                band[row][m1 - m2] += c[m1] * c[m2];
+            }
+        }
+    }
+}
+
+// The s-part at `ev`: ½Σr² per block into scosts, the total returned; with `lin`, Jᵀr into
+// grad and JᵀJ into band, from the residuals after the loop (the transposed stencils).
+// Mirrors refine::cpu::gauss_newton::eval_s, operation for operation.
+fn eval_s(lin: bool) -> f32 {
     let dt = params.dt;
     let stride = params.n_stations + 1u;
     let red = red_light_active();
-    let s_stop = prob.s_red - params.red_light_margin_m;
-    var s = prob.s0;
-    var c0 = 0.0; var c1 = 0.0; var c2 = 0.0; var c5 = 0.0; var c6 = 0.0; var c7 = 0.0; var c9 = 0.0;
-    for (var k = 0u; k < N; k++) {
-        let sd = sc[hb + O_EV + k];
-        s += dt * sd;
-        var sd1 = prob.v0;
-        if (k >= 1u) { sd1 = sc[hb + O_EV + k - 1u]; }
-        let acc = (sd - sd1) / dt;
-        var acc1 = prob.a0;
-        if (k >= 1u) {
-            var sd2 = prob.v0;
-            if (k >= 2u) { sd2 = sc[hb + O_EV + k - 2u]; }
-            acc1 = (sd1 - sd2) / dt;
+    let s_stop = prob.s_red - params.red_light_offset_m;
+    // Where each frame's obstacle starts: the first confident station at or ahead of the
+    // planned rear at the frame's own time, never past where the previous frame's started
+    // (see refine::problem).
+    var starts: array<u32, 8>;
+    var prev = params.n_stations;
+    for (var f = 0u; f < min(params.n_frames, 8u); f++) {
+        let kf = frame_step(f);
+        var sigma = prob.s0;
+        if (kf >= 0) {
+            sigma = max(ev[u32(kf)], prob.s0);
         }
-        let r0 = params.w_progress * (sd - prob.v_limit);
-        let r1 = params.w_accel * acc;
-        let r2 = params.w_jerk * (acc - acc1) / dt;
+        let first = min(stations_behind(sigma - prob.ego_rear_m), prev);
+        prev = next[tab_base + f * stride + first];
+        starts[f] = prev;
+    }
+    var prev_p = prob.s0;
+    var prev_v = prob.v0;
+    var prev_a = prob.a0;
+    var c = array<f32, 7>(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for (var k = 0u; k < N; k++) {
+        let s = ev[k];
+        let sd = (s - prev_p) / dt;
+        let acc = (sd - prev_v) / dt;
+        let jerk = (acc - prev_a) / dt;
         let pen = s + prob.ego_front_m - s_stop;
-        var r5 = 0.0; var g5 = 0.0;
-        if (red && pen > 0.0) { r5 = params.w_red_light * pen; g5 = params.w_red_light; }
+        var r3 = 0.0;
+        var g3 = 0.0;
+        if (red && pen > 0.0) {
+            r3 = params.w_red_light * pen;
+            g3 = params.w_red_light;
+        }
         let fw = frame_weight(k);
         let f0 = u32(fw.x);
         let alpha = fw.y;
-        let sf = max(s, prob.s0) + prob.ego_front_m + params.safety_offset_m;
-        let e0 = safety_frame(pq_base + f0 * stride, stride, sf);
-        let e1 = safety_frame(pq_base + (f0 + 1u) * stride, stride, sf);
-        let r6 = params.w_safety * ((1.0 - alpha) * e0.x + alpha * e1.x);
-        var g6 = 0.0;
-        if (s >= prob.s0) { g6 = params.w_safety * ((1.0 - alpha) * e0.y + alpha * e1.y); }
-        let r7 = params.w_imitation_s * (s - targets[tgt_base + k].x);
-        let g7 = params.w_imitation_s;
-        var r9 = 0.0; var g9 = 0.0;
-        if (sd < 0.0) { r9 = params.w_reverse * sd; g9 = params.w_reverse; }
-        c0 += r0 * r0; c1 += r1 * r1; c2 += r2 * r2; c5 += r5 * r5; c6 += r6 * r6; c7 += r7 * r7; c9 += r9 * r9;
-        if (lin) {
-            sc[hb + O_L_G2 + k] = g5 * g5 + g6 * g6 + g7 * g7;
-            sc[hb + O_L_GR + k] = g5 * r5 + g6 * r6 + g7 * r7;
-            sc[hb + O_L_DIAG + k] = params.w_progress * params.w_progress + g9 * g9;
-            sc[hb + O_L_DIAG_B + k] = params.w_progress * r0 + g9 * r9;
-            sc[hb + O_L_BAND1 + k] = r1;
-            sc[hb + O_L_BAND2 + k] = r2;
+        let sigma = max(s, prob.s0);
+        let x = sigma + prob.ego_front_m + params.safety_offset_m;
+        let e0 = safety_frame(tab_base + f0 * stride, x, starts[f0]);
+        let e1 = safety_frame(tab_base + (f0 + 1u) * stride, x, starts[f0 + 1u]);
+        var g4 = 0.0;
+        if (s >= prob.s0) {
+            g4 = params.w_safety * ((1.0 - alpha) * e0.y + alpha * e1.y);
         }
-    }
-    var total = 0.0;
-    total += 0.5 * c0; total += 0.5 * c1; total += 0.5 * c2; total += 0.5 * c5;
-    total += 0.5 * c6; total += 0.5 * c7; total += 0.5 * c9;
-    if (write) {
-        costs[0] += 0.5 * c0; costs[1] += 0.5 * c1; costs[2] += 0.5 * c2; costs[5] += 0.5 * c5;
-        costs[6] += 0.5 * c6; costs[7] += 0.5 * c7; costs[9] += 0.5 * c9;
-    }
-    return total;
-}
-
-// d-part residuals; see eval_s.
-fn eval_d(lin: bool, write: bool) -> f32 {
-    let dt = params.dt;
-    var d = prob.d0;
-    var c3 = 0.0; var c4 = 0.0; var c8 = 0.0;
-    for (var k = 0u; k < N; k++) {
-        let dd = sc[hb + O_EV + k];
-        d += dt * dd;
-        var dd1 = prob.dd0;
-        if (k >= 1u) { dd1 = sc[hb + O_EV + k - 1u]; }
-        let r3 = params.w_lat_accel * (dd - dd1) / dt;
-        let r4 = params.w_route * d;
-        let r8 = params.w_imitation_d * (d - targets[tgt_base + k].y);
-        c3 += r3 * r3; c4 += r4 * r4; c8 += r8 * r8;
-        if (lin) {
-            sc[hb + O_L_G2 + k] = params.w_route * params.w_route + params.w_imitation_d * params.w_imitation_d;
-            sc[hb + O_L_GR + k] = params.w_route * r4 + params.w_imitation_d * r8;
-            sc[hb + O_L_DIAG + k] = 0.0;
-            sc[hb + O_L_DIAG_B + k] = 0.0;
-            sc[hb + O_L_BAND1 + k] = r3;
-            sc[hb + O_L_BAND2 + k] = 0.0;
+        backs[k] = sd < 0.0;
+        var r6 = 0.0;
+        if (backs[k]) {
+            r6 = params.w_reverse * sd;
         }
-    }
-    var total = 0.0;
-    total += 0.5 * c3; total += 0.5 * c4; total += 0.5 * c8;
-    if (write) {
-        costs[3] += 0.5 * c3; costs[4] += 0.5 * c4; costs[8] += 0.5 * c8;
-    }
-    return total;
-}
-
-
-fn load_ev(which: u32) {
-    for (var i = 0u; i < N; i++) {
-        if (which == 0u) { sc[hb + O_EV + i] = sc[hb + O_US + i]; } else if (which == 1u) { sc[hb + O_EV + i] = sc[hb + O_UD + i]; } else { sc[hb + O_EV + i] = sc[hb + O_TRIAL + i]; }
-    }
-}
-fn eval_s_of_us(lin: bool, write: bool) -> f32 { load_ev(0u); return eval_s(lin, write); }
-fn eval_d_of_ud(lin: bool, write: bool) -> f32 { load_ev(1u); return eval_d(lin, write); }
-fn eval_s_of_trial(lin: bool, write: bool) -> f32 { load_ev(2u); return eval_s(lin, write); }
-fn eval_d_of_trial(lin: bool, write: bool) -> f32 { load_ev(2u); return eval_d(lin, write); }
-
-fn assemble() {
-    let dt = params.dt;
-    var sg = 0.0;
-    var sr = 0.0;
-    for (var ii = 0u; ii < N; ii++) {
-        let i = N - 1u - ii;
-        sg += sc[hb + O_L_G2 + i];
-        sr += sc[hb + O_L_GR + i];
-        let hv = dt * dt * sg;
-        for (var j = 0u; j <= i; j++) { sc[hb + i * N + j] = hv; }
-        sc[hb + i * N + i] += sc[hb + O_L_DIAG + i];
-        sc[hb + O_BV + i] = dt * sr + sc[hb + O_L_DIAG_B + i];
-    }
-}
-
-// One banded residual row k with coefficients c (lags 0, 1, 2; `nc` of them) and value r.
-fn add_band(k: u32, c: vec3<f32>, nc: u32, r: f32) {
-    for (var lp = 0u; lp < nc; lp++) {
-        if (lp <= k) {
-            let pcol = k - lp;
-            sc[hb + O_BV + pcol] += c[lp] * r;
-            for (var lq = lp; lq < nc; lq++) {
-                if (lq <= k) {
-                    sc[hb + pcol * N + (k - lq)] += c[lp] * c[lq];
-                }
-            }
+        var rows = array<f32, 7>(
+            params.w_progress * (sd - prob.v_limit),
+            params.w_accel * acc,
+            params.w_jerk * jerk,
+            r3,
+            params.w_safety * ((1.0 - alpha) * e0.x + alpha * e1.x),
+            params.w_imitation_s * (s - targets[tgt_base + k].x),
+            r6,
+        );
+        for (var i = 0u; i < 7u; i++) {
+            c[i] += rows[i] * rows[i];
+            res[i][k] = rows[i];
         }
+        slopes[0][k] = g3;
+        slopes[1][k] = g4;
+        prev_p = s;
+        prev_v = sd;
+        prev_a = acc;
     }
-}
-
-fn linearize(is_s: bool) {
-    let dt = params.dt;
-    if (is_s) {
-        _ = eval_s_of_us(true, false);
-        assemble();
-        let a = params.w_accel / dt;
-        let c = params.w_jerk / (dt * dt);
-        for (var k = 0u; k < N; k++) {
-            add_band(k, vec3<f32>(a, -a, 0.0), 2u, sc[hb + O_L_BAND1 + k]);
-            add_band(k, vec3<f32>(c, -2.0 * c, c), 3u, sc[hb + O_L_BAND2 + k]);
-        }
-    } else {
-        _ = eval_d_of_ud(true, false);
-        assemble();
-        let la = params.w_lat_accel / dt;
-        for (var k = 0u; k < N; k++) {
-            add_band(k, vec3<f32>(la, -la, 0.0), 2u, sc[hb + O_L_BAND1 + k]);
-        }
-    }
-}
-
-// Structured control flow only (no return from inside the loops): it keeps the inlined
-// code simple for software compilers; the result equals the twin's early return.
-fn damped_solve(lambda: f32) -> bool {
-    for (var i = 0u; i < N; i++) {
-        sc[hb + i * N + i] = sc[hb + i * N + i] * (1.0 + lambda) + 1e-6;
-    }
-    var ok = true;
-    for (var k = 0u; k < N; k++) {
-        let d = sc[hb + k * N + k];
-        if (!(d > 0.0) || is_nonfinite(d)) { ok = false; }
-        if (ok) {
-            let l = sqrt(d);
-            sc[hb + k * N + k] = l;
-            for (var i = k + 1u; i < N; i++) {
-                let v = sc[hb + i * N + k] / l;
-                sc[hb + i * N + k] = v;
-                sc[hb + O_COL + i] = v;
-            }
-            for (var i = k + 1u; i < N; i++) {
-                let lik = sc[hb + O_COL + i];
-                for (var j = k + 1u; j <= i; j++) {
-                    sc[hb + i * N + j] -= lik * sc[hb + O_COL + j];
-                }
-            }
-        }
-    }
-    if (ok) {
+    if (lin) {
+        let progress = st_speed(params.w_progress);
+        let accel = st_accel(params.w_accel);
+        let jerk_st = st_jerk();
+        let reverse = st_speed(params.w_reverse);
+        let w_is = params.w_imitation_s;
         for (var i = 0u; i < N; i++) {
-            var s = sc[hb + O_BV + i];
-            for (var j = 0u; j < i; j++) { s -= sc[hb + i * N + j] * sc[hb + O_XV + j]; }
-            sc[hb + O_XV + i] = s / sc[hb + i * N + i];
+            band[i] = hconst[i];
         }
-        for (var ii = 0u; ii < N; ii++) {
-            let i = N - 1u - ii;
-            var s = sc[hb + O_XV + i];
-            for (var j = i + 1u; j < N; j++) { s -= sc[hb + j * N + i] * sc[hb + O_XV + j]; }
-            sc[hb + O_XV + i] = s / sc[hb + i * N + i];
+        for (var i = 0u; i < N; i++) {
+            var gi = slopes[0][i] * res[3][i] + slopes[1][i] * res[4][i] + w_is * res[5][i];
+            // Residual k touches p_i through stencil coefficient k - i from the end.
+            for (var k = i; k < min(N, i + 4u); k++) {
+                let m = 3u - (k - i);
+                gi += progress[m] * res[0][k] + accel[m] * res[1][k] + jerk_st[m] * res[2][k];
+                if (backs[k]) {
+                    gi += reverse[m] * res[6][k];
+                }
+            }
+            grad[i] = gi;
+            band[i][0] += slopes[0][i] * slopes[0][i] + slopes[1][i] * slopes[1][i] + w_is * w_is;
+        }
+        for (var k = 0u; k < N; k++) {
+            if (backs[k]) {
+                add_row(k, reverse);
+            }
         }
     }
-    return ok;
+    var total = 0.0;
+    for (var i = 0u; i < 7u; i++) {
+        scosts[i] = 0.5 * c[i];
+        total += scosts[i];
+    }
+    return total;
 }
 
-// One damped step of a subsystem; state = (lambda, cost, done) in and out.
-fn gn_step(is_s: bool, state: vec3<f32>) -> vec3<f32> {
-    var lambda = state.x;
-    var cost = state.y;
-    var done = state.z;
-    linearize(is_s);
-    var gmax = 0.0;
-    for (var i = 0u; i < N; i++) { gmax = max(gmax, abs(sc[hb + O_BV + i])); }
-    // Structured (no early return): see damped_solve.
-    if (gmax < params.grad_tol) {
-        done = 1.0;
-    } else {
-        let ok = damped_solve(lambda);
-        // No infinity sentinel (a constant infinity is a shader-creation error in WGSL):
-        // a failed factorisation is a rejected step through `ok`.
-        var new_cost = cost;
-        if (ok) {
-            if (is_s) {
-                for (var i = 0u; i < N; i++) { sc[hb + O_TRIAL + i] = sc[hb + O_US + i] - sc[hb + O_XV + i]; }
-                new_cost = eval_s_of_trial(false, false);
+// The d-part at `ev`: ½Σr² per block into dcosts, the total returned; with `lin`, Jᵀr into
+// grad. Mirrors refine::cpu::gauss_newton::eval_d.
+fn eval_d(lin: bool) -> f32 {
+    let dt = params.dt;
+    let lat = st_accel(params.w_lat_accel);
+    var prev_q = prob.d0;
+    var prev_v = prob.dd0;
+    var c = array<f32, 3>(0.0, 0.0, 0.0);
+    if (lin) {
+        for (var k = 0u; k < N; k++) {
+            grad[k] = 0.0;
+        }
+    }
+    for (var k = 0u; k < N; k++) {
+        let d = ev[k];
+        let dd = (d - prev_q) / dt;
+        let r0 = params.w_lat_accel * (dd - prev_v) / dt;
+        let r1 = params.w_route * d;
+        let r2 = params.w_imitation_d * (d - targets[tgt_base + k].y);
+        c[0] += r0 * r0;
+        c[1] += r1 * r1;
+        c[2] += r2 * r2;
+        if (lin) {
+            add_grad(k, lat, r0);
+            grad[k] += params.w_route * r1 + params.w_imitation_d * r2;
+        }
+        prev_q = d;
+        prev_v = dd;
+    }
+    var total = 0.0;
+    for (var i = 0u; i < 3u; i++) {
+        dcosts[i] = 0.5 * c[i];
+        total += dcosts[i];
+    }
+    return total;
+}
+
+// Banded Cholesky of fac in place; false if a pivot is not positive and finite.
+// Mirrors refine::cpu::gauss_newton::band_cholesky.
+fn band_cholesky() -> bool {
+    for (var i = 0u; i < N; i++) {
+        for (var o = 0u; o < min(4u, i + 1u); o++) {
+            let off = min(3u, i) - o;
+            let j = i - off;
+            var sum = fac[i][off];
+            var c = 0u;
+            if (i >= 3u) { c = i - 3u; }
+            for (; c < j; c++) {
+                sum -= fac[i][i - c] * fac[j][j - c];
+            }
+            if (off == 0u) {
+                if (!(sum > 0.0) || is_nonfinite(sum)) {
+                    return false;
+                }
+                fac[i][0] = sqrt(sum);
             } else {
-                for (var i = 0u; i < N; i++) { sc[hb + O_TRIAL + i] = sc[hb + O_UD + i] - sc[hb + O_XV + i]; }
-                new_cost = eval_d_of_trial(false, false);
+                fac[i][off] = sum / fac[j][0];
             }
         }
-        if (ok && new_cost < cost) {
-            let decrease = cost - new_cost;
-            if (is_s) {
-                for (var i = 0u; i < N; i++) { sc[hb + O_US + i] = sc[hb + O_TRIAL + i]; }
-            } else {
-                for (var i = 0u; i < N; i++) { sc[hb + O_UD + i] = sc[hb + O_TRIAL + i]; }
+    }
+    return true;
+}
+
+// Solves fac·facᵀ·x = step in place. Mirrors refine::cpu::gauss_newton::band_solve.
+fn band_solve() {
+    for (var i = 0u; i < N; i++) {
+        var s = step[i];
+        for (var off = 1u; off < min(4u, i + 1u); off++) {
+            s -= fac[i][off] * step[i - off];
+        }
+        step[i] = s / fac[i][0];
+    }
+    for (var k = 0u; k < N; k++) {
+        let i = N - 1u - k;
+        var s = step[i];
+        for (var off = 1u; off < min(4u, N - i); off++) {
+            s -= fac[i + off][off] * step[i + off];
+        }
+        step[i] = s / fac[i][0];
+    }
+}
+
+fn inputs_finite(b: u32) -> bool {
+    var sc_in = array<f32, 9>(prob.s0, prob.d0, prob.v0, prob.a0, prob.dd0, prob.v_limit,
+        prob.s_red, prob.ego_front_m, prob.ego_rear_m);
+    for (var i = 0u; i < 9u; i++) {
+        if (is_nonfinite(sc_in[i])) { return false; }
+    }
+    for (var i = 0u; i < 2u * N; i++) {
+        if (is_nonfinite(x_init[b * 2u * N + i])) { return false; }
+    }
+    for (var k = 0u; k < N; k++) {
+        let t = targets[tgt_base + k];
+        if (is_nonfinite(t.x) || is_nonfinite(t.y)) { return false; }
+    }
+    return true;
+}
+
+fn init(b: u32) {
+    for (var i = 0u; i < N; i++) {
+        sc[slot(S_P + i, b)] = x_init[b * 2u * N + i];
+        sc[slot(S_Q + i, b)] = x_init[b * 2u * N + N + i];
+    }
+    sc[slot(S_ITER, b)] = 0.0;
+    sc[slot(S_INIT_COST, b)] = 0.0;
+    if (prob.status != 0u || !inputs_finite(b)) {
+        sc[slot(S_ACTIVE, b)] = 0.0;
+        var code = T_NON_FINITE;
+        if (prob.status != 0u) { code = prob.status; }
+        sc[slot(S_TERM, b)] = f32(code);
+        return;
+    }
+    // d-part: linear least squares, one Newton step from the network plan.
+    for (var k = 0u; k < N; k++) {
+        ev[k] = x_init[b * 2u * N + N + k];
+    }
+    let cost_d0 = eval_d(true);
+    for (var k = 0u; k < N; k++) {
+        fac[k] = hconst[N + k];
+        fac[k][0] += 1e-6;
+        step[k] = grad[k];
+    }
+    if (band_cholesky()) {
+        band_solve();
+        var q0 = array<f32, 50>();
+        for (var k = 0u; k < N; k++) {
+            q0[k] = ev[k];
+            ev[k] = ev[k] - step[k];
+        }
+        if (eval_d(false) <= cost_d0) {
+            for (var k = 0u; k < N; k++) {
+                sc[slot(S_Q + k, b)] = ev[k];
             }
-            cost = new_cost;
-            lambda = max(lambda * params.lambda_down, params.lambda_min);
-            if (decrease <= params.cost_tol_rel * new_cost + params.cost_tol_abs) { done = 1.0; }
         } else {
-            lambda *= params.lambda_up;
-            if (lambda > params.lambda_max) { done = 1.0; }
+            for (var k = 0u; k < N; k++) {
+                ev[k] = q0[k];
+            }
         }
     }
-    return vec3<f32>(lambda, cost, done);
+    // s-part start.
+    for (var k = 0u; k < N; k++) {
+        ev[k] = x_init[b * 2u * N + k];
+    }
+    let cost = eval_s(false);
+    sc[slot(S_COST, b)] = cost;
+    sc[slot(S_COST_D, b)] = cost_d0;
+    sc[slot(S_INIT_COST, b)] = cost + cost_d0;
+    sc[slot(S_LAMBDA, b)] = params.lambda_init;
+    sc[slot(S_ACTIVE, b)] = 1.0;
+    sc[slot(S_TERM, b)] = f32(T_MAX_ITERATIONS);
 }
 
-// Phases (GnParams.phase): 0 = checks and initial cost, 1 = one iteration of both subsystems
-// (dispatched max_iterations times in the same submission), 2 = final costs and summary.
-// One iteration per dispatch rather than a loop inside one invocation: llvmpipe 15 miscompiled
-// the 50-iteration loop around this body (it left the loop after two iterations).
+fn stop(b: u32, code: u32) {
+    sc[slot(S_ACTIVE, b)] = 0.0;
+    sc[slot(S_TERM, b)] = f32(code);
+}
+
+fn iterate(b: u32) {
+    if (sc[slot(S_ACTIVE, b)] == 0.0) {
+        return;
+    }
+    sc[slot(S_ITER, b)] = sc[slot(S_ITER, b)] + 1.0;
+    let cost = sc[slot(S_COST, b)];
+    var lambda = sc[slot(S_LAMBDA, b)];
+    for (var k = 0u; k < N; k++) {
+        ev[k] = sc[slot(S_P + k, b)];
+    }
+    eval_s(true);
+    var gmax = 0.0;
+    for (var k = 0u; k < N; k++) {
+        gmax = max(gmax, abs(grad[k]));
+    }
+    if (gmax < params.grad_tol) {
+        stop(b, T_CONVERGED);
+        return;
+    }
+    for (var k = 0u; k < N; k++) {
+        fac[k] = band[k];
+        fac[k][0] = fac[k][0] * (1.0 + lambda) + 1e-6;
+        step[k] = grad[k];
+    }
+    var accepted = false;
+    if (band_cholesky()) {
+        band_solve();
+        for (var k = 0u; k < N; k++) {
+            ev[k] = ev[k] - step[k];
+        }
+        let tc = eval_s(false);
+        // `<` is false for NaN, so a non-finite trial is a rejected step.
+        if (tc < cost) {
+            let decrease = cost - tc;
+            for (var k = 0u; k < N; k++) {
+                sc[slot(S_P + k, b)] = ev[k];
+            }
+            sc[slot(S_COST, b)] = tc;
+            lambda = max(lambda * params.lambda_down, params.lambda_min);
+            accepted = true;
+            if (decrease <= params.cost_tol_rel * tc + params.cost_tol_abs) {
+                sc[slot(S_LAMBDA, b)] = lambda;
+                stop(b, T_CONVERGED);
+                return;
+            }
+        }
+    }
+    if (!accepted) {
+        lambda = lambda * params.lambda_up;
+        if (lambda > params.lambda_max) {
+            sc[slot(S_LAMBDA, b)] = lambda;
+            stop(b, T_STALLED);
+            return;
+        }
+    }
+    sc[slot(S_LAMBDA, b)] = lambda;
+}
+
+fn finish(b: u32) {
+    var out: GnSummary;
+    for (var k = 0u; k < N; k++) {
+        x_out[b * 2u * N + k] = sc[slot(S_P + k, b)];
+        x_out[b * 2u * N + N + k] = sc[slot(S_Q + k, b)];
+    }
+    out.iterations = u32(sc[slot(S_ITER, b)]);
+    out.termination = u32(sc[slot(S_TERM, b)]);
+    out.initial_cost = sc[slot(S_INIT_COST, b)];
+    if (out.termination == T_NON_FINITE || prob.status != 0u) {
+        summary[b] = out;
+        return;
+    }
+    for (var k = 0u; k < N; k++) {
+        ev[k] = sc[slot(S_P + k, b)];
+    }
+    eval_s(false);
+    for (var k = 0u; k < N; k++) {
+        ev[k] = sc[slot(S_Q + k, b)];
+    }
+    eval_d(false);
+    // Block order: progress, accel, jerk, lat_accel, route, red_light, safety, imitation_s,
+    // imitation_d, reverse.
+    out.costs[0] = scosts[0];
+    out.costs[1] = scosts[1];
+    out.costs[2] = scosts[2];
+    out.costs[3] = dcosts[0];
+    out.costs[4] = dcosts[1];
+    out.costs[5] = scosts[3];
+    out.costs[6] = scosts[4];
+    out.costs[7] = scosts[5];
+    out.costs[8] = dcosts[2];
+    out.costs[9] = scosts[6];
+    summary[b] = out;
+}
+
 @compute @workgroup_size(WG_SIZE)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let b = gid.x;
@@ -310,79 +504,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     prob = problems[b];
     tgt_base = b * N;
-    pq_base = b * params.n_frames * (params.n_stations + 1u);
-    hb = b * SCRATCH;
-    let ub = b * 2u * N;
-    let st = hb + O_STATE;
+    tab_base = b * params.n_frames * (params.n_stations + 1u);
     if (params.phase == 0u) {
-        var out: GnSummary;
-        for (var i = 0u; i < 2u * N; i++) { u_out[ub + i] = u_init[ub + i]; }
-        var finite = !(is_nonfinite(prob.s0) || is_nonfinite(prob.d0) || is_nonfinite(prob.v0) || is_nonfinite(prob.a0)
-            || is_nonfinite(prob.dd0) || is_nonfinite(prob.v_limit) || is_nonfinite(prob.s_red) || is_nonfinite(prob.ego_front_m));
-        for (var i = 0u; i < 2u * N; i++) { if (is_nonfinite(u_init[ub + i])) { finite = false; } }
-        for (var k = 0u; k < N; k++) {
-            let t = targets[tgt_base + k];
-            if (is_nonfinite(t.x) || is_nonfinite(t.y)) { finite = false; }
-        }
-        for (var f = 0u; f < params.n_frames; f++) { if (flags[b * params.n_frames + f] != 0u) { finite = false; } }
-        if (prob.status != 0u || !finite) {
-            out.termination = select(2u, prob.status, prob.status != 0u);
-            summary[b] = out;
-            sc[st + 8u] = 0.0;
-            return;
-        }
-        for (var k = 0u; k < N; k++) {
-            sc[hb + O_US + k] = u_init[ub + k];
-            sc[hb + O_UD + k] = u_init[ub + N + k];
-        }
-        let cs = eval_s_of_us(false, false);
-        let cd = eval_d_of_ud(false, false);
-        sc[st + 0u] = params.lambda_init;
-        sc[st + 1u] = cs;
-        sc[st + 2u] = 0.0;
-        sc[st + 3u] = params.lambda_init;
-        sc[st + 4u] = cd;
-        sc[st + 5u] = 0.0;
-        sc[st + 6u] = 0.0;
-        sc[st + 7u] = cs + cd;
-        sc[st + 8u] = 1.0;
-        return;
+        init(b);
+    } else if (params.phase == 1u) {
+        iterate(b);
+    } else {
+        finish(b);
     }
-    if (sc[st + 8u] == 0.0) {
-        return;
-    }
-    var st_s = vec3<f32>(sc[st + 0u], sc[st + 1u], sc[st + 2u]);
-    var st_d = vec3<f32>(sc[st + 3u], sc[st + 4u], sc[st + 5u]);
-    if (params.phase == 1u) {
-        if (st_s.z != 0.0 && st_d.z != 0.0) {
-            return;
-        }
-        sc[st + 6u] += 1.0;
-        if (st_s.z == 0.0) {
-            st_s = gn_step(true, st_s);
-            sc[st + 0u] = st_s.x;
-            sc[st + 1u] = st_s.y;
-            sc[st + 2u] = st_s.z;
-        }
-        if (st_d.z == 0.0) {
-            st_d = gn_step(false, st_d);
-            sc[st + 3u] = st_d.x;
-            sc[st + 4u] = st_d.y;
-            sc[st + 5u] = st_d.z;
-        }
-        return;
-    }
-    var out: GnSummary;
-    for (var k = 0u; k < N; k++) {
-        u_out[ub + k] = sc[hb + O_US + k];
-        u_out[ub + N + k] = sc[hb + O_UD + k];
-    }
-    for (var i = 0u; i < N_BLOCKS; i++) { costs[i] = 0.0; }
-    _ = eval_s_of_us(false, true);
-    _ = eval_d_of_ud(false, true);
-    out.costs = costs;
-    out.initial_cost = sc[st + 7u];
-    out.iterations = u32(sc[st + 6u]);
-    out.termination = select(1u, 0u, st_s.z != 0.0 && st_d.z != 0.0);
-    summary[b] = out;
 }

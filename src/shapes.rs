@@ -27,7 +27,6 @@ pub const PIXELS_PER_M: f32 = 1.6;
 pub const SDC_ROW: f32 = 96.0;
 /// Column of the SDC in the occupancy grid; y left is decreasing column (code).
 pub const SDC_COL: f32 = 64.0;
-/// f32 values of predicted occupancy per sample: `[4 classes][5 frames][128][128]`.
-pub const OCCUPANCY_LEN: usize = N_CLASSES * N_PRED_FRAMES * GRID_PIXELS;
-/// f32 values of current observed occupancy per sample: `[3 classes][128][128]`.
-pub const CURRENT_LEN: usize = N_CURRENT_CLASSES * GRID_PIXELS;
+/// u8 values of stage-2 occupancy per problem: `[6 frames][128][128]` (frame 0 observed now,
+/// 1..5 predicted), already combined over classes.
+pub const REFINE_OCCUPANCY_LEN: usize = N_FRAMES * GRID_PIXELS;

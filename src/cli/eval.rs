@@ -8,6 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use opgp::cache::CacheReader;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::eval::accumulate::{ChangedScene, EvalAccumulator};
+use opgp::eval::config::OccupancySource;
 use opgp::eval::picture::{plan_sample, plan_scene};
 use opgp::eval::run::evaluate_with_progress;
 use opgp::eval::{
@@ -79,6 +80,12 @@ pub struct EvalArgs {
     /// Fail on a corrupt TFRecord record instead of skipping and counting it.
     #[arg(long)]
     pub strict: bool,
+    /// What stage 2 refines against: `network` (the network's occupancy, post-processed as
+    /// the published code does) or `oracle` (the logged future occupancy: stage 2 with perfect
+    /// prediction, which separates its quality from the network's). Overrides the eval
+    /// config's `occupancy_source`.
+    #[arg(long, value_enum, value_name = "network|oracle")]
+    pub occupancy: Option<OccupancySource>,
     /// A TOML `EvalConfig` (protocol numbers; defaults documented in the library).
     #[arg(long, value_name = "FILE")]
     pub eval_config: Option<PathBuf>,
@@ -177,7 +184,10 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
 
 /// Runs the subcommand.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let cfg: EvalConfig = toml_or_default(args.eval_config.as_deref(), "eval config")?;
+    let mut cfg: EvalConfig = toml_or_default(args.eval_config.as_deref(), "eval config")?;
+    if let Some(source) = args.occupancy {
+        cfg.occupancy_source = source;
+    }
     let rcfg: RefinerConfig = toml_or_default(args.refiner_config.as_deref(), "refiner config")?;
     let shard =
         ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;

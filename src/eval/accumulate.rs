@@ -23,7 +23,7 @@ pub use super::exact::{
     Count, Discordance, ExactComfort, ExactPlanning, FIX, Moments, fix, fixed_mean,
 };
 use super::stage1::{Plan, Stage1Output};
-use super::stage2::{ego_size, route_polyline};
+use super::stage2::{route_polyline, sdc_size};
 use super::{EvalConfig, EvalError};
 
 /// PR-AUC and soft-IoU sums of one occupancy frame.
@@ -138,6 +138,9 @@ pub struct RefineStats {
     pub max_iterations: u64,
     /// Rejected for non-finite input (the network plan is kept as the refined plan).
     pub rejected: u64,
+    /// Stopped because the damping ran out (no descent left; best iterate kept).
+    #[serde(default)]
+    pub stalled: u64,
     /// Σ Gauss-Newton iterations.
     pub iterations: u64,
 }
@@ -271,6 +274,7 @@ impl EvalAccumulator {
             Termination::Converged => self.refine.converged += 1,
             Termination::MaxIterations => self.refine.max_iterations += 1,
             Termination::NonFiniteInput => self.refine.rejected += 1,
+            Termination::Stalled => self.refine.stalled += 1,
         }
         self.refine.iterations += u64::from(refined.iterations);
         let change = il
@@ -321,6 +325,7 @@ impl EvalAccumulator {
         self.refine.converged += o.refine.converged;
         self.refine.max_iterations += o.refine.max_iterations;
         self.refine.rejected += o.refine.rejected;
+        self.refine.stalled += o.refine.stalled;
         self.refine.iterations += o.refine.iterations;
         self.keep_most_changed = self.keep_most_changed.max(o.keep_most_changed);
         for c in &o.most_changed {
@@ -380,9 +385,7 @@ impl SceneTruth {
             EvalError::Config(format!("scene metrics on a scene without a route ({r})"))
         })?;
         let (gt, gt_valid) = ground_truth(sample);
-        let logged = ego_size(sample);
-        let size_defaulted = !logged.iter().all(|v| v.is_finite() && *v > 0.0);
-        let size = if size_defaulted { cfg.default_sdc_size_m } else { logged };
+        let (size, size_defaulted) = sdc_size(sample, cfg);
         let fb = &sample.future_boxes;
         let boxes = (0..N_STEPS.min(fb.steps))
             .map(|k| {

@@ -30,11 +30,19 @@ pub struct EvalConfig {
     pub fallback_speed_limit_factor: f32,
     /// Scenes kept where refinement moved the plan most (for `--render-worst`). Default 16.
     pub keep_most_changed: usize,
-    /// Predicted occupancy probabilities below this are set to 0 before stage 2, so that a
-    /// diffuse low-probability smear does not read as an obstacle in the Frenet corridor.
-    /// Default 0.3, the threshold the published planner applies to its cells (it then treats
-    /// cells as occupied or free; we keep the probability above the threshold). 0 disables.
+    /// Stage 2 keeps the merged vehicle + occluded probability where it is at least this.
+    /// Default 0.3 (code, OPGP-REFERENCE §6.2: `p0·(p0 > 0.3)`). 0 keeps everything.
     pub occupancy_threshold: f32,
+    /// Pedestrian and cyclist probabilities enter stage 2 multiplied by this, where the class
+    /// is present now (clamped to 1 afterwards). Default 10 (code, §6.2): their probabilities
+    /// are small, and a threshold of 0.3 would drop them all.
+    pub vru_gain: f32,
+    /// Stage-2 occupancy below this (after the gain and the clamp) is dropped. Default 0.1
+    /// (code, §6.2: `o·(o > 0.1)`).
+    pub occupancy_floor: f32,
+    /// What stage 2 refines against: the network's occupancy (default), or the logged future
+    /// (`oracle`, `opgp eval --occupancy oracle`), which measures stage 2 alone.
+    pub occupancy_source: OccupancySource,
     /// Flow-warp a network's occupancy before stage 2 ([`super::stage2::flow_warped`], the
     /// released code's test-time `flow_warp`). Default true. Table II scores the network's
     /// own output either way: the paper's Table II comes from the unwarped validation path
@@ -52,6 +60,9 @@ impl Default for EvalConfig {
             fallback_speed_limit_factor: 1.0,
             keep_most_changed: 16,
             occupancy_threshold: 0.3,
+            vru_gain: 10.0,
+            occupancy_floor: 0.1,
+            occupancy_source: OccupancySource::Network,
             flow_warp: true,
         }
     }
@@ -70,6 +81,12 @@ impl EvalConfig {
         if !(0.0..=1.0).contains(&self.occupancy_threshold) {
             return bad("occupancy_threshold must be in [0, 1]");
         }
+        if !(0.0..=1.0).contains(&self.occupancy_floor) {
+            return bad("occupancy_floor must be in [0, 1]");
+        }
+        if !(self.vru_gain.is_finite() && self.vru_gain >= 0.0) {
+            return bad("vru_gain must be finite and >= 0");
+        }
         if !(self.fallback_speed_limit_factor.is_finite()
             && self.fallback_speed_limit_factor >= 0.0)
         {
@@ -77,4 +94,16 @@ impl EvalConfig {
         }
         Ok(())
     }
+}
+
+/// What stage 2 refines against.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum OccupancySource {
+    /// The network's predicted occupancy, post-processed as the published code does.
+    #[default]
+    Network,
+    /// The logged future occupancy (every class, observed and occluded): stage 2 with perfect
+    /// prediction, which separates its quality from the network's.
+    Oracle,
 }

@@ -141,9 +141,10 @@ pub fn plan_sample(
     // A scene without a usable route has nothing to refine: draw the network plan as refined
     // and the network's own occupancy.
     let (refined, predicted) = if batch.is_empty() {
-        (top, pred.occupancy_of(0))
+        (top, pred.occupancy_of(0).to_vec())
     } else {
-        (refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top), &batch.occupancy[..])
+        let plan = refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top);
+        (plan, stage2_as_classes(batch.occupancy_of(0), pred.occupancy_len()))
     };
     Ok(plan_picture(
         scenario,
@@ -151,9 +152,21 @@ pub fn plan_sample(
         features,
         scale,
         pred.occupancy_of(0),
-        predicted,
+        &predicted,
         pred.plans_of(0),
         &top,
         &refined,
     ))
+}
+
+/// Stage 2's combined u8 occupancy `[6][H][W]` drawn in the network's `[4][5][H][W]` layout:
+/// the predicted frames as the first class (the combination has no classes left).
+fn stage2_as_classes(occupancy: &[u8], len: usize) -> Vec<f32> {
+    let frames = crate::shapes::N_PRED_FRAMES;
+    let n = len / (crate::shapes::N_CLASSES * frames);
+    let mut out = vec![0.0f32; len];
+    for (o, &v) in out[..frames * n].iter_mut().zip(&occupancy[n..]) {
+        *o = f32::from(v) / 255.0;
+    }
+    out
 }

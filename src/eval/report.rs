@@ -291,6 +291,8 @@ pub struct RefineSummary {
     pub max_iterations: u64,
     /// Rejected (non-finite input; the network plan was kept).
     pub rejected: u64,
+    /// Stopped because the damping ran out (best iterate kept).
+    pub stalled: u64,
     /// Mean Gauss-Newton iterations per scene.
     pub mean_iterations: f64,
 }
@@ -365,6 +367,7 @@ impl EvalReport {
                 converged: r.converged,
                 max_iterations: r.max_iterations,
                 rejected: r.rejected,
+                stalled: r.stalled,
                 mean_iterations: if acc.scenes == 0 {
                     0.0
                 } else {

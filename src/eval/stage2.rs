@@ -11,8 +11,9 @@ use rayon::prelude::*;
 use crate::features::Sample;
 use crate::metrics::occupancy::flow_warp_at;
 use crate::refine::{RefineBatch, RefineProblem};
-use crate::shapes::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES};
+use crate::shapes::{GRID_PIXELS, N_CLASSES, N_CURRENT_CLASSES, N_FRAMES, N_PRED_FRAMES};
 
+use super::config::OccupancySource;
 use super::stage1::{Stage1Output, current_occupancy, ego_motion};
 use super::{EvalConfig, EvalError};
 
@@ -54,10 +55,22 @@ pub fn speed_limit(sample: &Sample, speed: f32, cfg: &EvalConfig) -> f32 {
         .unwrap_or(cfg.fallback_speed_limit_factor * speed.max(0.0))
 }
 
-/// The SDC's length and width at the anchor step (agent 0), metres.
+/// The SDC's logged length and width at the anchor step (agent 0), metres (0 where missing).
 pub fn ego_size(sample: &Sample) -> [f32; 2] {
     let s = &sample.agents.size;
     [s.first().copied().unwrap_or(0.0), s.get(1).copied().unwrap_or(0.0)]
+}
+
+/// The SDC's size for stage 2 and the collision rules: its logged size, or
+/// [`EvalConfig::default_sdc_size_m`] where that is missing, zero, negative or not finite;
+/// the flag says which.
+pub fn sdc_size(sample: &Sample, cfg: &EvalConfig) -> ([f32; 2], bool) {
+    let logged = ego_size(sample);
+    if logged.iter().all(|v| v.is_finite() && *v > 0.0) {
+        (logged, false)
+    } else {
+        (cfg.default_sdc_size_m, true)
+    }
 }
 
 /// Stage 2's batch and what went into it.
@@ -88,7 +101,8 @@ pub fn refine_problem(
         accel_mps2: accel,
         speed_limit_mps: speed_limit(sample, vx, cfg),
         red_light_station_m: sample.route.red_light_s(),
-        ego_length_m: ego_size(sample)[0],
+        ego_length_m: sdc_size(sample, cfg).0[0],
+        ego_width_m: sdc_size(sample, cfg).0[1],
     })
 }
 
@@ -147,38 +161,118 @@ fn warp_where(
     out
 }
 
-/// The predicted occupancy as stage 2 sees it (`current` is the sample's
-/// [`current_occupancy`], the warp's first origin): flow-warped ([`flow_warped`]) when
-/// [`EvalConfig::flow_warp`] is set and the model predicts flow, then probabilities below
-/// [`EvalConfig::occupancy_threshold`] are zeroed, and so is every cell under the SDC's own
-/// box at the current step. A network smears some probability over the ego's own footprint;
-/// no plan can move out of an obstacle it is standing on, so left in, such mass only makes
-/// the safety cost unsatisfiable and the refiner brakes for nothing.
+/// Whether each observed class (vehicle, pedestrian, cyclist) is present now: some cell of
+/// the current observed occupancy (`current`, the SDC removed) is occupied. The published
+/// code's `type_mask`, which gates the ×10 of pedestrians and cyclists.
+pub fn classes_present(current: &[f32], n: usize) -> [bool; N_CURRENT_CLASSES] {
+    std::array::from_fn(|c| {
+        current.get(c * n..(c + 1) * n).is_some_and(|p| p.iter().any(|&v| v > 0.0))
+    })
+}
+
+/// An occupancy in [0, 1] as the refiner's u8 (NaN, which no sane network produces, reads as
+/// occupied: stage 2 stays conservative rather than driving through a broken prediction).
+fn to_u8(o: f32) -> u8 {
+    if o.is_nan() { 255 } else { (o.clamp(0.0, 1.0) * 255.0).round() as u8 }
+}
+
+/// Frame 0 of the stage-2 occupancy: 255 where any agent other than the SDC is now.
+fn current_frame(current: &[f32], n: usize, out: &mut [u8]) {
+    for (cell, o) in out[..n].iter_mut().enumerate() {
+        let any =
+            (0..N_CURRENT_CLASSES).any(|c| current.get(c * n + cell).is_some_and(|&v| v > 0.0));
+        *o = if any { 255 } else { 0 };
+    }
+}
+
+/// The network's occupancy as stage 2 sees it, `[6][H][W]` u8 (frame 0 the current observed
+/// occupancy, frames 1..5 the prediction), the published code's post-processing
+/// (OPGP-REFERENCE §6.1-6.2):
+/// 1. flow-warped ([`flow_warped`]) when [`EvalConfig::flow_warp`] is set and the model
+///    predicts flow;
+/// 2. per frame, vehicles and occluded merged, v = clamp(p_vehicle + p_occluded, 0, 1), kept
+///    where v ≥ [`EvalConfig::occupancy_threshold`]; plus [`EvalConfig::vru_gain`]·p for
+///    pedestrians and cyclists where the class is present now ([`classes_present`]); clamped
+///    to 1; values below [`EvalConfig::occupancy_floor`] dropped;
+/// 3. every cell under the SDC's own box at the current step zeroed. A network smears some
+///    probability over the ego's own footprint; no plan can move out of an obstacle it is
+///    standing on, so left in, such mass only makes the safety cost unsatisfiable.
 pub fn stage2_occupancy(
     sample: &Sample,
     pred: &[f32],
     flow: Option<&[f32]>,
     current: &[f32],
     cfg: &EvalConfig,
-) -> Vec<f32> {
+) -> Vec<u8> {
     let n = sample.history_ego.plane_len();
+    let mut out = vec![0u8; N_FRAMES * n];
+    if pred.len() != N_CLASSES * N_PRED_FRAMES * n {
+        return out;
+    }
     let t_last = sample.history_ego.planes.saturating_sub(1);
     let ego = sample.history_ego.plane_u8(t_last);
-    let thr = cfg.occupancy_threshold;
-    // Warping only lowers a value, so cells below the threshold or under the SDC stay 0 and
-    // need no warp.
-    let kept = |p: f32, cell: usize| p >= thr && ego.get(cell).is_none_or(|&e| e == 0);
+    let present = classes_present(current, n);
+    let free = |cell: usize| ego.get(cell).is_none_or(|&e| e == 0);
+    let at = |c: usize, t: usize, cell: usize| (c * N_PRED_FRAMES + t) * n + cell;
+    // Warping only lowers a value, so cells the thresholds drop anyway need no warp.
+    let wanted = |c: usize, t: usize, cell: usize| {
+        free(cell)
+            && match c {
+                0 => {
+                    (pred[at(0, t, cell)] + pred[at(3, t, cell)]).min(1.0)
+                        >= cfg.occupancy_threshold
+                }
+                _ => {
+                    present[c]
+                        && (cfg.vru_gain * pred[at(c, t, cell)]).min(1.0) >= cfg.occupancy_floor
+                }
+            }
+    };
     let warped;
-    let pred = match flow {
+    let p = match flow {
         Some(f) if cfg.flow_warp => {
-            warped = warp_where(sample, current, pred, f, |plane, cell| {
-                kept(pred[plane * n + cell], cell)
+            warped = warp_where(sample, current, pred, f, |pl, cell| {
+                wanted(pl / N_PRED_FRAMES, pl % N_PRED_FRAMES, cell)
             });
             &warped[..]
         }
         _ => pred,
     };
-    pred.iter().enumerate().map(|(i, &p)| if kept(p, i % n) { p } else { 0.0 }).collect()
+    current_frame(current, n, &mut out);
+    for t in 0..N_PRED_FRAMES {
+        let dst = &mut out[(t + 1) * n..(t + 2) * n];
+        for (cell, o) in dst.iter_mut().enumerate() {
+            if !free(cell) {
+                continue;
+            }
+            let v = (p[at(0, t, cell)] + p[at(3, t, cell)]).clamp(0.0, 1.0);
+            let mut x = if v >= cfg.occupancy_threshold { v } else { 0.0 };
+            for c in 1..3 {
+                if present[c] {
+                    x += cfg.vru_gain * p[at(c, t, cell)];
+                }
+            }
+            let x = if x.is_nan() { x } else { x.clamp(0.0, 1.0) };
+            *o = if x < cfg.occupancy_floor { 0 } else { to_u8(x) };
+        }
+    }
+    out
+}
+
+/// The logged future as stage 2's occupancy (`opgp eval --occupancy oracle`), `[6][H][W]` u8:
+/// frame 0 the current observed occupancy, frames 1..5 the ground truth the collision rule
+/// is scored against ([`super::accumulate::collision_grid`]: every class, observed and
+/// occluded, the SDC removed), 255 where occupied. It separates stage 2's quality from the
+/// network's: no warp, no threshold, nothing to predict.
+pub fn oracle_occupancy(sample: &Sample, current: &[f32]) -> Vec<u8> {
+    let n = sample.history_ego.plane_len();
+    let mut out = vec![0u8; N_FRAMES * n];
+    current_frame(current, n, &mut out);
+    let truth = super::accumulate::collision_grid(sample);
+    for (o, &v) in out[n..].iter_mut().zip(&truth) {
+        *o = if v > 0.0 { 255 } else { 0 };
+    }
+    out
 }
 
 /// Builds the refine batch of `samples` (stage-1 output `out`, already validated).
@@ -200,11 +294,13 @@ pub fn build_refine_batch(
         .map(|(b, s)| {
             refine_problem(s, out, b, cfg).map(|p| {
                 let current = current_occupancy(s);
-                (
-                    p,
-                    stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), &current, cfg),
-                    current,
-                )
+                let occupancy = match cfg.occupancy_source {
+                    OccupancySource::Network => {
+                        stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), &current, cfg)
+                    }
+                    OccupancySource::Oracle => oracle_occupancy(s, &current),
+                };
+                (p, occupancy)
             })
         })
         .collect();
@@ -213,10 +309,9 @@ pub fn build_refine_batch(
     let mut skips = Vec::new();
     for (b, r) in prepared.into_iter().enumerate() {
         match r {
-            Ok((problem, occupancy, current)) => {
+            Ok((problem, occupancy)) => {
                 batch.problems.push(problem.clone());
                 batch.occupancy.extend(occupancy);
-                batch.current_occupancy.extend(current);
                 scenes.push(Stage2Scene { sample: b, problem });
             }
             Err(reason) => skips.push((b, reason)),

@@ -1,11 +1,10 @@
-//! GPU plumbing: the shared wgpu device ([`context`]), its hand-off to burn
-//! ([`burn_interop`]), the WGSL sources ([`shaders`]), their `Pod` mirrors ([`layout`]) and the
-//! host side of each refiner kernel ([`kernels`]).
+//! GPU plumbing shared by every kernel of the crate: the one wgpu device of the process
+//! ([`context`]), its hand-off to burn ([`burn_interop`]), and buffer and pipeline helpers
+//! ([`buffers`]). The refiner's kernels live with the refiner ([`crate::refine::gpu`]); this
+//! module knows nothing about them.
 
+pub mod buffers;
 pub mod burn_interop;
 pub mod context;
-pub mod kernels;
-pub mod layout;
-pub mod shaders;
 
 pub use context::{GpuContext, GpuError, GpuOptions, GpuRunError};

@@ -12,11 +12,14 @@ use rayon::prelude::*;
 
 use crate::compute::DeviceChoice;
 use crate::gpu::GpuContext;
-use crate::gpu::kernels::{GpuInputs, RefineKernels};
-use crate::gpu::layout::{GnProblem, GnSummary};
 use crate::refine::cpu;
+use crate::refine::cpu::frenet_gather::{GatherScratch, frenet_gather_with};
+use crate::refine::cpu::gauss_newton::ConstBand;
+use crate::refine::gpu::{GpuInputs, RefineKernels};
+use crate::refine::layout::{GnProblem, GnSummary};
+use crate::refine::problem::ProblemView;
 use crate::refine::{N_BLOCKS, N_VARS, ReferenceLine, RefineError, RefinerConfig, Termination};
-use crate::shapes::{CURRENT_LEN, N_FRAMES, N_STEPS, OCCUPANCY_LEN};
+use crate::shapes::{N_FRAMES, N_STEPS, REFINE_OCCUPANCY_LEN};
 
 /// One planning problem, everything in the SDC frame at the current step (x forward, y left).
 #[derive(Clone, Debug, PartialEq)]
@@ -34,20 +37,24 @@ pub struct RefineProblem {
     pub speed_limit_mps: f32,
     /// Arc length along the route, from the ego's projection, of a red light's stop line.
     pub red_light_station_m: Option<f32>,
-    /// Ego length, metres; the front bumper is half of it ahead of the reference point.
+    /// Ego length, metres; the front bumper is half of it ahead of the reference point, the
+    /// rear bumper half of it behind.
     pub ego_length_m: f32,
+    /// Ego width, metres; the corridor spans it plus [`RefinerConfig::corridor_margin_m`] on
+    /// each side.
+    pub ego_width_m: f32,
 }
 
-/// A batch of problems with their occupancy in the network's layout.
+/// A batch of problems with their stage-2 occupancy.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RefineBatch {
     /// The problems, B of them.
     pub problems: Vec<RefineProblem>,
-    /// Predicted occupancy probabilities `[B][4 classes][5 frames][128][128]`
-    /// (vehicle, pedestrian, cyclist, occluded; t = 1..5 s).
-    pub occupancy: Vec<f32>,
-    /// Current observed occupancy `[B][3 classes][128][128]` (vehicle, pedestrian, cyclist).
-    pub current_occupancy: Vec<f32>,
+    /// Stage-2 occupancy `[B][6 frames][128][128]`, u8 (value / 255 is an occupancy in
+    /// [0, 1]): frame 0 the current observed occupancy, frames 1..5 the prediction at
+    /// t = 1..5 s, already combined over classes (the caller's choice; `opgp eval` uses the
+    /// published code's thresholds, see `eval::stage2`).
+    pub occupancy: Vec<u8>,
 }
 
 impl RefineBatch {
@@ -61,24 +68,22 @@ impl RefineBatch {
         self.problems.is_empty()
     }
 
-    /// Checks the occupancy lengths against B.
+    /// Checks the occupancy length against B.
     pub fn check_shapes(&self) -> Result<(), RefineError> {
         let b = self.problems.len();
-        if self.occupancy.len() != b * OCCUPANCY_LEN {
+        if self.occupancy.len() != b * REFINE_OCCUPANCY_LEN {
             return Err(RefineError::Shape {
                 what: "occupancy",
-                expected: b * OCCUPANCY_LEN,
+                expected: b * REFINE_OCCUPANCY_LEN,
                 got: self.occupancy.len(),
             });
         }
-        if self.current_occupancy.len() != b * CURRENT_LEN {
-            return Err(RefineError::Shape {
-                what: "current_occupancy",
-                expected: b * CURRENT_LEN,
-                got: self.current_occupancy.len(),
-            });
-        }
         Ok(())
+    }
+
+    /// Problem `b`'s occupancy, `[6][128][128]`.
+    pub fn occupancy_of(&self, b: usize) -> &[u8] {
+        &self.occupancy[b * REFINE_OCCUPANCY_LEN..(b + 1) * REFINE_OCCUPANCY_LEN]
     }
 }
 
@@ -144,24 +149,25 @@ pub struct Prepared {
     pub problem: GnProblem,
     /// (ŝ_k, d̂_k) of the network plan.
     pub targets: [[f32; 2]; N_STEPS],
-    /// Initial (ṡ, ḋ) from finite differences of the projected plan.
-    pub u_init: [f32; N_VARS],
+    /// Initial positions (p, q) = (ŝ, d̂): the projected network plan.
+    pub x_init: [f32; N_VARS],
 }
 
 /// Host preparation of one problem (shared by both paths). Non-finite values, a degenerate
-/// route or a non-positive ego length reject the problem with [`Termination::NonFiniteInput`].
+/// route or a non-positive ego size reject the problem with [`Termination::NonFiniteInput`].
 pub fn prepare(config: &RefinerConfig, p: &RefineProblem) -> Prepared {
     let rejected = Prepared {
         line: None,
         problem: GnProblem { status: Termination::NonFiniteInput.code(), ..GnProblem::default() },
         targets: [[0.0; 2]; N_STEPS],
-        u_init: [0.0; N_VARS],
+        x_init: [0.0; N_VARS],
     };
-    let scalars_ok = [p.speed_mps, p.accel_mps2, p.speed_limit_mps, p.ego_length_m]
+    let scalars_ok = [p.speed_mps, p.accel_mps2, p.speed_limit_mps, p.ego_length_m, p.ego_width_m]
         .iter()
         .all(|x| x.is_finite())
         && p.red_light_station_m.is_none_or(f32::is_finite)
         && p.ego_length_m > 0.0
+        && p.ego_width_m > 0.0
         && p.plan.iter().flatten().all(|x| x.is_finite());
     if !scalars_ok {
         return rejected;
@@ -176,13 +182,10 @@ pub fn prepare(config: &RefinerConfig, p: &RefineProblem) -> Prepared {
     };
     let (s0, d0, v0, dd0, a0) = line.ego_state(p.speed_mps, p.accel_mps2);
     let targets = line.project_plan(&p.plan);
-    let mut u_init = [0.0; N_VARS];
-    let (mut ps, mut pd) = (s0, d0);
+    let mut x_init = [0.0; N_VARS];
     for k in 0..N_STEPS {
-        u_init[k] = (targets[k][0] - ps) / config.dt_s;
-        u_init[N_STEPS + k] = (targets[k][1] - pd) / config.dt_s;
-        ps = targets[k][0];
-        pd = targets[k][1];
+        x_init[k] = targets[k][0];
+        x_init[N_STEPS + k] = targets[k][1];
     }
     let problem = GnProblem {
         s0,
@@ -193,25 +196,25 @@ pub fn prepare(config: &RefinerConfig, p: &RefineProblem) -> Prepared {
         v_limit: p.speed_limit_mps,
         s_red: p.red_light_station_m.unwrap_or(0.0),
         ego_front_m: 0.5 * p.ego_length_m,
+        ego_rear_m: 0.5 * p.ego_length_m,
+        lateral_spacing_m: config.lateral_spacing(p.ego_width_m),
         has_red: u32::from(p.red_light_station_m.is_some()),
         status: 0,
-        _pad: [0; 2],
     };
-    let all_finite = [s0, d0, v0, dd0, a0].iter().all(|x| x.is_finite())
-        && u_init.iter().all(|x| x.is_finite())
-        && targets.iter().flatten().all(|x| x.is_finite());
+    let all_finite =
+        [s0, d0, v0, dd0, a0].iter().all(|x| x.is_finite()) && x_init.iter().all(|x| x.is_finite());
     if !all_finite {
         return rejected;
     }
-    Prepared { line: Some(line), problem, targets, u_init }
+    Prepared { line: Some(line), problem, targets, x_init }
 }
 
-/// Rollout of the solved variables and Frenet → Cartesian (shared by both paths).
+/// Rollout of the solved positions and Frenet → Cartesian (shared by both paths).
 pub fn finish(
     config: &RefinerConfig,
     prep: &Prepared,
     p: &RefineProblem,
-    u: &[f32],
+    x: &[f32],
     summary: &GnSummary,
 ) -> RefinedPlan {
     let termination = Termination::from_code(summary.termination);
@@ -230,13 +233,13 @@ pub fn finish(
     };
     out.costs = summary.costs;
     out.initial_cost = summary.initial_cost;
-    let (mut s, mut d) = (prep.problem.s0, prep.problem.d0);
+    let (mut ps, mut pd) = (prep.problem.s0, prep.problem.d0);
     for k in 0..N_STEPS {
-        let (sd, dd) = (u[k], u[N_STEPS + k]);
-        s += config.dt_s * sd;
-        d += config.dt_s * dd;
+        let (s, d) = (x[k], x[N_STEPS + k]);
+        let (sd, dd) = ((s - ps) / config.dt_s, (d - pd) / config.dt_s);
         out.frenet[k] = [s, d, sd, dd];
         out.plan[k] = line.pose(s, d, sd, dd);
+        (ps, pd) = (s, d);
     }
     out
 }
@@ -263,9 +266,14 @@ impl<'g> Refiner<'g> {
         &self.config
     }
 
-    /// Which path [`Refiner::refine`] takes.
+    /// Which path [`Refiner::refine`] takes: [`DeviceChoice::Gpu`] or [`DeviceChoice::Cpu`].
     pub fn device(&self) -> DeviceChoice {
         if self.gpu.is_some() { DeviceChoice::Gpu } else { DeviceChoice::Cpu }
+    }
+
+    /// The GPU kernels, when the refiner has a GPU (tests set their chunk size).
+    pub fn kernels_mut(&mut self) -> Option<&mut RefineKernels> {
+        self.gpu.as_mut().map(|(_, k)| k)
     }
 
     /// Refines every problem of `batch`.
@@ -280,9 +288,10 @@ impl<'g> Refiner<'g> {
     fn refine_cpu(&self, batch: &RefineBatch) -> RefinedBatch {
         let t0 = Instant::now();
         let cfg = &self.config;
-        let (s_n, d_n) = (cfg.n_stations as usize, cfg.n_lateral as usize);
+        let s_n = cfg.n_stations as usize;
         let fp = cfg.frenet_params(1, 0);
         let gp = cfg.gn_params(1);
+        let cb = ConstBand::new(&gp);
         let plans: Vec<RefinedPlan> = batch
             .problems
             .par_iter()
@@ -290,37 +299,36 @@ impl<'g> Refiner<'g> {
             .map_init(
                 || {
                     (
-                        vec![0.0f32; N_FRAMES * s_n * d_n],
+                        vec![0.0f32; N_FRAMES * s_n],
                         vec![[0.0f32; 2]; N_FRAMES * (s_n + 1)],
+                        vec![0u32; N_FRAMES * (s_n + 1)],
                         Vec::with_capacity(s_n),
+                        GatherScratch::default(),
                     )
                 },
-                |(c_ogm, pq, geometry), (b, p)| {
+                |(mass, pq, next, geometry, scratch), (b, p)| {
                     let prep = prepare(cfg, p);
-                    let mut summary = [GnSummary::default()];
-                    let mut u = [0.0f32; N_VARS];
+                    let mut summary = GnSummary::default();
+                    let mut x = [0.0f32; N_VARS];
                     if let Some(line) = &prep.line {
                         geometry.clear();
                         geometry.extend(line.geometry());
-                        let occ = &batch.occupancy[b * OCCUPANCY_LEN..(b + 1) * OCCUPANCY_LEN];
-                        let cur = &batch.current_occupancy[b * CURRENT_LEN..(b + 1) * CURRENT_LEN];
-                        cpu::frenet_gather(&fp, geometry, occ, cur, c_ogm);
-                        let (mut i_safe, mut flags) = ([0u32; N_FRAMES], [0u32; N_FRAMES]);
-                        cpu::occupancy_cost(&fp, c_ogm, pq, &mut i_safe, &mut flags);
-                        cpu::gauss_newton(
-                            &gp,
-                            &[prep.problem],
-                            &prep.targets,
-                            &prep.u_init,
+                        let problems = [prep.problem];
+                        let occ = batch.occupancy_of(b);
+                        frenet_gather_with(scratch, &fp, &problems, geometry, occ, mass);
+                        cpu::occupancy_cost(&fp, mass, pq, next);
+                        let view = ProblemView {
+                            params: &gp,
+                            problem: &prep.problem,
+                            targets: &prep.targets,
                             pq,
-                            &flags,
-                            &mut u,
-                            &mut summary,
-                        );
+                            next,
+                        };
+                        summary = cpu::gauss_newton::solve(&view, &cb, &prep.x_init, &mut x);
                     } else {
-                        summary[0].termination = Termination::NonFiniteInput.code();
+                        summary.termination = Termination::NonFiniteInput.code();
                     }
-                    finish(cfg, &prep, p, &u, &summary[0])
+                    finish(cfg, &prep, p, &x, &summary)
                 },
             )
             .collect();
@@ -358,15 +366,14 @@ impl<'g> Refiner<'g> {
         }
         let problems: Vec<GnProblem> = prepared.iter().map(|p| p.problem).collect();
         let targets: Vec<[f32; 2]> = prepared.iter().flat_map(|p| p.targets).collect();
-        let u_init: Vec<f32> = prepared.iter().flat_map(|p| p.u_init).collect();
+        let x_init: Vec<f32> = prepared.iter().flat_map(|p| p.x_init).collect();
         let t1 = Instant::now();
         let inputs = GpuInputs {
             geometry: &geometry,
             occupancy: &batch.occupancy,
-            current: &batch.current_occupancy,
             problems: &problems,
             targets: &targets,
-            u_init: &u_init,
+            x_init: &x_init,
         };
         let out = kernels.run(ctx, cfg, &inputs)?;
         let t2 = Instant::now();
@@ -375,7 +382,7 @@ impl<'g> Refiner<'g> {
             .zip(&batch.problems)
             .enumerate()
             .map(|(b, (prep, p))| {
-                finish(cfg, prep, p, &out.u[b * N_VARS..(b + 1) * N_VARS], &out.summary[b])
+                finish(cfg, prep, p, &out.x[b * N_VARS..(b + 1) * N_VARS], &out.summary[b])
             })
             .collect();
         let t3 = Instant::now();

@@ -9,10 +9,16 @@
 use std::time::Instant;
 
 use crate::gpu::GpuContext;
-use crate::refine::batch::RefineTimings;
+use crate::refine::batch::{Prepared, RefineTimings, prepare};
+use crate::refine::cpu;
+use crate::refine::gpu::GpuInputs;
+use crate::refine::layout::GnProblem;
 use crate::refine::{RefineBatch, RefineError, RefineProblem, Refiner, RefinerConfig, Termination};
 use crate::rng::SplitMix64;
-use crate::shapes::{CURRENT_LEN, GRID_PIXELS, N_PRED_FRAMES, N_STEPS, OCCUPANCY_LEN};
+use crate::shapes::{
+    GRID_PIXELS, GRID_SIZE, N_FRAMES, N_PRED_FRAMES, N_STEPS, PIXELS_PER_M, REFINE_OCCUPANCY_LEN,
+    SDC_COL, SDC_ROW,
+};
 
 /// What to measure.
 #[derive(Clone, Debug, PartialEq)]
@@ -61,6 +67,8 @@ pub struct BenchReport {
     pub converged: usize,
     /// Problems that hit the limit.
     pub max_iterations: usize,
+    /// Problems whose damping ran out (no descent left).
+    pub stalled: usize,
     /// Problems rejected for non-finite input (0 for the synthetic batch).
     pub rejected: usize,
     /// Mean total cost before and after refinement.
@@ -85,29 +93,31 @@ fn arc_point(k: f32, s: f32, d: f32) -> [f32; 2] {
 }
 
 /// Sets the pixels of a box (centre at Frenet (s, d) on the arc, `len` x `wid` metres) to `p`
-/// in one 128 x 128 plane.
-fn paint_box(plane: &mut [f32], k: f32, s: f32, d: f32, len: f32, wid: f32, p: f32) {
+/// in one 128 x 128 u8 plane.
+fn paint_box(plane: &mut [u8], k: f32, s: f32, d: f32, len: f32, wid: f32, p: u8) {
     let steps_l = (len * 4.0) as i32;
     let steps_w = (wid * 4.0) as i32;
+    let size = GRID_SIZE as f32;
     for a in 0..=steps_l {
         for b in 0..=steps_w {
             let q = arc_point(k, s - 0.5 * len + a as f32 * 0.25, d - 0.5 * wid + b as f32 * 0.25);
-            let row = (96.5 - 1.6 * q[0]).floor();
-            let col = (64.5 - 1.6 * q[1]).floor();
-            if (0.0..128.0).contains(&row) && (0.0..128.0).contains(&col) {
-                plane[row as usize * 128 + col as usize] = p;
+            let row = (SDC_ROW + 0.5 - PIXELS_PER_M * q[0]).floor();
+            let col = (SDC_COL + 0.5 - PIXELS_PER_M * q[1]).floor();
+            if (0.0..size).contains(&row) && (0.0..size).contains(&col) {
+                plane[row as usize * GRID_SIZE as usize + col as usize] = p;
             }
         }
     }
 }
 
-/// A deterministic synthetic batch of `n` problems.
+/// A deterministic synthetic batch of `n` problems, with stage-2 occupancy as `opgp eval`
+/// makes it (frame 0 now, frames 1..5 predicted; a pedestrian at probability 0.7 is 1 after
+/// the ×10 of the published post-processing).
 pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
     let mut rng = SplitMix64::new(seed ^ 0x5EED_0F0B_1E55_0001);
     let mut batch = RefineBatch {
         problems: Vec::with_capacity(n),
-        occupancy: vec![0.0; n * OCCUPANCY_LEN],
-        current_occupancy: vec![0.0; n * CURRENT_LEN],
+        occupancy: vec![0; n * REFINE_OCCUPANCY_LEN],
     };
     for b in 0..n {
         let k = rng.uniform(-0.01, 0.01);
@@ -124,26 +134,27 @@ pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
             let p = arc_point(k, s, dd - d_ego);
             *row = [p[0], p[1], k * s];
         }
-        let occ = &mut batch.occupancy[b * OCCUPANCY_LEN..(b + 1) * OCCUPANCY_LEN];
-        let cur = &mut batch.current_occupancy[b * CURRENT_LEN..(b + 1) * CURRENT_LEN];
+        let occ = &mut batch.occupancy[b * REFINE_OCCUPANCY_LEN..(b + 1) * REFINE_OCCUPANCY_LEN];
+        fn frame(occ: &mut [u8], f: usize) -> &mut [u8] {
+            &mut occ[f * GRID_PIXELS..(f + 1) * GRID_PIXELS]
+        }
         if rng.chance(0.5) {
             // A vehicle ahead in the corridor, static or slower than the ego.
             let s_obs = rng.uniform(15.0, 45.0);
             let v_obs = if rng.chance(0.5) { 0.0 } else { rng.uniform(0.0, 0.6 * v) };
-            let prob = rng.uniform(0.6, 1.0);
-            paint_box(&mut cur[..GRID_PIXELS], k, s_obs, -d_ego, 4.5, 2.0, 1.0);
+            let prob = (rng.uniform(0.6, 1.0) * 255.0).round() as u8;
+            paint_box(frame(occ, 0), k, s_obs, -d_ego, 4.5, 2.0, 255);
             for f in 0..N_PRED_FRAMES {
-                let plane = &mut occ[f * GRID_PIXELS..(f + 1) * GRID_PIXELS];
-                paint_box(plane, k, s_obs + v_obs * (f + 1) as f32, -d_ego, 4.5, 2.0, prob);
+                let s_f = s_obs + v_obs * (f + 1) as f32;
+                paint_box(frame(occ, f + 1), k, s_f, -d_ego, 4.5, 2.0, prob);
             }
         }
         if rng.chance(0.2) {
             // A pedestrian crossing the route from the right.
             let s_ped = rng.uniform(20.0, 50.0);
             for f in 0..N_PRED_FRAMES {
-                let plane = &mut occ
-                    [(N_PRED_FRAMES + f) * GRID_PIXELS..(N_PRED_FRAMES + f + 1) * GRID_PIXELS];
-                paint_box(plane, k, s_ped, -4.0 + 1.2 * (f + 1) as f32 - d_ego, 0.8, 0.8, 0.7);
+                let d = -4.0 + 1.2 * (f + 1) as f32 - d_ego;
+                paint_box(frame(occ, f + 1), k, s_ped, d, 0.8, 0.8, 255);
             }
         }
         let red_light_station_m =
@@ -156,9 +167,78 @@ pub fn synthetic_batch(n: usize, seed: u64) -> RefineBatch {
             speed_limit_mps: rng.uniform(10.0, 20.0),
             red_light_station_m,
             ego_length_m: 4.8,
+            ego_width_m: 2.0,
         });
     }
     batch
+}
+
+/// Every kernel's inputs for a batch: the host preparation ([`prepare`]) and the tables the
+/// CPU twins compute from it (column masses, (P, Q), next confident station). Benches and
+/// tests feed each kernel (CPU twin or WGSL) from here.
+#[derive(Clone, Debug)]
+pub struct KernelInputs {
+    /// The batch.
+    pub batch: RefineBatch,
+    /// `[B][S]` station geometry (x, y, t_x, t_y); rejected problems get a placeholder.
+    pub geometry: Vec<[f32; 4]>,
+    /// `[B]`.
+    pub problems: Vec<GnProblem>,
+    /// `[B][50]` (ŝ, d̂).
+    pub targets: Vec<[f32; 2]>,
+    /// `[B][100]` initial positions.
+    pub x_init: Vec<f32>,
+    /// `[B][6][S]` column masses (CPU twin).
+    pub mass: Vec<f32>,
+    /// `[B][6][S+1]` (P, Q) (CPU twin).
+    pub pq: Vec<[f32; 2]>,
+    /// `[B][6][S+1]` next confident station (CPU twin).
+    pub next: Vec<u32>,
+}
+
+impl KernelInputs {
+    /// Prepares `batch` under `cfg` and runs the two table kernels' CPU twins.
+    pub fn new(cfg: &RefinerConfig, batch: RefineBatch) -> Self {
+        let n = batch.len();
+        let s_n = cfg.n_stations as usize;
+        let prepared: Vec<Prepared> = batch.problems.iter().map(|p| prepare(cfg, p)).collect();
+        let mut geometry = vec![[0.0f32, 0.0, 1.0, 0.0]; n * s_n];
+        for (g, p) in geometry.chunks_mut(s_n).zip(&prepared) {
+            if let Some(line) = &p.line {
+                for (dst, src) in g.iter_mut().zip(line.geometry()) {
+                    *dst = src;
+                }
+            }
+        }
+        let problems: Vec<GnProblem> = prepared.iter().map(|p| p.problem).collect();
+        let fp = cfg.frenet_params(n as u32, 0);
+        let mut mass = vec![0.0f32; n * N_FRAMES * s_n];
+        cpu::frenet_gather(&fp, &problems, &geometry, &batch.occupancy, &mut mass);
+        let mut pq = vec![[0.0f32; 2]; n * N_FRAMES * (s_n + 1)];
+        let mut next = vec![0u32; n * N_FRAMES * (s_n + 1)];
+        cpu::occupancy_cost(&fp, &mass, &mut pq, &mut next);
+        Self {
+            targets: prepared.iter().flat_map(|p| p.targets).collect(),
+            x_init: prepared.iter().flat_map(|p| p.x_init).collect(),
+            problems,
+            batch,
+            geometry,
+            mass,
+            pq,
+            next,
+        }
+    }
+
+    /// The inputs of the GPU pipeline.
+    pub fn gpu(&self) -> GpuInputs<'_> {
+        GpuInputs {
+            geometry: &self.geometry,
+            occupancy: &self.batch.occupancy,
+            problems: &self.problems,
+            targets: &self.targets,
+            x_init: &self.x_init,
+        }
+    }
 }
 
 /// Builds the synthetic batch, refines it once to warm up and `repeats` more times, and
@@ -190,6 +270,7 @@ pub fn bench_refine(
     let median = order[order.len() / 2];
     let secs = runs[median];
     let count = |t: Termination| last.plans.iter().filter(|p| p.termination == t).count();
+    let converged = count(Termination::Converged);
     let n = last.plans.len().max(1) as f64;
     Ok(BenchReport {
         device: if gpu.is_some() { "gpu" } else { "cpu" }.to_string(),
@@ -201,7 +282,8 @@ pub fn bench_refine(
         runs_s: runs,
         timings: splits[median],
         mean_iterations: last.plans.iter().map(|p| f64::from(p.iterations)).sum::<f64>() / n,
-        converged: count(Termination::Converged),
+        converged,
+        stalled: count(Termination::Stalled),
         max_iterations: count(Termination::MaxIterations),
         rejected: count(Termination::NonFiniteInput),
         mean_initial_cost: last.plans.iter().map(|p| f64::from(p.initial_cost)).sum::<f64>() / n,

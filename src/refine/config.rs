@@ -1,14 +1,14 @@
 //! [`RefinerConfig`]: every number of the stage-2 refiner, with its default and where it comes
 //! from (paper, released code, or this project, with the reason when we differ).
 //!
-//! The GPU kernels receive these values through [`crate::gpu::layout::FrenetParams`] and
-//! [`crate::gpu::layout::GnParams`]; [`RefinerConfig::frenet_params`] and
+//! The GPU kernels receive these values through [`crate::refine::layout::FrenetParams`] and
+//! [`crate::refine::layout::GnParams`]; [`RefinerConfig::frenet_params`] and
 //! [`RefinerConfig::gn_params`] are the only places that copy them over.
 
 use serde::{Deserialize, Serialize};
 
-use crate::gpu::layout::{FrenetParams, GnParams};
 use crate::refine::RefineError;
+use crate::refine::layout::{FrenetParams, GnParams};
 use crate::shapes::{GRID_SIZE, N_FRAMES, N_PRED_FRAMES, N_STEPS, PIXELS_PER_M, SDC_COL, SDC_ROW};
 
 /// Configuration of the occupancy-guided Frenet refiner (TOML/JSON via serde; missing fields
@@ -21,21 +21,21 @@ pub struct RefinerConfig {
     pub n_stations: u32,
     /// Station spacing in metres. Default 0.1 (paper and code: cubic spline sampled every 0.1 m).
     pub station_spacing_m: f32,
-    /// Lateral cells of the Frenet grid, D. Default 20 (paper; the code uses 60).
+    /// Lateral cells of the Frenet corridor, D. Default 20 (paper; the code uses 60).
     pub n_lateral: u32,
-    /// Lateral cell spacing in metres. Default 0.1 (DESIGN.md), so the 20 cells span ±0.95 m:
-    /// the corridor swept by the ego body. The code uses 60 cells at 0.3125 m (±9.2 m).
-    pub lateral_spacing_m: f32,
-    /// Class weights λ_u for (vehicle, pedestrian, cyclist, occluded) in
-    /// c_ogm = Σ_u λ_u Ô^u. Default (1, 3, 3, 1). The code weights pedestrians and cyclists by 10
-    /// and then clamps the sum to 1, i.e. any vulnerable-road-user probability above 0.1 counts
-    /// as fully occupied; without the clamp (DESIGN.md) a factor 3 keeps the same ordering while
-    /// leaving the mass proportional to probability. The current observed frame has no occluded
-    /// class, so λ_3 applies to predicted frames only.
-    pub class_weights: [f32; 4],
-    /// ε: s_safe is the first station whose column mass C(i) exceeds it. Default 1.0. One
-    /// 0.625 m pixel spans about six 0.1 m lateral cells, so this is one pixel at probability
-    /// ≈ 0.17, or a sixth of the corridor at probability 1. (The code thresholds cells at 0.3.)
+    /// Half-width of the corridor beyond half the ego's width, metres: the D cells span the
+    /// ego's width plus twice this. Default 0.25, so the corridor is the collision box of the
+    /// published metric (SDC width + 0.5 m; ±1.42 m for the Waymo SDC's 2.33 m). Measured with
+    /// logged (oracle) occupancy on 1,000 held-out scenes: ±0.95 m and ±1.4 m both gave
+    /// 4.4-4.5 % collisions, while the published code's ±3.1 m (at D = 20) doubled them to
+    /// 15.6 %: it reaches into the neighbouring lanes (3.6 m wide), so passing traffic reads
+    /// as an obstacle.
+    pub corridor_margin_m: f32,
+    /// ε: a station is confident, and can start the safety cost, when its column mass C(i)
+    /// (the sum of the corridor's D cells, each an occupancy in [0, 1]) exceeds it. Default
+    /// 1.0: a 0.625 m pixel spans about four 0.15 m cells, so this is one pixel at
+    /// probability ≈ 0.25, or a fifth of the corridor fully occupied. (The code thresholds
+    /// cells at 0.3.)
     pub epsilon: f32,
     /// Gap the ego front keeps to the first occupied station, metres. Default 1.0 (ours: the
     /// paper has none; the code uses a 5 m radius around the ego centre).
@@ -47,6 +47,10 @@ pub struct RefinerConfig {
     /// Gap the ego front keeps to a red light's stop line, metres. Default 1.0 (the code stops
     /// the ego *centre* 3 m before the line, which leaves the bumper ≈ 0.6 m past it).
     pub red_light_margin_m: f32,
+    /// Extra distance added to the red-light margin inside the cost, metres. Default 0.3, as
+    /// `safety_slack_m`: the hinge is soft, so it starts this much earlier for the promised
+    /// gap (`red_light_margin_m`) to hold against the pull of imitation and progress.
+    pub red_light_slack_m: f32,
     /// Time between occupancy frames, seconds. Default 1.0 (paper: frames at t = 0..5 s).
     pub frame_dt_s: f32,
     /// Plan step, seconds. Default 0.1 (paper).
@@ -88,7 +92,8 @@ pub struct RefinerConfig {
     pub lambda_down: f32,
     /// Lower bound of λ. Default 1e-7.
     pub lambda_min: f32,
-    /// λ above this ends the subsystem as converged (no descent left at f32 precision). Default 1e8.
+    /// λ above this ends the solve as [`crate::refine::Termination::Stalled`]: no descent left
+    /// at f32 precision; the best iterate is returned. Default 1e8.
     pub lambda_max: f32,
     /// Relative cost decrease below which an accepted step counts as converged. Default 1e-5
     /// (the code uses an absolute error tolerance of 1e-2 on ½‖r‖²).
@@ -105,12 +110,12 @@ impl Default for RefinerConfig {
             n_stations: 1000,
             station_spacing_m: 0.1,
             n_lateral: 20,
-            lateral_spacing_m: 0.1,
-            class_weights: [1.0, 3.0, 3.0, 1.0],
+            corridor_margin_m: 0.25,
             epsilon: 1.0,
             safety_margin_m: 1.0,
             safety_slack_m: 0.3,
             red_light_margin_m: 1.0,
+            red_light_slack_m: 0.3,
             frame_dt_s: 1.0,
             dt_s: 0.1,
             w_progress: 0.1,
@@ -153,7 +158,6 @@ impl RefinerConfig {
         }
         let positive = [
             ("station_spacing_m", self.station_spacing_m),
-            ("lateral_spacing_m", self.lateral_spacing_m),
             ("frame_dt_s", self.frame_dt_s),
             ("dt_s", self.dt_s),
             ("lambda_init", self.lambda_init),
@@ -167,9 +171,11 @@ impl RefinerConfig {
         }
         let non_negative = [
             ("epsilon", self.epsilon),
+            ("corridor_margin_m", self.corridor_margin_m),
             ("safety_margin_m", self.safety_margin_m),
             ("safety_slack_m", self.safety_slack_m),
             ("red_light_margin_m", self.red_light_margin_m),
+            ("red_light_slack_m", self.red_light_slack_m),
             ("w_progress", self.w_progress),
             ("w_accel", self.w_accel),
             ("w_jerk", self.w_jerk),
@@ -188,9 +194,6 @@ impl RefinerConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, "must be finite and >= 0");
             }
-        }
-        if self.class_weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
-            return bad("class_weights", "must be finite and >= 0");
         }
         if !(self.lambda_up > 1.0 && self.lambda_up.is_finite()) {
             return bad("lambda_up", "must be > 1");
@@ -216,15 +219,20 @@ impl RefinerConfig {
             n_stations: self.n_stations,
             n_lateral: self.n_lateral,
             station_spacing_m: self.station_spacing_m,
-            lateral_spacing_m: self.lateral_spacing_m,
             grid_size: GRID_SIZE,
             n_frames: N_FRAMES as u32,
             pixels_per_m: PIXELS_PER_M,
             sdc_row: SDC_ROW,
             sdc_col: SDC_COL,
             epsilon: self.epsilon,
-            class_weights: self.class_weights,
+            _pad: 0,
         }
+    }
+
+    /// Spacing of the corridor's lateral cells for an ego of `width` metres: D cells over the
+    /// width plus twice [`Self::corridor_margin_m`].
+    pub fn lateral_spacing(&self, width: f32) -> f32 {
+        (width + 2.0 * self.corridor_margin_m) / (self.n_lateral.max(2) - 1) as f32
     }
 
     /// Parameters of `gauss_newton` for `n_problems` problems, at most `max_iterations`.
@@ -248,7 +256,7 @@ impl RefinerConfig {
             w_imitation_s: self.w_imitation_s,
             w_imitation_d: self.w_imitation_d,
             w_reverse: self.w_reverse,
-            red_light_margin_m: self.red_light_margin_m,
+            red_light_offset_m: self.red_light_margin_m + self.red_light_slack_m,
             lambda_init: self.lambda_init,
             lambda_up: self.lambda_up,
             lambda_down: self.lambda_down,

@@ -26,9 +26,14 @@ pub struct ReferenceLine {
     pub points: Vec<[f32; 2]>,
     /// Unit tangents t_i.
     pub tangents: Vec<[f32; 2]>,
-    /// Signed curvature κ_i (1/m, left turn positive).
-    pub curvature: Vec<f32>,
 }
+
+/// Half-window of the local search of [`ReferenceLine::project_plan`] around where a plan
+/// step's length would put it, stations (1.2 m).
+pub const LOCAL_WINDOW: usize = 12;
+
+/// Half-window of [`ReferenceLine::curvature`], stations.
+pub const CURV_WINDOW: usize = 5;
 
 /// A point in Frenet coordinates.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -79,45 +84,51 @@ impl ReferenceLine {
             cum.push(cum[cum.len() - 1] + f64::from(dot(v, v)).sqrt());
         }
         let s_origin = project_polyline(&pts, &cum, origin);
-        let eval = |arc: f64| -> [f32; 2] {
-            // Segment containing `arc` (binary search), the end segments extended straight.
-            let k = cum.partition_point(|&c| c <= arc);
-            let seg = k.saturating_sub(1).min(pts.len() - 2);
-            let len = cum[seg + 1] - cum[seg];
-            let t = (arc - cum[seg]) / len;
-            let a = pts[seg];
-            let b = pts[seg + 1];
+        // Stations, and the points half a station either side for the tangents, are at
+        // increasing arc lengths: one cursor per sequence walks the segments (the end segments
+        // extended straight), O(stations + points) instead of a search per point.
+        let eval = |arc: f64, seg: &mut usize| -> [f32; 2] {
+            while *seg + 2 < pts.len() && cum[*seg + 1] <= arc {
+                *seg += 1;
+            }
+            let k = *seg;
+            let t = (arc - cum[k]) / (cum[k + 1] - cum[k]);
+            let (a, b) = (pts[k], pts[k + 1]);
             [
                 (f64::from(a[0]) + t * f64::from(b[0] - a[0])) as f32,
                 (f64::from(a[1]) + t * f64::from(b[1] - a[1])) as f32,
             ]
         };
-        let points: Vec<[f32; 2]> =
-            (0..n_stations).map(|i| eval(s_origin + i as f64 * f64::from(ds))).collect();
-        // Tangents by central differences of the resampled points (one-sided at the ends),
-        // evaluated half a station either side so the ends are not special.
         let h = f64::from(ds) * 0.5;
-        let tangents: Vec<[f32; 2]> = (0..n_stations)
-            .map(|i| {
-                let arc = s_origin + i as f64 * f64::from(ds);
-                let v = sub(eval(arc + h), eval(arc - h));
-                let n = dot(v, v).sqrt();
-                if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] }
-            })
-            .collect();
-        let heading: Vec<f32> = tangents.iter().map(|t| t[1].atan2(t[0])).collect();
-        // Curvature from the heading change over ±CURV_WINDOW stations (±0.5 m): a polyline
-        // coarser than Δs has piecewise-constant tangents, and a one-station difference
-        // would see its vertices as spikes.
-        const CURV_WINDOW: usize = 5;
-        let curvature: Vec<f32> = (0..n_stations)
-            .map(|i| {
-                let a = i.saturating_sub(CURV_WINDOW);
-                let b = (i + CURV_WINDOW).min(n_stations - 1);
-                wrap_angle(heading[b] - heading[a]) / ((b - a) as f32 * ds)
-            })
-            .collect();
-        Ok(Self { ds, points, tangents, curvature })
+        let (mut c_mid, mut c_lo, mut c_hi) = (0, 0, 0);
+        let mut points = Vec::with_capacity(n_stations);
+        let mut tangents = Vec::with_capacity(n_stations);
+        for i in 0..n_stations {
+            let arc = s_origin + i as f64 * f64::from(ds);
+            points.push(eval(arc, &mut c_mid));
+            // Tangents by central differences of the resampled line half a station either side,
+            // so the ends are not special.
+            let v = sub(eval(arc + h, &mut c_hi), eval(arc - h, &mut c_lo));
+            let n = dot(v, v).sqrt();
+            tangents.push(if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] });
+        }
+        Ok(Self { ds, points, tangents })
+    }
+
+    /// Signed curvature κ at station `i` (1/m, left turn positive), from the heading change
+    /// over ±[`CURV_WINDOW`] stations (±0.5 m): a polyline coarser than Δs has
+    /// piecewise-constant tangents, and a one-station difference would see its vertices as
+    /// spikes. Computed on demand: only the poses of the 50 plan steps need it.
+    pub fn curvature(&self, i: usize) -> f32 {
+        let n = self.len();
+        let a = i.saturating_sub(CURV_WINDOW).min(n - 1);
+        let b = (i + CURV_WINDOW).min(n - 1);
+        if a == b {
+            return 0.0;
+        }
+        let (ta, tb) = (self.tangents[a], self.tangents[b]);
+        let turn = (ta[0] * tb[1] - ta[1] * tb[0]).atan2(dot(ta, tb));
+        turn / ((b - a) as f32 * self.ds)
     }
 
     /// Stations S.
@@ -153,7 +164,8 @@ impl ReferenceLine {
         let (t0, t1) = (self.tangents[i], self.tangents[i + 1]);
         let t = [t0[0] + fc * (t1[0] - t0[0]), t0[1] + fc * (t1[1] - t0[1])];
         let n = dot(t, t).sqrt().max(1e-12);
-        let k = self.curvature[i] + fc * (self.curvature[i + 1] - self.curvature[i]);
+        let (k0, k1) = (self.curvature(i), self.curvature(i + 1));
+        let k = k0 + fc * (k1 - k0);
         (p, [t[0] / n, t[1] / n], k)
     }
 
@@ -181,8 +193,13 @@ impl ReferenceLine {
 
     /// Nearest point over segments lo..hi (segment i joins stations i and i + 1).
     fn project_range(&self, p: [f32; 2], lo: usize, hi: usize) -> FrenetPoint {
+        self.project_range_seg(p, lo, hi).0
+    }
+
+    /// [`Self::project_range`] and the segment of the nearest point.
+    fn project_range_seg(&self, p: [f32; 2], lo: usize, hi: usize) -> (FrenetPoint, usize) {
         let n = self.len();
-        let mut best = (f32::INFINITY, 0.0f32, 0.0f32);
+        let mut best = (f32::INFINITY, 0.0f32, 0.0f32, lo);
         for i in lo..hi.min(n - 1) {
             let a = self.points[i];
             let v = sub(self.points[i + 1], a);
@@ -201,10 +218,10 @@ impl ReferenceLine {
             if dist2 < best.0 {
                 let cross = v[0] * w[1] - v[1] * w[0];
                 let d = dist2.sqrt().copysign(cross);
-                best = (dist2, (i as f32 + t) * self.ds, d);
+                best = (dist2, (i as f32 + t) * self.ds, d, i);
             }
         }
-        FrenetPoint { s: best.1, d: best.2 }
+        (FrenetPoint { s: best.1, d: best.2 }, best.3)
     }
 
     /// Frenet → Cartesian position r(s) + d·n(s).
@@ -236,11 +253,32 @@ impl ReferenceLine {
         (fp.s, fp.d, speed * rel.cos() * scale, speed * rel.sin(), accel * rel.cos() * scale)
     }
 
-    /// Projects the 50 plan points; returns (ŝ_k, d̂_k).
+    /// Projects the 50 plan points; returns (ŝ_k, d̂_k). Consecutive plan points are close
+    /// along the route, so each point is first searched within ±[`LOCAL_WINDOW`] stations of
+    /// where the previous projection plus the step's length puts it (never starting past the
+    /// previous projection); only when the nearest segment lies at the window's edge (the
+    /// point may be nearer elsewhere) does the global search of [`Self::project`] run.
     pub fn project_plan(&self, plan: &[[f32; 3]; N_STEPS]) -> [[f32; 2]; N_STEPS] {
         let mut out = [[0.0; 2]; N_STEPS];
+        let mut hint: Option<usize> = None;
+        let mut prev = [0.0f32, 0.0];
         for (o, p) in out.iter_mut().zip(plan) {
-            let fp = self.project([p[0], p[1]]);
+            let q = [p[0], p[1]];
+            let local = hint.and_then(|h| {
+                // Centred where the step's length along the route would put it.
+                let step = sub(q, prev);
+                let guess = h + (dot(step, step).sqrt() / self.ds) as usize;
+                let lo = guess.saturating_sub(LOCAL_WINDOW).min(h);
+                let hi = (guess + LOCAL_WINDOW).min(self.len() - 1);
+                let (fp, seg) = self.project_range_seg(q, lo, hi);
+                (seg > lo && seg + 1 < hi).then_some((fp, seg))
+            });
+            let (fp, seg) = local.unwrap_or_else(|| {
+                let fp = self.project(q);
+                (fp, (fp.s / self.ds).floor().clamp(0.0, (self.len() - 1) as f32) as usize)
+            });
+            hint = Some(seg);
+            prev = q;
             *o = [fp.s, fp.d];
         }
         out

@@ -1,12 +1,14 @@
 //! Stage 2 of OPGP: the occupancy-guided Frenet refiner.
 //!
-//! The network's top plan is projected onto the reference route ([`frenet`]); the predicted
-//! occupancy is resampled onto a Frenet grid along the route (`frenet_gather`), reduced to
-//! per-station prefix sums (`occupancy_cost`), and a damped Gauss-Newton optimisation of the
-//! progress, comfort, route, red-light, occupancy-safety and imitation costs refines the plan
-//! (`gauss_newton`). The math is in [`problem`]; each of the three steps exists twice, as a
-//! WGSL kernel (`shaders/*.wgsl`, driven from [`crate::gpu::kernels`]) and as its CPU twin of
-//! the same name in [`cpu`]. [`Refiner`] picks the GPU when it is given a
+//! The network's top plan is projected onto the reference route ([`frenet`]); the stage-2
+//! occupancy (u8, already combined over classes) is reduced to the column masses of a
+//! corridor as wide as the ego along the route (`frenet_gather`), then to prefix sums and the
+//! next confident station per frame (`occupancy_cost`), and a damped Gauss-Newton
+//! optimisation in positions of the progress, comfort, route, red-light, occupancy-safety and
+//! imitation costs refines the plan (`gauss_newton`, banded normal equations). The math is in
+//! [`problem`]; each of the three steps exists twice, as a WGSL kernel (`shaders/*.wgsl`,
+//! driven from [`gpu`]) and as its CPU twin of the same name in [`cpu`], both reading the
+//! `Pod` structs of [`layout`]. [`Refiner`] picks the GPU when it is given a
 //! [`crate::gpu::GpuContext`] and the CPU twins (rayon over problems) otherwise.
 
 pub mod batch;
@@ -14,6 +16,8 @@ pub mod bench;
 pub mod config;
 pub mod cpu;
 pub mod frenet;
+pub mod gpu;
+pub mod layout;
 pub mod problem;
 
 pub use batch::{RefineBatch, RefineProblem, RefineTimings, RefinedBatch, RefinedPlan, Refiner};
@@ -27,7 +31,7 @@ pub const N_VARS: usize = 2 * N_STEPS;
 /// Residual blocks.
 pub const N_BLOCKS: usize = 10;
 
-/// The residual blocks, in the order of [`crate::gpu::layout::GnSummary::costs`].
+/// The residual blocks, in the order of [`layout::GnSummary::costs`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[repr(u8)]
 pub enum Block {
@@ -103,23 +107,28 @@ impl Block {
 /// Why the optimisation of one problem stopped. The codes are shared with the WGSL kernel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Termination {
-    /// Both subsystems met a tolerance before the iteration limit.
+    /// A convergence test held (‖Jᵀr‖∞ below `grad_tol`, or an accepted step lowered the
+    /// cost by less than the tolerances) before the iteration limit.
     Converged,
     /// The iteration limit was reached; the best (= last accepted) iterate is returned.
     MaxIterations,
-    /// An input (plan, state, route, or occupancy inside the Frenet corridor) was not finite,
-    /// or the route had fewer than two distinct points; the problem was not solved and the
-    /// network plan is returned (non-finite values replaced by 0).
+    /// An input (plan, state or route) was not finite, or the route had fewer than two
+    /// distinct points; the problem was not solved and the network plan is returned
+    /// (non-finite values replaced by 0).
     NonFiniteInput,
+    /// Steps kept being rejected until the damping exceeded `lambda_max`: no descent was left
+    /// at f32 precision. The best iterate is returned, but it is not a converged one.
+    Stalled,
 }
 
 impl Termination {
-    /// The code used in [`crate::gpu::layout::GnSummary::termination`].
+    /// The code used in [`layout::GnSummary::termination`].
     pub fn code(self) -> u32 {
         match self {
             Termination::Converged => 0,
             Termination::MaxIterations => 1,
             Termination::NonFiniteInput => 2,
+            Termination::Stalled => 3,
         }
     }
 
@@ -129,6 +138,7 @@ impl Termination {
         match code {
             0 => Termination::Converged,
             1 => Termination::MaxIterations,
+            3 => Termination::Stalled,
             _ => Termination::NonFiniteInput,
         }
     }
@@ -155,7 +165,20 @@ pub enum RefineError {
         /// Actual length.
         got: usize,
     },
+    /// A dispatch would exceed the device's workgroup limit per dimension (checked in every
+    /// build, not only with debug assertions).
+    #[error(
+        "refiner gpu: {what} needs {groups} workgroups in one dimension, the device allows {limit}"
+    )]
+    DispatchTooLarge {
+        /// Which kernel.
+        what: &'static str,
+        /// Workgroups asked for.
+        groups: u64,
+        /// The limit.
+        limit: u32,
+    },
     /// The GPU path failed (validation error, lost device, failed readback).
     #[error("refiner on the gpu")]
-    Gpu(#[source] crate::gpu::GpuRunError),
+    Gpu(#[from] crate::gpu::GpuRunError),
 }

@@ -1,10 +1,12 @@
 //! Refiner fixtures shared by the CPU refiner tests and the GPU kernel tests.
 
 use opgp::refine::{RefineBatch, RefineProblem};
-use opgp::shapes::{CURRENT_LEN, N_STEPS, OCCUPANCY_LEN};
+use opgp::shapes::{
+    GRID_PIXELS, GRID_SIZE, N_FRAMES, N_STEPS, PIXELS_PER_M, REFINE_OCCUPANCY_LEN, SDC_COL, SDC_ROW,
+};
 
 /// A straight route along +x, a plan at constant speed `v` (no acceleration), limit 12 m/s,
-/// no red light, a 4.8 m SDC.
+/// no red light, a 4.8 m x 2.0 m SDC.
 pub fn straight_scene(v: f32) -> RefineProblem {
     let mut plan = [[0.0f32; 3]; N_STEPS];
     for (k, p) in plan.iter_mut().enumerate() {
@@ -18,17 +20,51 @@ pub fn straight_scene(v: f32) -> RefineProblem {
         speed_limit_mps: 12.0,
         red_light_station_m: None,
         ego_length_m: 4.8,
+        ego_width_m: 2.0,
     }
 }
 
 /// An empty-occupancy batch of `problems`.
 pub fn batch_of(problems: Vec<RefineProblem>) -> RefineBatch {
     let n = problems.len();
-    RefineBatch {
-        problems,
-        occupancy: vec![0.0; n * OCCUPANCY_LEN],
-        current_occupancy: vec![0.0; n * CURRENT_LEN],
+    RefineBatch { problems, occupancy: vec![0; n * REFINE_OCCUPANCY_LEN] }
+}
+
+/// The pixel (row, column) of an ego-frame point, the refiner's own rounding.
+pub fn pixel(x: f32, y: f32) -> (usize, usize) {
+    (
+        (SDC_ROW + 0.5 - PIXELS_PER_M * x).floor() as usize,
+        (SDC_COL + 0.5 - PIXELS_PER_M * y).floor() as usize,
+    )
+}
+
+/// Sets to `value` the pixels of problem `b` whose centres lie in x ∈ [x0, x1], |y| ≤ half_w in
+/// `frames` (0 is now, 1..5 the prediction at t = 1..5 s). Returns the near edge in metres of
+/// the painted pixels (pixel row r covers x in ((row_sdc + ½ − r − 1)/ppm, (row_sdc + ½ − r)/ppm]).
+pub fn paint(
+    batch: &mut RefineBatch,
+    b: usize,
+    frames: std::ops::Range<usize>,
+    x0: f32,
+    x1: f32,
+    half_w: f32,
+    value: u8,
+) -> f32 {
+    let (r_far, _) = pixel(x1, 0.0);
+    let (r_near, _) = pixel(x0, 0.0);
+    let (_, c_l) = pixel(0.0, half_w);
+    let (_, c_r) = pixel(0.0, -half_w);
+    let size = GRID_SIZE as usize;
+    let occ = &mut batch.occupancy[b * REFINE_OCCUPANCY_LEN..(b + 1) * REFINE_OCCUPANCY_LEN];
+    for f in frames {
+        assert!(f < N_FRAMES);
+        for r in r_far..=r_near.min(size - 1) {
+            for c in c_l..=c_r.min(size - 1) {
+                occ[f * GRID_PIXELS + r * size + c] = value;
+            }
+        }
     }
+    (SDC_ROW + 0.5 - r_near as f32 - 1.0) / PIXELS_PER_M
 }
 
 /// Indices of [`edge_case_batch`]'s problems.
@@ -43,8 +79,8 @@ pub mod edge {
     pub const BLOCKED: usize = 3;
     /// A NaN in the plan: rejected.
     pub const NAN_PLAN: usize = 4;
-    /// A NaN occupancy pixel inside the corridor: rejected.
-    pub const NAN_OCCUPANCY: usize = 5;
+    /// A zero-width SDC: rejected (no corridor).
+    pub const ZERO_WIDTH: usize = 5;
     /// Problems in the batch.
     pub const COUNT: usize = 6;
 }
@@ -59,12 +95,10 @@ pub fn edge_case_batch() -> RefineBatch {
     short.route = vec![[-2.0, 0.0], [20.0, 0.0]];
     let mut nan = straight_scene(3.0);
     nan.plan[3][1] = f32::NAN;
-    let mut batch =
-        batch_of(vec![still, red0, short, straight_scene(0.0), nan, straight_scene(8.0)]);
+    let mut thin = straight_scene(6.0);
+    thin.ego_width_m = 0.0;
+    let mut batch = batch_of(vec![still, red0, short, straight_scene(0.0), nan, thin]);
     let b = edge::BLOCKED;
-    batch.occupancy[b * OCCUPANCY_LEN..(b + 1) * OCCUPANCY_LEN].fill(1.0);
-    batch.current_occupancy[b * CURRENT_LEN..(b + 1) * CURRENT_LEN].fill(1.0);
-    // Vehicle class, frame t = 1 s, 5 m ahead of the SDC (row 88, column 64).
-    batch.occupancy[edge::NAN_OCCUPANCY * OCCUPANCY_LEN + 128 * 88 + 64] = f32::NAN;
+    batch.occupancy[b * REFINE_OCCUPANCY_LEN..(b + 1) * REFINE_OCCUPANCY_LEN].fill(255);
     batch
 }

@@ -448,12 +448,34 @@ fn flow_warp_multiplies_by_the_traced_origin() {
     }
     assert!(shifted > 10);
     assert!(warped[15 * n..].iter().all(|&p| p == 0.5), "occluded untouched");
-    // Stage 2 sees the warped grid (threshold 0 keeps every value), unless switched off or
-    // the model has no flow; the ego's own cells are cleared either way.
-    let cfg = EvalConfig { occupancy_threshold: 0.0, ..EvalConfig::default() };
+    // Stage 2's grid, from the definition: frame 0 is 255 wherever an agent is now; frames
+    // 1..5 combine v = clamp(vehicle + occluded) kept at or above the threshold, plus the gain
+    // times pedestrians and cyclists where present now, clamped, floored, ego cells cleared.
     let ego = s.history_ego.plane_u8(s.history_ego.planes - 1);
-    let masked = |v: &[f32]| -> Vec<f32> {
-        v.iter().enumerate().map(|(i, &p)| if ego[i % n] != 0 { 0.0 } else { p }).collect()
+    let present: Vec<bool> =
+        (0..3).map(|c| current[c * n..(c + 1) * n].iter().any(|&v| v > 0.0)).collect();
+    let combine = |p: &[f32], cfg: &EvalConfig| -> Vec<u8> {
+        let mut out = vec![0u8; 6 * n];
+        for cell in 0..n {
+            out[cell] = if (0..3).any(|c| current[c * n + cell] > 0.0) { 255 } else { 0 };
+            for t in 0..5 {
+                if ego[cell] != 0 {
+                    continue;
+                }
+                let at = |c: usize| p[(c * 5 + t) * n + cell];
+                let v = (at(0) + at(3)).min(1.0);
+                let mut x = if v >= cfg.occupancy_threshold { v } else { 0.0 };
+                for c in 1..3 {
+                    if present[c] {
+                        x += cfg.vru_gain * at(c);
+                    }
+                }
+                let x = x.min(1.0);
+                out[(t + 1) * n + cell] =
+                    if x < cfg.occupancy_floor { 0 } else { (x * 255.0).round() as u8 };
+            }
+        }
+        out
     };
     let plain =
         Stage1Output::from_flat(1, h, w, occ.clone(), &[0.0; 150], vec![1.0]).expect("output");
@@ -462,14 +484,24 @@ fn flow_warp_multiplies_by_the_traced_origin() {
     let batch = |out: &Stage1Output, cfg: &EvalConfig| {
         build_refine_batch(samples, out, cfg).expect("batch").batch.occupancy
     };
-    assert_eq!(batch(&with_flow, &cfg), masked(&warped));
-    assert_eq!(batch(&with_flow, &EvalConfig { flow_warp: false, ..cfg.clone() }), masked(&occ));
-    assert_eq!(batch(&plain, &cfg), masked(&occ));
-    // With the default threshold: the warped values at or above 0.3, the rest 0.
-    let thresholded: Vec<f32> =
-        masked(&warped).into_iter().map(|p| if p >= 0.3 { p } else { 0.0 }).collect();
-    assert!(thresholded.iter().any(|&p| p > 0.0) && thresholded.contains(&0.0));
-    assert_eq!(batch(&with_flow, &EvalConfig::default()), thresholded);
+    // Every value kept (threshold and floor 0, gain 1): the warped classes summed and clamped;
+    // unwarped where the warp is off or the model has no flow.
+    let keep_all = EvalConfig {
+        occupancy_threshold: 0.0,
+        occupancy_floor: 0.0,
+        vru_gain: 1.0,
+        ..EvalConfig::default()
+    };
+    assert_eq!(batch(&with_flow, &keep_all), combine(&warped, &keep_all));
+    let no_warp = EvalConfig { flow_warp: false, ..keep_all.clone() };
+    assert_eq!(batch(&with_flow, &no_warp), combine(&occ, &no_warp));
+    assert_eq!(batch(&plain, &keep_all), combine(&occ, &keep_all));
+    // The defaults (threshold 0.3, gain 10, floor 0.1): pedestrians and cyclists, where
+    // present, saturate; some cells are dropped, some kept below 1.
+    let d = EvalConfig::default();
+    let got = batch(&with_flow, &d);
+    assert_eq!(got, combine(&warped, &d));
+    assert!(got[n..].contains(&0) && got[n..].contains(&255));
     // Table II scores the network's own output: the checked prediction is not warped.
     assert_eq!(predict_checked(&Fixed(with_flow), samples).expect("predict").occupancy, occ);
 }

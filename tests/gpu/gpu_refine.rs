@@ -3,15 +3,17 @@
 //! (`OPGP_REQUIRE_GPU=1` turns that into a failure). The shader-validation and layout test
 //! needs no GPU.
 //!
-//! Tolerances (and why):
-//! - `frenet_gather`: values equal to 1e-6 relative; a sample point r_i + d_j·n_i that lands
-//!   within an ulp of a pixel border may round to the neighbouring pixel when the GPU fuses the
-//!   multiply-add, so up to 1e-4 of the cells (and at least 4) may differ.
-//! - `occupancy_cost`: i_safe and flags exact; P bit-exact (same additions in the same order);
-//!   Q to 1e-5 relative (fused multiply-add).
+//! Each kernel is compared on its own inputs: the GPU's tables of one stage feed the CPU twin
+//! of the next, so a difference is attributed to the kernel that made it. Tolerances (and why):
+//! - `frenet_gather`: column masses are integer sums over u8 pixels, so they are equal; a
+//!   sample point r_i + d_j·n_i within an ulp of a pixel border may round to the neighbouring
+//!   pixel when the GPU fuses the multiply-add, so up to 1e-4 of the masses (and at least 4)
+//!   may differ.
+//! - `occupancy_cost`: N exact; P bit-exact (same additions in the same order); Q to 1e-5
+//!   relative (fused multiply-add).
 //! - `gauss_newton` and end to end: the same iterations in f32; fused multiply-adds change the
 //!   last bits, and Gauss-Newton amplifies them only mildly, so costs agree to 1e-2 relative,
-//!   (ṡ, ḋ) to 0.05 + 1e-2·|u| and the plans to 0.1 m; terminations are equal.
+//!   positions to 0.05 + 1e-2·|x| and the plans to 0.1 m; terminations are equal.
 
 use crate::common::refine as common_refine;
 
@@ -19,12 +21,11 @@ use std::sync::{LazyLock, OnceLock};
 
 use common_refine::{edge, edge_case_batch};
 use opgp::gpu::GpuContext;
-use opgp::gpu::kernels::RefineKernels;
-use opgp::gpu::layout::{FrenetParams, GnParams, GnProblem, GnSummary};
-use opgp::gpu::shaders::ShaderId;
-use opgp::refine::batch::{Prepared, prepare};
-use opgp::refine::bench::synthetic_batch;
-use opgp::refine::{N_VARS, RefineBatch, Refiner, RefinerConfig, Termination, cpu};
+use opgp::refine::bench::{KernelInputs, synthetic_batch};
+use opgp::refine::gpu::shaders::ShaderId;
+use opgp::refine::gpu::{GpuOutputs, RefineKernels};
+use opgp::refine::layout::{FrenetParams, GnParams, GnProblem, GnSummary};
+use opgp::refine::{N_VARS, RefineBatch, RefineError, Refiner, RefinerConfig, Termination, cpu};
 use opgp::shapes::N_FRAMES;
 
 static GPU: LazyLock<Option<GpuContext>> = LazyLock::new(GpuContext::for_tests);
@@ -42,48 +43,20 @@ fn gpu_or_skip(test: &str) -> Option<(&'static GpuContext, &'static RefineKernel
 
 const SIZES: [usize; 4] = [1, 7, 64, 300];
 
-/// Host-prepared inputs of a synthetic batch.
-struct Inputs {
-    batch: RefineBatch,
-    prepared: Vec<Prepared>,
-    geometry: Vec<[f32; 4]>,
+/// Host-prepared inputs of a batch and the CPU twins' tables.
+type Inputs = KernelInputs;
+
+fn inputs(batch: RefineBatch) -> Inputs {
+    KernelInputs::new(&RefinerConfig::default(), batch)
 }
 
-fn inputs(n: usize, seed: u64) -> Inputs {
-    let cfg = RefinerConfig::default();
-    let batch = synthetic_batch(n, seed);
-    let prepared: Vec<Prepared> = batch.problems.iter().map(|p| prepare(&cfg, p)).collect();
-    let geometry = prepared
-        .iter()
-        .flat_map(|p| p.line.as_ref().expect("synthetic problems are valid").geometry())
-        .collect();
-    Inputs { batch, prepared, geometry }
-}
-
-fn cpu_gather(p: &FrenetParams, inp: &Inputs) -> Vec<f32> {
-    let cells = N_FRAMES * p.n_stations as usize * p.n_lateral as usize;
-    let mut out = vec![0.0f32; p.n_problems as usize * cells];
-    cpu::frenet_gather(
-        p,
-        &inp.geometry,
-        &inp.batch.occupancy,
-        &inp.batch.current_occupancy,
-        &mut out,
-    );
-    out
-}
-
-fn cpu_cost(p: &FrenetParams, c_ogm: &[f32]) -> (Vec<[f32; 2]>, Vec<u32>, Vec<u32>) {
-    let b = p.n_problems as usize;
-    let mut pq = vec![[0.0f32; 2]; b * N_FRAMES * (p.n_stations as usize + 1)];
-    let (mut i_safe, mut flags) = (vec![0u32; b * N_FRAMES], vec![0u32; b * N_FRAMES]);
-    cpu::occupancy_cost(p, c_ogm, &mut pq, &mut i_safe, &mut flags);
-    (pq, i_safe, flags)
+/// The GPU pipeline on `inp` with its intermediate tables.
+fn run_gpu(k: &RefineKernels, gpu: &GpuContext, inp: &Inputs) -> GpuOutputs {
+    k.run_with(gpu, &RefinerConfig::default(), &inp.gpu(), true).expect("gpu run")
 }
 
 #[test]
 fn shaders_validate_and_layout_sizes_match_naga() {
-    use opgp::gpu::layout::GnSummary;
     let want = [
         ("FrenetParams", std::mem::size_of::<FrenetParams>()),
         ("GnParams", std::mem::size_of::<GnParams>()),
@@ -111,82 +84,50 @@ fn shaders_validate_and_layout_sizes_match_naga() {
     }
 }
 
+/// `frenet_gather_matches_cpu` and `occupancy_cost_matches_cpu` in one pass over the sizes.
 #[test]
-fn frenet_gather_matches_cpu() {
-    let Some((gpu, k)) = gpu_or_skip("frenet_gather_matches_cpu") else {
+fn frenet_gather_and_occupancy_cost_match_cpu() {
+    let Some((gpu, k)) = gpu_or_skip("frenet_gather_and_occupancy_cost_match_cpu") else {
         return;
     };
     let cfg = RefinerConfig::default();
+    let s_n = cfg.n_stations as usize;
     for n in SIZES {
-        let inp = inputs(n, 11 + n as u64);
-        let p = cfg.frenet_params(n as u32, 0);
-        let want = cpu_gather(&p, &inp);
-        let got = k
-            .gather
-            .run(gpu, &p, &inp.geometry, &inp.batch.occupancy, &inp.batch.current_occupancy)
-            .expect("gpu gather");
-        assert_eq!(got.len(), want.len());
-        let bad =
-            got.iter().zip(&want).filter(|(g, w)| (*g - *w).abs() > 1e-6 * (1.0 + w.abs())).count();
+        let inp = inputs(synthetic_batch(n, 11 + n as u64));
+        let out = run_gpu(k, gpu, &inp);
+        let (mass, pq, next) = out.tables.expect("tables");
+        // frenet_gather on the same inputs.
+        let fp = cfg.frenet_params(n as u32, 0);
+        let want = &inp.mass;
+        assert_eq!(mass.len(), want.len());
+        let bad = mass.iter().zip(want).filter(|(g, w)| g != w).count();
         let allowed = (want.len() / 10_000).max(4);
         let nonzero = want.iter().filter(|w| **w != 0.0).count();
-        eprintln!("frenet_gather B={n}: {bad} of {} cells differ ({nonzero} non-zero)", want.len());
-        assert!(bad <= allowed, "frenet_gather B={n}: {bad} cells differ (allowed {allowed})");
-        assert!(nonzero > 0 || n == 1, "the synthetic batch should put occupancy on the grid");
-    }
-}
-
-#[test]
-fn occupancy_cost_matches_cpu() {
-    let Some((gpu, k)) = gpu_or_skip("occupancy_cost_matches_cpu") else {
-        return;
-    };
-    let cfg = RefinerConfig::default();
-    for n in SIZES {
-        let inp = inputs(n, 21 + n as u64);
-        let p = cfg.frenet_params(n as u32, 0);
-        let mut c_ogm = cpu_gather(&p, &inp);
-        // Edge cases in the last problem: an empty frame, a fully blocked frame, a NaN frame.
-        let cells = cfg.n_stations as usize * cfg.n_lateral as usize;
-        let last = (n - 1) * N_FRAMES * cells;
-        c_ogm[last..last + cells].fill(0.0);
-        c_ogm[last + cells..last + 2 * cells].fill(1.0);
-        c_ogm[last + 2 * cells + 123] = f32::NAN;
-        let (pq, i_safe, flags) = cpu_cost(&p, &c_ogm);
-        let got = k.cost.run(gpu, &p, &c_ogm).expect("gpu cost");
-        assert_eq!(got.i_safe, i_safe, "i_safe B={n}");
-        assert_eq!(got.flags, flags, "flags B={n}");
-        let g = (n - 1) * N_FRAMES;
-        assert_eq!((i_safe[g], i_safe[g + 1], flags[g + 2]), (cfg.n_stations, 0, 1), "edge frames");
-        for (i, (a, b)) in got.pq.iter().zip(&pq).enumerate() {
-            assert_eq!(a[0].to_bits(), b[0].to_bits(), "P[{i}] B={n}: {} vs {}", a[0], b[0]);
+        eprintln!(
+            "frenet_gather B={n}: {bad} of {} masses differ ({nonzero} non-zero)",
+            want.len()
+        );
+        assert!(bad <= allowed, "frenet_gather B={n}: {bad} masses differ (allowed {allowed})");
+        assert!(nonzero > 0 || n == 1, "the synthetic batch should put occupancy in the corridor");
+        // occupancy_cost on the GPU's masses.
+        let mut want_pq = vec![[0.0f32; 2]; n * N_FRAMES * (s_n + 1)];
+        let mut want_next = vec![0u32; n * N_FRAMES * (s_n + 1)];
+        cpu::occupancy_cost(&fp, &mass, &mut want_pq, &mut want_next);
+        assert_eq!(next, want_next, "occupancy_cost B={n}: next confident stations");
+        for (i, (g, w)) in pq.iter().zip(&want_pq).enumerate() {
+            assert_eq!(g[0], w[0], "occupancy_cost B={n}: P[{i}]");
             assert!(
-                (a[1] - b[1]).abs() <= 1e-5 * (1.0 + b[1].abs()),
-                "Q[{i}] B={n}: {} vs {}",
-                a[1],
-                b[1]
+                (g[1] - w[1]).abs() <= 1e-5 * (1.0 + w[1].abs()),
+                "Q[{i}] {} vs {}",
+                g[1],
+                w[1]
             );
         }
     }
 }
 
-/// GN inputs of a prepared batch, with P/Q from the CPU twins.
-#[allow(clippy::type_complexity, reason = "test fixture tuple")]
-fn gn_inputs(
-    cfg: &RefinerConfig,
-    inp: &Inputs,
-) -> (Vec<GnProblem>, Vec<[f32; 2]>, Vec<f32>, Vec<[f32; 2]>, Vec<u32>) {
-    let n = inp.prepared.len();
-    let p = cfg.frenet_params(n as u32, 0);
-    let (pq, _, flags) = cpu_cost(&p, &cpu_gather(&p, inp));
-    let problems = inp.prepared.iter().map(|p| p.problem).collect();
-    let targets = inp.prepared.iter().flat_map(|p| p.targets).collect();
-    let u_init = inp.prepared.iter().flat_map(|p| p.u_init).collect();
-    (problems, targets, u_init, pq, flags)
-}
-
 fn assert_gn_close(what: &str, got: (&[f32], &[GnSummary]), want: (&[f32], &[GnSummary])) {
-    let mut worst_u = 0.0f32;
+    let mut worst_x = 0.0f32;
     let mut worst_c = 0.0f32;
     for b in 0..want.1.len() {
         assert_eq!(
@@ -196,15 +137,15 @@ fn assert_gn_close(what: &str, got: (&[f32], &[GnSummary]), want: (&[f32], &[GnS
         for i in 0..N_VARS {
             let (g, w) = (got.0[b * N_VARS + i], want.0[b * N_VARS + i]);
             let e = (g - w).abs() / (0.05 + 1e-2 * w.abs());
-            worst_u = worst_u.max(e);
-            assert!(e <= 1.0, "{what}: u[{b}][{i}] gpu {g} cpu {w}");
+            worst_x = worst_x.max(e);
+            assert!(e <= 1.0, "{what}: x[{b}][{i}] gpu {g} cpu {w}");
         }
         let (g, w) = (got.1[b].costs.iter().sum::<f32>(), want.1[b].costs.iter().sum::<f32>());
         let e = (g - w).abs() / (1e-2 * (1.0 + w.abs()));
         worst_c = worst_c.max(e);
         assert!(e <= 1.0, "{what}: cost of problem {b}: gpu {g} cpu {w}");
     }
-    eprintln!("{what}: worst u error {worst_u:.3} and cost error {worst_c:.3} of tolerance");
+    eprintln!("{what}: worst position error {worst_x:.3} and cost error {worst_c:.3} of tolerance");
 }
 
 #[test]
@@ -214,18 +155,17 @@ fn gauss_newton_matches_cpu() {
     };
     let cfg = RefinerConfig::default();
     for n in SIZES {
-        let inp = inputs(n, 31 + n as u64);
-        let (mut problems, targets, u_init, pq, flags) = gn_inputs(&cfg, &inp);
+        let mut inp = inputs(synthetic_batch(n, 31 + n as u64));
         // A host-rejected problem passes through with its reason.
-        problems[n / 2].status = Termination::NonFiniteInput.code();
-        let gp: GnParams = cfg.gn_params(n as u32);
-        let mut u = vec![0.0f32; n * N_VARS];
+        inp.problems[n / 2].status = Termination::NonFiniteInput.code();
+        let out = run_gpu(k, gpu, &inp);
+        let (_, pq, next) = out.tables.as_ref().expect("tables");
+        let gp = cfg.gn_params(n as u32);
+        let mut x = vec![0.0f32; n * N_VARS];
         let mut s = vec![GnSummary::default(); n];
-        cpu::gauss_newton(&gp, &problems, &targets, &u_init, &pq, &flags, &mut u, &mut s);
-        let (gu, gs) =
-            k.gn.run(gpu, &gp, &problems, &targets, &u_init, &pq, &flags).expect("gpu gn");
-        assert_gn_close(&format!("gauss_newton B={n}"), (&gu, &gs), (&u, &s));
-        assert_eq!(gs[n / 2].termination, Termination::NonFiniteInput.code());
+        cpu::gauss_newton(&gp, &inp.problems, &inp.targets, pq, next, &inp.x_init, &mut x, &mut s);
+        assert_gn_close(&format!("gauss_newton B={n}"), (&out.x, &out.summary), (&x, &s));
+        assert_eq!(out.summary[n / 2].termination, Termination::NonFiniteInput.code());
     }
 }
 
@@ -254,7 +194,7 @@ fn refine_gpu_matches_cpu_on_edge_cases() {
         }
     }
     assert_eq!(gpu_out.plans[edge::NAN_PLAN].termination, Termination::NonFiniteInput);
-    assert_eq!(gpu_out.plans[edge::NAN_OCCUPANCY].termination, Termination::NonFiniteInput);
+    assert_eq!(gpu_out.plans[edge::ZERO_WIDTH].termination, Termination::NonFiniteInput);
 }
 
 #[test]
@@ -280,4 +220,51 @@ fn refine_gpu_matches_cpu_end_to_end() {
     }
     eprintln!("refine end to end B=64: worst plan difference {worst} m; gpu {:?}", gpu_out.timings);
     assert!(worst < 0.1, "plans differ by {worst} m");
+}
+
+/// Occupancy chunks of 3 problems: batches of 7 and 64 cross chunk boundaries (including a
+/// last partial chunk) and give what one chunk gives, bit for bit.
+#[test]
+fn chunked_occupancy_gives_the_unchunked_result() {
+    let Some((gpu, _)) = gpu_or_skip("chunked_occupancy_gives_the_unchunked_result") else {
+        return;
+    };
+    let mut chunked = RefineKernels::new(gpu).expect("pipelines");
+    chunked.set_chunk_limit(Some(3));
+    assert_eq!(chunked.chunk(gpu), 3);
+    let whole = RefineKernels::new(gpu).expect("pipelines");
+    assert!(whole.chunk(gpu) >= 64, "one chunk holds the whole batch on this device");
+    for n in [7, 64] {
+        let inp = inputs(synthetic_batch(n, 77));
+        let (a, b) = (run_gpu(&chunked, gpu, &inp), run_gpu(&whole, gpu, &inp));
+        assert_eq!(a.tables, b.tables, "B={n}: tables");
+        assert_eq!(a.x, b.x, "B={n}: positions");
+        assert_eq!(a.summary, b.summary, "B={n}: summaries");
+        // A second call reuses the buffers and gives the same again.
+        assert_eq!(run_gpu(&chunked, gpu, &inp).x, a.x, "B={n}: reused buffers");
+    }
+}
+
+/// A dispatch past the per-dimension workgroup limit is a typed error, in release builds too.
+#[test]
+fn oversized_dispatches_are_typed_errors() {
+    let Some((gpu, k)) = gpu_or_skip("oversized_dispatches_are_typed_errors") else {
+        return;
+    };
+    let cfg = RefinerConfig::default();
+    let buf = opgp::gpu::buffers::output(&gpu.device, "test", 64);
+    let mut enc = gpu.device.create_command_encoder(&Default::default());
+    let fp = FrenetParams { n_problems: 70_000, ..cfg.frenet_params(1, 0) };
+    let binding = buf.as_entire_buffer_binding();
+    let e = k.gather.encode(gpu, &mut enc, &fp, &buf, &buf, binding, &buf, None);
+    assert!(matches!(e, Err(RefineError::DispatchTooLarge { what: "frenet_gather", .. })), "{e:?}");
+    let gp = GnParams { n_problems: 65_535 * 64 + 1, ..cfg.gn_params(1) };
+    let e = k.gn.encode(gpu, &mut enc, &gp, [&buf; 9], None);
+    assert!(matches!(e, Err(RefineError::DispatchTooLarge { what: "gauss_newton", .. })), "{e:?}");
+    let fp = FrenetParams { n_problems: 65_535 * 64 / 6 + 1, ..cfg.frenet_params(1, 0) };
+    let e = k.cost.encode(gpu, &mut enc, &fp, &buf, &buf, &buf, None);
+    assert!(
+        matches!(e, Err(RefineError::DispatchTooLarge { what: "occupancy_cost", .. })),
+        "{e:?}"
+    );
 }

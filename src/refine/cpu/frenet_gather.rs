@@ -1,18 +1,21 @@
-//! CPU twin of `shaders/frenet_gather.wgsl`: occupancy → Frenet grid.
+//! CPU twin of `shaders/frenet_gather.wgsl`: occupancy → the corridor's column masses.
 //!
-//! For problem b, frame f, station i and lateral cell j, the sample point is
-//! r_i + d_j·n_i with d_j = (j − (D−1)/2)·Δd and n_i = (−t_y, t_x); its value is the nearest
-//! pixel of each class (0 outside the grid), combined as c_ogm = Σ_u λ_u Ô^u. Frame 0 is the
-//! current observed occupancy (3 classes), frames 1..5 the prediction (4 classes).
+//! For problem b, station i and frame f, the column mass is C_f(i) = Σ_j O_f(pixel(r_i +
+//! d_j·n_i)) over the D lateral cells of the corridor, d_j = (j − (D−1)/2)·Δd_b with the
+//! problem's own spacing Δd_b ([`GnProblem::lateral_spacing_m`]) and n_i = (−t_y, t_x); the
+//! pixel is the nearest one (none outside the grid). The stage-2 occupancy is u8 (value / 255,
+//! already combined over classes by the caller), so the sums are integers: the twin and the
+//! kernel agree bit for bit whatever their summation order. Only these masses reach the
+//! solver; the S x D field itself is never stored.
 //!
 //! # Shapes
-//! - `geometry`: `[n_batch][S]` of (x, y, t_x, t_y), indexed by `problem_offset + b`.
-//! - `occupancy`: `[n_problems][4][5][128][128]`, `current`: `[n_problems][3][128][128]`,
-//!   `out` (c_ogm): `[n_problems][6][S][D]`, all indexed by the local `b`.
+//! - `geometry`: `[n_batch][S]` of (x, y, t_x, t_y) and `problems`: `[n_batch]`, indexed by
+//!   `problem_offset + b`;
+//! - `occupancy`: `[n_problems][F][128][128]` u8, indexed by the local `b`;
+//! - `mass` (C): `[n_batch][F][S]`, indexed by `problem_offset + b`.
 
-use crate::gpu::layout::FrenetParams;
 use crate::refine::cpu::floor_f32;
-use crate::shapes::{N_CLASSES, N_CURRENT_CLASSES, N_PRED_FRAMES};
+use crate::refine::layout::{FrenetParams, GnProblem};
 
 /// The one pixel mapping of the refiner (mirrored by `pixel_of` in `shaders/common.wgsl`):
 /// ego-frame point (x forward, y left, metres) → index `row * size + col` of the nearest pixel,
@@ -31,81 +34,135 @@ pub fn pixel_of(p: &FrenetParams, x: f32, y: f32) -> Option<usize> {
     }
 }
 
-/// Lateral offset of cell j, metres (mirrors `lateral_offset` in `shaders/common.wgsl`).
+/// Lateral offset of cell j for a corridor of spacing `spacing` (mirrors `lateral_offset` in
+/// `shaders/common.wgsl`).
 #[inline]
-pub fn lateral_offset(p: &FrenetParams, j: u32) -> f32 {
-    (j as f32 - 0.5 * (p.n_lateral as f32 - 1.0)) * p.lateral_spacing_m
+pub fn lateral_offset(p: &FrenetParams, spacing: f32, j: u32) -> f32 {
+    (j as f32 - 0.5 * (p.n_lateral as f32 - 1.0)) * spacing
 }
 
-/// Runs every invocation of `frenet_gather` for `params.n_problems` problems. The loop order
-/// (pixel once per cell, then frames) is an optimisation; each output value is computed exactly
-/// as one WGSL invocation computes it.
+/// Most frames [`frenet_gather`] handles (the stage-2 grid has 6).
+const MAX_FRAMES: usize = 8;
+/// Side of the coarse blocks of [`GatherScratch`], pixels (2.5 m).
+const BLOCK: usize = 4;
+
+/// Per-call working memory of [`frenet_gather_with`], reused across problems.
+#[derive(Clone, Debug, Default)]
+pub struct GatherScratch {
+    /// Per pixel, the OR over frames: non-zero where some frame is occupied.
+    any: Vec<u8>,
+    /// Per 4 x 4 block of pixels, whether any of its pixels is.
+    blocks: Vec<bool>,
+    /// Lateral offsets of the cells.
+    offsets: Vec<f32>,
+}
+
+/// Runs every invocation of `frenet_gather` for `params.n_problems` problems (see
+/// [`frenet_gather_with`]).
 pub fn frenet_gather(
     params: &FrenetParams,
+    problems: &[GnProblem],
     geometry: &[[f32; 4]],
-    occupancy: &[f32],
-    current: &[f32],
-    out: &mut [f32],
+    occupancy: &[u8],
+    mass: &mut [f32],
+) {
+    frenet_gather_with(&mut GatherScratch::default(), params, problems, geometry, occupancy, mass);
+}
+
+/// [`frenet_gather`] with caller-owned scratch. The loop order and the skips are
+/// optimisations; each mass equals what one WGSL invocation computes (integer sums of the
+/// same cells, then one division). Skipped, exactly: a station whose two outermost cells lie
+/// beyond the same grid edge (the pixel row and column are monotone in j), and a station
+/// whose corridor lies in free 4 x 4 blocks only (the corridor's cells lie in the bounding box
+/// of its end cells' pixels: their rows and columns are monotone in j).
+pub fn frenet_gather_with(
+    scratch: &mut GatherScratch,
+    params: &FrenetParams,
+    problems: &[GnProblem],
+    geometry: &[[f32; 4]],
+    occupancy: &[u8],
+    mass: &mut [f32],
 ) {
     let s_n = params.n_stations as usize;
     let d_n = params.n_lateral as usize;
-    let f_n = params.n_frames as usize;
-    let px = (params.grid_size * params.grid_size) as usize;
-    let lam = params.class_weights;
-    let offsets: Vec<f32> = (0..params.n_lateral).map(|j| lateral_offset(params, j)).collect();
+    let f_n = (params.n_frames as usize).min(MAX_FRAMES);
+    let size = params.grid_size as usize;
+    let px = size * size;
+    let blocks_per_row = size.div_ceil(BLOCK);
+    let sizef = size as f32;
+    let outside = |a: f32, b: f32| (a < 0.0 && b < 0.0) || (a >= sizef && b >= sizef);
+    let GatherScratch { any, blocks, offsets } = scratch;
+    any.resize(px, 0);
+    blocks.resize(blocks_per_row * blocks_per_row, false);
     for b in 0..params.n_problems as usize {
-        let geo = &geometry[(params.problem_offset as usize + b) * s_n..][..s_n];
-        let occ =
-            &occupancy[b * N_CLASSES * N_PRED_FRAMES * px..][..N_CLASSES * N_PRED_FRAMES * px];
-        let cur = &current[b * N_CURRENT_CLASSES * px..][..N_CURRENT_CLASSES * px];
-        let out_b = &mut out[b * f_n * s_n * d_n..][..f_n * s_n * d_n];
-        // Cells outside the grid stay 0; neighbouring lateral cells usually hit the same pixel
-        // (0.1 m cells, 0.625 m pixels), so the last pixel's values are reused; and a station
-        // whose two outermost cells lie beyond the same grid edge is skipped whole. All three
-        // only skip work: every value equals what the kernel's invocation computes. (The skip
-        // is exact because each f32 step from j to the pixel row/column is monotone in j.)
-        out_b.fill(0.0);
-        let mut vals = [0.0f32; 16];
-        let f_n = f_n.min(vals.len());
-        let size = params.grid_size as f32;
-        let outside = |a: f32, b: f32| (a < 0.0 && b < 0.0) || (a >= size && b >= size);
-        for (i, g) in geo.iter().enumerate() {
-            let (d_first, d_last) = (offsets[0], offsets[d_n - 1]);
-            let rows = [d_first, d_last]
-                .map(|d| floor_f32(params.sdc_row + 0.5 - params.pixels_per_m * (g[0] - d * g[3])));
-            let cols = [d_first, d_last]
-                .map(|d| floor_f32(params.sdc_col + 0.5 - params.pixels_per_m * (g[1] + d * g[2])));
+        let g = params.problem_offset as usize + b;
+        let geo = &geometry[g * s_n..][..s_n];
+        let occ = &occupancy[b * f_n * px..][..f_n * px];
+        let out = &mut mass[g * f_n * s_n..][..f_n * s_n];
+        out.fill(0.0);
+        if problems[g].status != 0 {
+            continue;
+        }
+        // Which pixels and blocks are occupied in any frame: most corridor cells are free,
+        // and one byte (one flag per block) tells so without reading six.
+        any.copy_from_slice(&occ[..px]);
+        for plane in occ.chunks_exact(px).skip(1) {
+            for (a, &o) in any.iter_mut().zip(plane) {
+                *a |= o;
+            }
+        }
+        // One u32 word is the 4 pixels of one block row (a grid row is 4-aligned: 128 pixels).
+        blocks.fill(!size.is_multiple_of(BLOCK));
+        for (w, word) in any.chunks_exact(BLOCK).enumerate().filter(|_| size.is_multiple_of(BLOCK)) {
+            if u32::from_ne_bytes(word.try_into().expect("4 bytes")) != 0 {
+                let (row, col) = (w * BLOCK / size, (w * BLOCK % size) / BLOCK);
+                blocks[(row / BLOCK) * blocks_per_row + col] = true;
+            }
+        }
+        if !blocks.iter().any(|&x| x) {
+            continue;
+        }
+        let spacing = problems[g].lateral_spacing_m;
+        offsets.clear();
+        offsets.extend((0..params.n_lateral).map(|j| lateral_offset(params, spacing, j)));
+        let (d_first, d_last) = (offsets[0], offsets[d_n - 1]);
+        for (i, gi) in geo.iter().enumerate() {
+            let rows = [d_first, d_last].map(|d| {
+                floor_f32(params.sdc_row + 0.5 - params.pixels_per_m * (gi[0] - d * gi[3]))
+            });
+            let cols = [d_first, d_last].map(|d| {
+                floor_f32(params.sdc_col + 0.5 - params.pixels_per_m * (gi[1] + d * gi[2]))
+            });
             if outside(rows[0], rows[1]) || outside(cols[0], cols[1]) {
                 continue;
             }
-            let mut last: Option<usize> = None;
-            for (j, &d) in offsets.iter().enumerate() {
-                let x = g[0] - d * g[3];
-                let y = g[1] + d * g[2];
-                let cell = i * d_n + j;
-                let Some(pix) = pixel_of(params, x, y) else {
-                    last = None;
+            let clamp = |v: f32| v.clamp(0.0, sizef - 1.0) as usize;
+            let (r0, r1) = (clamp(rows[0].min(rows[1])), clamp(rows[0].max(rows[1])));
+            let (c0, c1) = (clamp(cols[0].min(cols[1])), clamp(cols[0].max(cols[1])));
+            let near = (r0 / BLOCK..=r1 / BLOCK)
+                .any(|r| (c0 / BLOCK..=c1 / BLOCK).any(|c| blocks[r * blocks_per_row + c]));
+            // Then the pixels of the bounding box themselves (a handful).
+            if !near
+                || !(r0..=r1).any(|r| any[r * size + c0..=r * size + c1].iter().any(|&a| a != 0))
+            {
+                continue;
+            }
+            let mut sums = [0u32; MAX_FRAMES];
+            let mut occupied = false;
+            for &d in offsets.iter() {
+                let Some(pix) = pixel_of(params, gi[0] - d * gi[3], gi[1] + d * gi[2]) else {
                     continue;
                 };
-                if last != Some(pix) {
-                    last = Some(pix);
-                    // Frame 0: current observed occupancy, 3 classes.
-                    let mut c = 0.0f32;
-                    for (u, l) in lam.iter().enumerate().take(N_CURRENT_CLASSES) {
-                        c += l * cur[u * px + pix];
-                    }
-                    vals[0] = c;
-                    // Frames 1..5: prediction, 4 classes.
-                    for (f, v) in vals.iter_mut().enumerate().take(f_n).skip(1) {
-                        let mut c = 0.0f32;
-                        for (u, l) in lam.iter().enumerate() {
-                            c += l * occ[(u * N_PRED_FRAMES + f - 1) * px + pix];
-                        }
-                        *v = c;
+                if any[pix] != 0 {
+                    occupied = true;
+                    for (s, plane) in sums.iter_mut().zip(occ.chunks_exact(px)) {
+                        *s += u32::from(plane[pix]);
                     }
                 }
-                for (plane, v) in out_b.chunks_exact_mut(s_n * d_n).zip(&vals[..f_n]) {
-                    plane[cell] = *v;
+            }
+            if occupied {
+                for (f, s) in sums.iter().enumerate().take(f_n) {
+                    out[f * s_n + i] = *s as f32 / 255.0;
                 }
             }
         }

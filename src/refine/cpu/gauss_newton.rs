@@ -1,26 +1,387 @@
-//! CPU twin of `shaders/gauss_newton.wgsl`: the damped Gauss-Newton solver, one problem per
-//! invocation, all iterations without leaving the kernel.
+//! CPU twin of `shaders/gauss_newton.wgsl`: the damped Gauss-Newton solver in positions, one
+//! problem per invocation.
 //!
 //! The cost splits into an s-part (progress, accel, jerk, red light, safety, imitation_s,
-//! reverse; variables ṡ) and a d-part (lat_accel, route, imitation_d; variables ḋ), so each
-//! iteration solves two independent 50 x 50 systems, each with its own Marquardt damping and
-//! convergence flag: the d-part is linear and converges in a couple of steps, after which only
-//! the s-part costs anything. JᵀJ is assembled from suffix sums (see [`crate::refine::problem`])
-//! and factored by a right-looking Cholesky whose inner loop is contiguous (it vectorises here and
-//! is the same operation order as the WGSL). A step is accepted only if its subsystem's cost
-//! falls, so the last accepted iterate is the best one.
+//! reverse; variables p = s_0..s_49) and a d-part (lat_accel, route, imitation_d; variables
+//! q = d_0..d_49), see [`crate::refine::problem`]. In positions every residual touches at most
+//! four consecutive variables, so the normal equations are banded: half-bandwidth 3 for p
+//! (jerk), 2 for q, each solved by a banded Cholesky in O(n) (about 50·3² multiply-adds instead
+//! of the 50³/3 of the dense speed formulation).
+//!
+//! - The d-part is linear: one undamped solve from the network plan gives its optimum.
+//! - The s-part is damped (Marquardt: H_ii·(1 + λ)) with accept/reject, so the last accepted
+//!   iterate is the best one. The rows of progress, accel and jerk have constant coefficients,
+//!   so their share of JᵀJ ([`ConstBand`]) is built once per batch; an iteration adds the
+//!   diagonal of the one-variable blocks (red light, safety, imitation) and the reverse rows
+//!   where active, factors, solves, and evaluates the trial, whose residuals and slopes become
+//!   the next linearisation when it is accepted (one evaluation per iteration).
+//! - It stops as [`Termination::Converged`] when ‖Jᵀr‖∞ < grad_tol or an accepted step lowers
+//!   the cost by less than cost_tol_rel·cost + cost_tol_abs, as [`Termination::Stalled`] when
+//!   λ exceeds λ_max (no descent left at f32 precision), and as
+//!   [`Termination::MaxIterations`] at the iteration limit.
 //!
 //! # Shapes
-//! `problems: [B]`, `targets: [B][50]` (ŝ, d̂), `u_init` and `u_out: [B][100]`,
-//! `pq: [B][F][S+1]`, `flags: [B][F]`, `summary: [B]`.
+//! `problems: [B]`, `targets: [B][50]` (ŝ, d̂), `x_init` and `x_out: [B][100]` (p then q),
+//! `pq: [B][F][S+1]`, `next: [B][F][S+1]`, `summary: [B]`.
 
-use crate::gpu::layout::{GnParams, GnProblem, GnSummary};
 use crate::refine::cpu::ceil_f32;
-use crate::refine::problem::{ProblemView, frame_weight, red_light_active};
+use crate::refine::layout::{GnParams, GnProblem, GnSummary};
+use crate::refine::problem::{ProblemView, frame_step, frame_weight, red_light_active};
 use crate::refine::{Block, N_BLOCKS, N_VARS, Termination};
 use crate::shapes::N_STEPS;
 
 const N: usize = N_STEPS;
+/// Most occupancy frames the solver handles (the stage-2 grid has 6).
+const MAX_FRAMES: usize = 8;
+/// Stored diagonals of a banded matrix: the main one and three below it.
+pub const BAND: usize = 4;
+
+/// A symmetric banded matrix by rows: `m[i][k]` = H[i][i − k], k = 0..BAND.
+pub type Band = [[f32; BAND]; N];
+
+/// The p-stencil coefficients of progress, accel and jerk on variables k − 3..=k, weights
+/// included (see [`crate::refine::problem::SPEED_STENCIL`] and the others).
+#[derive(Clone, Copy, Debug)]
+pub struct Stencils {
+    /// w_p/dt·(0, 0, −1, 1).
+    pub progress: [f32; BAND],
+    /// w_a/dt²·(0, 1, −2, 1).
+    pub accel: [f32; BAND],
+    /// w_j/dt³·(−1, 3, −3, 1).
+    pub jerk: [f32; BAND],
+    /// w_rv/dt·(0, 0, −1, 1).
+    pub reverse: [f32; BAND],
+    /// w_la/dt²·(0, 1, −2, 1), on q.
+    pub lat_accel: [f32; BAND],
+}
+
+impl Stencils {
+    /// The stencils of `p`'s weights.
+    pub fn new(p: &GnParams) -> Self {
+        let dt = p.dt;
+        let speed = |w: f32| [0.0, 0.0, -w / dt, w / dt];
+        let accel = |w: f32| {
+            let c = w / (dt * dt);
+            [0.0, c, -2.0 * c, c]
+        };
+        let c = p.w_jerk / (dt * dt * dt);
+        Self {
+            progress: speed(p.w_progress),
+            accel: accel(p.w_accel),
+            jerk: [-c, 3.0 * c, -3.0 * c, c],
+            reverse: speed(p.w_reverse),
+            lat_accel: accel(p.w_lat_accel),
+        }
+    }
+}
+
+/// Adds the outer product of one stencil row (residual k) to the band.
+#[inline]
+fn add_row(h: &mut Band, k: usize, c: &[f32; BAND]) {
+    for m1 in 0..BAND {
+        let Some(row) = (k + m1).checked_sub(BAND - 1) else { continue };
+        if c[m1] == 0.0 {
+            continue;
+        }
+        for m2 in 0..=m1 {
+            if (k + m2) >= BAND - 1 && c[m2] != 0.0 {
+                h[row][m1 - m2] += c[m1] * c[m2];
+            }
+        }
+    }
+}
+
+/// Adds stencil row k times residual `r` to the gradient.
+#[inline]
+fn add_grad(g: &mut [f32; N], k: usize, c: &[f32; BAND], r: f32) {
+    for (m, cm) in c.iter().enumerate() {
+        if let Some(i) = (k + m).checked_sub(BAND - 1)
+            && *cm != 0.0
+        {
+            g[i] += cm * r;
+        }
+    }
+}
+
+/// The constant parts of the normal equations: progress + accel + jerk for p, and the whole
+/// (linear) d-part for q.
+#[derive(Clone, Copy, Debug)]
+pub struct ConstBand {
+    /// Stencils of the weights.
+    pub stencils: Stencils,
+    /// JᵀJ of progress, accel and jerk (p).
+    pub s: Band,
+    /// JᵀJ of lat_accel, route and imitation_d (q).
+    pub d: Band,
+    /// Per step, the occupancy frame and weight of its cost ([`frame_weight`]).
+    pub frames: [(usize, f32); N],
+}
+
+impl ConstBand {
+    /// Builds both bands for `p`'s weights.
+    pub fn new(p: &GnParams) -> Self {
+        let st = Stencils::new(p);
+        let (mut s, mut d) = ([[0.0f32; BAND]; N], [[0.0f32; BAND]; N]);
+        for k in 0..N {
+            add_row(&mut s, k, &st.progress);
+            add_row(&mut s, k, &st.accel);
+            add_row(&mut s, k, &st.jerk);
+            add_row(&mut d, k, &st.lat_accel);
+            d[k][0] += p.w_route * p.w_route + p.w_imitation_d * p.w_imitation_d;
+        }
+        let frames = std::array::from_fn(|k| frame_weight(k, p.dt, p.frame_dt, p.n_frames));
+        Self { stencils: st, s, d, frames }
+    }
+}
+
+/// Banded Cholesky of `a` in place (lower factor, `a[i][k]` = L[i][i − k]); false if a pivot
+/// is not positive and finite. Row by row, each entry as
+/// L[i][j] = (A[i][j] − Σ_{c<j} L[i][c]·L[j][c]) / L[j][j] with the sum in ascending c, the
+/// order of the shader's loop (rows from the fourth on are unrolled; the same operations).
+pub fn band_cholesky(a: &mut Band) -> bool {
+    let pivot = |sum: f32| (sum > 0.0 && sum.is_finite()).then(|| sum.sqrt());
+    for i in 0..N.min(BAND - 1) {
+        for off in (0..=i).rev() {
+            let j = i - off;
+            let mut sum = a[i][off];
+            for c in 0..j {
+                sum -= a[i][i - c] * a[j][j - c];
+            }
+            if off == 0 {
+                let Some(l) = pivot(sum) else { return false };
+                a[i][0] = l;
+            } else {
+                a[i][off] = sum / a[j][0];
+            }
+        }
+    }
+    for i in BAND - 1..N {
+        let (r3, r2, r1) = (a[i - 3], a[i - 2], a[i - 1]);
+        let row = a[i];
+        let l3 = row[3] / r3[0];
+        let l2 = (row[2] - l3 * r2[1]) / r2[0];
+        let l1 = (row[1] - l3 * r1[2] - l2 * r1[1]) / r1[0];
+        let Some(l0) = pivot(row[0] - l3 * l3 - l2 * l2 - l1 * l1) else { return false };
+        a[i] = [l0, l1, l2, l3];
+    }
+    true
+}
+
+/// Solves L·Lᵀ·x = b with the factor of [`band_cholesky`]; `b` becomes x.
+pub fn band_solve(l: &Band, b: &mut [f32; N]) {
+    for i in 0..N {
+        let mut s = b[i];
+        for off in 1..BAND.min(i + 1) {
+            s -= l[i][off] * b[i - off];
+        }
+        b[i] = s / l[i][0];
+    }
+    for i in (0..N).rev() {
+        let mut s = b[i];
+        for off in 1..BAND.min(N - i) {
+            s -= l[i + off][off] * b[i + off];
+        }
+        b[i] = s / l[i][0];
+    }
+}
+
+/// The s-part's cost at one iterate: ½Σr² per s-block ([`Block::S_PART`] order) and their sum.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SEval {
+    /// ½Σr² of the s-part.
+    pub cost: f32,
+    /// ½Σr² per s-block, in [`Block::S_PART`] order.
+    pub costs: [f32; 7],
+}
+
+/// clamp(⌈s/Δs⌉, 0, S): the stations strictly behind arc length `s` (mirrors
+/// `stations_behind` in the shader, NaN going to 0).
+#[inline]
+fn stations_behind(s: f32, ds: f32, n_stations: usize) -> usize {
+    ceil_f32(s / ds).clamp(0.0, n_stations as f32) as usize
+}
+
+/// Where each frame's obstacle starts at positions `p`: the first confident station at or
+/// ahead of the planned rear at the frame's own time, never past where the previous frame's
+/// obstacle started, so a plan that would tunnel through an obstacle still sees it (see
+/// [`crate::refine::problem`]).
+pub fn frame_starts(v: &ProblemView<'_>, p: &[f32; N]) -> [usize; MAX_FRAMES] {
+    let par = v.params;
+    let q = v.problem;
+    let s_n = par.n_stations as usize;
+    let stride = s_n + 1;
+    let mut starts = [s_n; MAX_FRAMES];
+    let mut prev = s_n;
+    for (f, st) in starts.iter_mut().enumerate().take(par.n_frames as usize) {
+        let sigma = frame_step(f, par.dt, par.frame_dt).map_or(q.s0, |k| p[k].max(q.s0));
+        let from = stations_behind(sigma - q.ego_rear_m, par.station_spacing_m, s_n).min(prev);
+        *st = v.next[f * stride + from] as usize;
+        prev = *st;
+    }
+    starts
+}
+
+/// Evaluates the s-part at `p`; with `lin`, also its linearisation there: Jᵀr into the
+/// gradient and JᵀJ (banded) into the matrix (mirrors `eval_s` in
+/// `shaders/gauss_newton.wgsl`: residuals first, then the transposed stencils, in the same
+/// order).
+pub fn eval_s(
+    v: &ProblemView<'_>,
+    cb: &ConstBand,
+    p: &[f32; N],
+    lin: Option<(&mut [f32; N], &mut Band)>,
+) -> SEval {
+    let par = v.params;
+    let q = v.problem;
+    let dt = par.dt;
+    let stride = par.n_stations as usize + 1;
+    let red = red_light_active(q);
+    let s_stop = q.s_red - par.red_light_offset_m;
+    let starts = frame_starts(v, p);
+    let mut r = [[0.0f32; N]; 7];
+    let mut slope = [[0.0f32; N]; 2];
+    let mut back = [false; N];
+    let (mut prev_p, mut prev_v, mut prev_a) = (q.s0, q.v0, q.a0);
+    let mut c = [0.0f32; 7];
+    for k in 0..N {
+        let s = p[k];
+        let sd = (s - prev_p) / dt;
+        let acc = (sd - prev_v) / dt;
+        let jerk = (acc - prev_a) / dt;
+        let pen = s + q.ego_front_m - s_stop;
+        let (r3, g3) =
+            if red && pen > 0.0 { (par.w_red_light * pen, par.w_red_light) } else { (0.0, 0.0) };
+        let (f0, alpha) = cb.frames[k];
+        let sigma = s.max(q.s0);
+        let x = sigma + q.ego_front_m + par.safety_offset_m;
+        let n = stations_behind(x, par.station_spacing_m, stride - 1);
+        let frame = |f: usize| {
+            let i0 = starts[f];
+            if n <= i0 {
+                return (0.0, 0.0);
+            }
+            let (a, b) = (v.pq[f * stride + n], v.pq[f * stride + i0]);
+            let dp = a[0] - b[0];
+            (x * dp - (a[1] - b[1]), dp)
+        };
+        let ((c0, dc0), (c1, dc1)) = (frame(f0), frame(f0 + 1));
+        let g4 = if s >= q.s0 { par.w_safety * ((1.0 - alpha) * dc0 + alpha * dc1) } else { 0.0 };
+        back[k] = sd < 0.0;
+        let rows = [
+            par.w_progress * (sd - q.v_limit),
+            par.w_accel * acc,
+            par.w_jerk * jerk,
+            r3,
+            par.w_safety * ((1.0 - alpha) * c0 + alpha * c1),
+            par.w_imitation_s * (s - v.targets[k][0]),
+            if back[k] { par.w_reverse * sd } else { 0.0 },
+        ];
+        for ((ci, rb), row) in c.iter_mut().zip(r.iter_mut()).zip(rows) {
+            *ci += row * row;
+            rb[k] = row;
+        }
+        slope[0][k] = g3;
+        slope[1][k] = g4;
+        (prev_p, prev_v, prev_a) = (s, sd, acc);
+    }
+    if let Some((g, h)) = lin {
+        let st = &cb.stencils;
+        let w_is = par.w_imitation_s;
+        *h = cb.s;
+        for i in 0..N {
+            let mut gi = slope[0][i] * r[3][i] + slope[1][i] * r[4][i] + w_is * r[5][i];
+            // Residual k touches p_i through stencil coefficient k − i from the end.
+            for k in i..N.min(i + BAND) {
+                let m = BAND - 1 - (k - i);
+                gi += st.progress[m] * r[0][k] + st.accel[m] * r[1][k] + st.jerk[m] * r[2][k];
+                if back[k] {
+                    gi += st.reverse[m] * r[6][k];
+                }
+            }
+            g[i] = gi;
+            h[i][0] += slope[0][i] * slope[0][i] + slope[1][i] * slope[1][i] + w_is * w_is;
+        }
+        for (k, &b) in back.iter().enumerate() {
+            if b {
+                add_row(h, k, &st.reverse);
+            }
+        }
+    }
+    let costs = c.map(|x| 0.5 * x);
+    SEval { cost: costs.iter().sum(), costs }
+}
+
+/// ½r² per s-block of an evaluation, added into `costs` ([`Block`] order).
+fn add_s_costs(e: &SEval, costs: &mut [f32; N_BLOCKS]) {
+    for (b, c) in Block::S_PART.iter().zip(e.costs) {
+        costs[*b as usize] += c;
+    }
+}
+
+/// The d-part at `q`: ½Σr² per block (lat_accel, route, imitation_d) added into `costs`, the
+/// total returned, and Jᵀr in `grad` when given.
+pub fn eval_d(
+    v: &ProblemView<'_>,
+    st: &Stencils,
+    q: &[f32; N],
+    costs: &mut [f32; N_BLOCKS],
+    mut grad: Option<&mut [f32; N]>,
+) -> f32 {
+    let par = v.params;
+    let pr = v.problem;
+    let dt = par.dt;
+    let (mut prev_q, mut prev_v) = (pr.d0, pr.dd0);
+    let mut c = [0.0f32; 3];
+    if let Some(g) = grad.as_deref_mut() {
+        g.fill(0.0);
+    }
+    for k in 0..N {
+        let d = q[k];
+        let dd = (d - prev_q) / dt;
+        let r0 = par.w_lat_accel * (dd - prev_v) / dt;
+        let r1 = par.w_route * d;
+        let r2 = par.w_imitation_d * (d - v.targets[k][1]);
+        c[0] += r0 * r0;
+        c[1] += r1 * r1;
+        c[2] += r2 * r2;
+        if let Some(g) = grad.as_deref_mut() {
+            add_grad(g, k, &st.lat_accel, r0);
+            g[k] += par.w_route * r1 + par.w_imitation_d * r2;
+        }
+        (prev_q, prev_v) = (d, dd);
+    }
+    let mut total = 0.0;
+    for (b, ci) in Block::D_PART.iter().zip(c) {
+        costs[*b as usize] += 0.5 * ci;
+        total += 0.5 * ci;
+    }
+    total
+}
+
+/// ½‖r‖² per block at `x` = (p, q) (f32, the solver's own arithmetic).
+pub fn block_costs(v: &ProblemView<'_>, x: &[f32; N_VARS]) -> [f32; N_BLOCKS] {
+    let cb = ConstBand::new(v.params);
+    let mut costs = [0.0f32; N_BLOCKS];
+    let p: &[f32; N] = x[..N].try_into().expect("N_VARS = 2N");
+    let q: &[f32; N] = x[N..].try_into().expect("N_VARS = 2N");
+    add_s_costs(&eval_s(v, &cb, p, None), &mut costs);
+    eval_d(v, &cb.stencils, q, &mut costs, None);
+    costs
+}
+
+/// The s-part's normal equations at `p`: Jᵀr and the lower band of JᵀJ.
+pub fn linearize_s(v: &ProblemView<'_>, p: &[f32; N], g: &mut [f32; N], h: &mut Band) {
+    eval_s(v, &ConstBand::new(v.params), p, Some((g, h)));
+}
+
+/// The d-part's normal equations at `q`: Jᵀr and the lower band of JᵀJ (constant: the d-part
+/// is linear).
+pub fn linearize_d(v: &ProblemView<'_>, q: &[f32; N], g: &mut [f32; N], h: &mut Band) {
+    let cb = ConstBand::new(v.params);
+    let mut costs = [0.0f32; N_BLOCKS];
+    eval_d(v, &cb.stencils, q, &mut costs, Some(g));
+    *h = cb.d;
+}
 
 /// Runs `gauss_newton` for `params.n_problems` problems (the kernel's invocations).
 #[allow(clippy::too_many_arguments, reason = "mirrors the kernel's bindings")]
@@ -28,411 +389,126 @@ pub fn gauss_newton(
     params: &GnParams,
     problems: &[GnProblem],
     targets: &[[f32; 2]],
-    u_init: &[f32],
     pq: &[[f32; 2]],
-    flags: &[u32],
-    u_out: &mut [f32],
+    next: &[u32],
+    x_init: &[f32],
+    x_out: &mut [f32],
     summary: &mut [GnSummary],
 ) {
-    let f_n = params.n_frames as usize;
-    let stride = f_n * (params.n_stations as usize + 1);
+    let cb = ConstBand::new(params);
+    let stride = params.n_frames as usize * (params.n_stations as usize + 1);
     for b in 0..params.n_problems as usize {
         let t: &[[f32; 2]; N] =
             targets[b * N..(b + 1) * N].try_into().expect("targets has B*50 rows");
-        let u0: &[f32; N_VARS] =
-            u_init[b * N_VARS..(b + 1) * N_VARS].try_into().expect("u_init has B*100");
         let view = ProblemView {
             params,
             problem: &problems[b],
             targets: t,
             pq: &pq[b * stride..(b + 1) * stride],
+            next: &next[b * stride..(b + 1) * stride],
         };
+        let x0: &[f32; N_VARS] =
+            x_init[b * N_VARS..(b + 1) * N_VARS].try_into().expect("x_init has B*100");
         let out: &mut [f32; N_VARS] =
-            (&mut u_out[b * N_VARS..(b + 1) * N_VARS]).try_into().expect("u_out has B*100");
-        summary[b] = solve(&view, &flags[b * f_n..(b + 1) * f_n], u0, out);
+            (&mut x_out[b * N_VARS..(b + 1) * N_VARS]).try_into().expect("x_out has B*100");
+        summary[b] = solve(&view, &cb, x0, out);
     }
 }
 
-/// Scratch of one subsystem solve (kept off the stack frame of the hot loop).
-struct Scratch {
-    h: [f32; N * N],
-    b: [f32; N],
-    col: [f32; N],
-    x: [f32; N],
-    trial: [f32; N],
-}
-
-impl Scratch {
-    fn new() -> Box<Self> {
-        Box::new(Scratch {
-            h: [0.0; N * N],
-            b: [0.0; N],
-            col: [0.0; N],
-            x: [0.0; N],
-            trial: [0.0; N],
-        })
-    }
-}
-
-/// Damping state of one subsystem.
-#[derive(Clone, Copy)]
-struct Sub {
-    lambda: f32,
-    cost: f32,
-    done: bool,
-}
-
-/// Solves one problem; writes the final variables to `out`.
+/// Solves one problem; writes the final positions to `out`.
 pub fn solve(
     v: &ProblemView<'_>,
-    flags: &[u32],
-    u_init: &[f32; N_VARS],
+    cb: &ConstBand,
+    x_init: &[f32; N_VARS],
     out: &mut [f32; N_VARS],
 ) -> GnSummary {
-    let p = v.params;
+    let par = v.params;
     let q = v.problem;
-    out.copy_from_slice(u_init);
+    out.copy_from_slice(x_init);
     let mut summary = GnSummary::default();
-    let scalars = [q.s0, q.d0, q.v0, q.a0, q.dd0, q.v_limit, q.s_red, q.ego_front_m];
+    let scalars = [q.s0, q.d0, q.v0, q.a0, q.dd0, q.v_limit, q.s_red, q.ego_front_m, q.ego_rear_m];
     let finite = scalars.iter().all(|x| x.is_finite())
-        && u_init.iter().all(|x| x.is_finite())
-        && v.targets.iter().all(|t| t[0].is_finite() && t[1].is_finite())
-        && flags.iter().all(|&f| f == 0);
+        && x_init.iter().all(|x| x.is_finite())
+        && v.targets.iter().all(|t| t[0].is_finite() && t[1].is_finite());
     if q.status != 0 || !finite {
         summary.termination =
             if q.status != 0 { q.status } else { Termination::NonFiniteInput.code() };
         return summary;
     }
-    let mut us = [0.0f32; N];
-    let mut ud = [0.0f32; N];
-    us.copy_from_slice(&u_init[..N]);
-    ud.copy_from_slice(&u_init[N..]);
-    let mut costs = [0.0f32; N_BLOCKS];
-    let cs = eval_s(v, &us, &mut costs, None);
-    let cd = eval_d(v, &ud, &mut costs, None);
-    summary.initial_cost = cs + cd;
-    let mut sub_s = Sub { lambda: p.lambda_init, cost: cs, done: false };
-    let mut sub_d = Sub { lambda: p.lambda_init, cost: cd, done: false };
-    let mut sc = Scratch::new();
+    let st = &cb.stencils;
+    let mut p = [0.0f32; N];
+    let mut d = [0.0f32; N];
+    p.copy_from_slice(&x_init[..N]);
+    d.copy_from_slice(&x_init[N..]);
+    // d-part: linear least squares, one Newton step from the network plan.
+    let mut scratch = [0.0f32; N_BLOCKS];
+    let mut grad = [0.0f32; N];
+    let cost_d0 = eval_d(v, st, &d, &mut scratch, Some(&mut grad));
+    let mut h = cb.d;
+    for row in h.iter_mut() {
+        row[0] += 1e-6;
+    }
+    if band_cholesky(&mut h) {
+        band_solve(&h, &mut grad);
+        let trial: [f32; N] = std::array::from_fn(|k| d[k] - grad[k]);
+        if eval_d(v, st, &trial, &mut scratch, None) <= cost_d0 {
+            d = trial;
+        }
+    }
+    // s-part: damped Gauss-Newton. The accepted trial's linearisation is the next one.
+    let (mut g_cur, mut h_cur) = ([0.0f32; N], [[0.0f32; BAND]; N]);
+    let (mut g_try, mut h_try) = ([0.0f32; N], [[0.0f32; BAND]; N]);
+    let mut cur = eval_s(v, cb, &p, Some((&mut g_cur, &mut h_cur)));
+    summary.initial_cost = cur.cost + cost_d0;
+    let mut lambda = par.lambda_init;
+    let mut termination = Termination::MaxIterations;
     let mut iterations = 0;
-    for _ in 0..p.max_iterations {
-        if sub_s.done && sub_d.done {
+    while iterations < par.max_iterations {
+        iterations += 1;
+        if g_cur.iter().fold(0.0f32, |m, x| m.max(x.abs())) < par.grad_tol {
+            termination = Termination::Converged;
             break;
         }
-        iterations += 1;
-        if !sub_s.done {
-            step(v, &mut us, &mut sub_s, &mut sc, true);
+        let mut a = h_cur;
+        for row in a.iter_mut() {
+            row[0] = row[0] * (1.0 + lambda) + 1e-6;
         }
-        if !sub_d.done {
-            step(v, &mut ud, &mut sub_d, &mut sc, false);
+        let mut accepted = false;
+        if band_cholesky(&mut a) {
+            let mut step = g_cur;
+            band_solve(&a, &mut step);
+            let trial: [f32; N] = std::array::from_fn(|k| p[k] - step[k]);
+            let tl = eval_s(v, cb, &trial, Some((&mut g_try, &mut h_try)));
+            // `<` is false for NaN, so a non-finite trial is a rejected step.
+            if tl.cost < cur.cost {
+                let decrease = cur.cost - tl.cost;
+                p = trial;
+                cur = tl;
+                std::mem::swap(&mut g_cur, &mut g_try);
+                std::mem::swap(&mut h_cur, &mut h_try);
+                lambda = (lambda * par.lambda_down).max(par.lambda_min);
+                accepted = true;
+                if decrease <= par.cost_tol_rel * cur.cost + par.cost_tol_abs {
+                    termination = Termination::Converged;
+                    break;
+                }
+            }
+        }
+        if !accepted {
+            lambda *= par.lambda_up;
+            if lambda > par.lambda_max {
+                termination = Termination::Stalled;
+                break;
+            }
         }
     }
-    out[..N].copy_from_slice(&us);
-    out[N..].copy_from_slice(&ud);
+    out[..N].copy_from_slice(&p);
+    out[N..].copy_from_slice(&d);
     let mut costs = [0.0f32; N_BLOCKS];
-    eval_s(v, &us, &mut costs, None);
-    eval_d(v, &ud, &mut costs, None);
+    add_s_costs(&cur, &mut costs);
+    eval_d(v, st, &d, &mut costs, None);
     summary.costs = costs;
     summary.iterations = iterations;
-    summary.termination =
-        if sub_s.done && sub_d.done { Termination::Converged } else { Termination::MaxIterations }
-            .code();
+    summary.termination = termination.code();
     summary
-}
-
-/// One damped Gauss-Newton step of the s (`is_s`) or d subsystem.
-fn step(v: &ProblemView<'_>, u: &mut [f32; N], sub: &mut Sub, sc: &mut Scratch, is_s: bool) {
-    let p = v.params;
-    let mut scratch_costs = [0.0f32; N_BLOCKS];
-    if is_s {
-        linearize_s(v, u, &mut sc.h, &mut sc.b);
-    } else {
-        linearize_d(v, u, &mut sc.h, &mut sc.b);
-    }
-    let gmax = sc.b.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-    if gmax < p.grad_tol {
-        sub.done = true;
-        return;
-    }
-    let ok = damped_solve(&mut sc.h, &sc.b, sub.lambda, &mut sc.col, &mut sc.x);
-    let mut new_cost = f32::INFINITY;
-    if ok {
-        for ((t, ui), xi) in sc.trial.iter_mut().zip(u.iter()).zip(&sc.x) {
-            *t = ui - xi;
-        }
-        new_cost = if is_s {
-            eval_s(v, &sc.trial, &mut scratch_costs, None)
-        } else {
-            eval_d(v, &sc.trial, &mut scratch_costs, None)
-        };
-    }
-    // `new_cost < cost` is false for NaN, so a non-finite trial is a rejected step.
-    if new_cost < sub.cost {
-        let decrease = sub.cost - new_cost;
-        u.copy_from_slice(&sc.trial);
-        sub.cost = new_cost;
-        sub.lambda = (sub.lambda * p.lambda_down).max(p.lambda_min);
-        if decrease <= p.cost_tol_rel * new_cost + p.cost_tol_abs {
-            sub.done = true;
-        }
-    } else {
-        sub.lambda *= p.lambda_up;
-        if sub.lambda > p.lambda_max {
-            sub.done = true;
-        }
-    }
-}
-
-/// Cholesky of (H with H_ii·(1+λ) + 1e-6) in the lower triangle of `h` (destroyed), then
-/// x = A⁻¹ b. Returns false if a pivot is not positive and finite.
-fn damped_solve(
-    h: &mut [f32; N * N],
-    b: &[f32; N],
-    lambda: f32,
-    col: &mut [f32; N],
-    x: &mut [f32; N],
-) -> bool {
-    for i in 0..N {
-        h[i * N + i] = h[i * N + i] * (1.0 + lambda) + 1e-6;
-    }
-    for k in 0..N {
-        let d = h[k * N + k];
-        if !(d > 0.0 && d.is_finite()) {
-            return false;
-        }
-        let l = d.sqrt();
-        h[k * N + k] = l;
-        for i in k + 1..N {
-            let v = h[i * N + k] / l;
-            h[i * N + k] = v;
-            col[i] = v;
-        }
-        for i in k + 1..N {
-            let lik = col[i];
-            let row = &mut h[i * N + k + 1..i * N + i + 1];
-            for (a, c) in row.iter_mut().zip(&col[k + 1..=i]) {
-                *a -= lik * c;
-            }
-        }
-    }
-    // L y = b, then Lᵀ x = y.
-    for i in 0..N {
-        let mut s = b[i];
-        for j in 0..i {
-            s -= h[i * N + j] * x[j];
-        }
-        x[i] = s / h[i * N + i];
-    }
-    for i in (0..N).rev() {
-        let mut s = x[i];
-        for j in i + 1..N {
-            s -= h[j * N + i] * x[j];
-        }
-        x[i] = s / h[i * N + i];
-    }
-    true
-}
-
-/// Per-step linearisation terms of one subsystem: suffix slopes G_k = Σ g², GR_k = Σ g·r,
-/// diagonal terms (D_k, Db_k), and the banded residuals' values.
-pub(crate) struct Lin {
-    g2: [f32; N],
-    gr: [f32; N],
-    diag: [f32; N],
-    diag_b: [f32; N],
-    band1: [f32; N],
-    band2: [f32; N],
-}
-
-impl Lin {
-    fn new() -> Self {
-        Lin {
-            g2: [0.0; N],
-            gr: [0.0; N],
-            diag: [0.0; N],
-            diag_b: [0.0; N],
-            band1: [0.0; N],
-            band2: [0.0; N],
-        }
-    }
-}
-
-/// s-part residuals at `us`: adds ½r² per block to `costs`, returns their sum, and fills `lin`.
-pub(crate) fn eval_s(
-    v: &ProblemView<'_>,
-    us: &[f32; N],
-    costs: &mut [f32; N_BLOCKS],
-    mut lin: Option<&mut Lin>,
-) -> f32 {
-    let p = v.params;
-    let q = v.problem;
-    let dt = p.dt;
-    let stride = p.n_stations as usize + 1;
-    let red = red_light_active(q);
-    let s_stop = q.s_red - p.red_light_margin_m;
-    let mut s = q.s0;
-    let mut c = [0.0f32; N_BLOCKS];
-    for k in 0..N {
-        let sd = us[k];
-        s += dt * sd;
-        let sd1 = if k >= 1 { us[k - 1] } else { q.v0 };
-        let acc = (sd - sd1) / dt;
-        let acc1 = if k >= 1 { (sd1 - if k >= 2 { us[k - 2] } else { q.v0 }) / dt } else { q.a0 };
-        let r0 = p.w_progress * (sd - q.v_limit);
-        let r1 = p.w_accel * acc;
-        let r2 = p.w_jerk * (acc - acc1) / dt;
-        let pen = s + q.ego_front_m - s_stop;
-        let (r5, g5) =
-            if red && pen > 0.0 { (p.w_red_light * pen, p.w_red_light) } else { (0.0, 0.0) };
-        let (f0, alpha) = frame_weight(k, dt, p.frame_dt, p.n_frames);
-        let sf = s.max(q.s0) + q.ego_front_m + p.safety_offset_m;
-        let (c0, dc0) = safety_frame(v.pq, f0 * stride, stride, sf, p.station_spacing_m);
-        let (c1, dc1) = safety_frame(v.pq, (f0 + 1) * stride, stride, sf, p.station_spacing_m);
-        let r6 = p.w_safety * ((1.0 - alpha) * c0 + alpha * c1);
-        let g6 = if s >= q.s0 { p.w_safety * ((1.0 - alpha) * dc0 + alpha * dc1) } else { 0.0 };
-        let r7 = p.w_imitation_s * (s - v.targets[k][0]);
-        let g7 = p.w_imitation_s;
-        let (r9, g9) = if sd < 0.0 { (p.w_reverse * sd, p.w_reverse) } else { (0.0, 0.0) };
-        c[Block::Progress as usize] += r0 * r0;
-        c[Block::Accel as usize] += r1 * r1;
-        c[Block::Jerk as usize] += r2 * r2;
-        c[Block::RedLight as usize] += r5 * r5;
-        c[Block::Safety as usize] += r6 * r6;
-        c[Block::ImitationS as usize] += r7 * r7;
-        c[Block::Reverse as usize] += r9 * r9;
-        if let Some(l) = lin.as_deref_mut() {
-            l.g2[k] = g5 * g5 + g6 * g6 + g7 * g7;
-            l.gr[k] = g5 * r5 + g6 * r6 + g7 * r7;
-            l.diag[k] = p.w_progress * p.w_progress + g9 * g9;
-            l.diag_b[k] = p.w_progress * r0 + g9 * r9;
-            l.band1[k] = r1;
-            l.band2[k] = r2;
-        }
-    }
-    let mut total = 0.0;
-    for blk in Block::S_PART {
-        let i = blk as usize;
-        costs[i] += 0.5 * c[i];
-        total += 0.5 * c[i];
-    }
-    total
-}
-
-/// d-part residuals at `ud`; see [`eval_s`].
-pub(crate) fn eval_d(
-    v: &ProblemView<'_>,
-    ud: &[f32; N],
-    costs: &mut [f32; N_BLOCKS],
-    mut lin: Option<&mut Lin>,
-) -> f32 {
-    let p = v.params;
-    let q = v.problem;
-    let dt = p.dt;
-    let mut d = q.d0;
-    let mut c = [0.0f32; N_BLOCKS];
-    for k in 0..N {
-        let dd = ud[k];
-        d += dt * dd;
-        let dd1 = if k >= 1 { ud[k - 1] } else { q.dd0 };
-        let r3 = p.w_lat_accel * (dd - dd1) / dt;
-        let r4 = p.w_route * d;
-        let r8 = p.w_imitation_d * (d - v.targets[k][1]);
-        c[Block::LatAccel as usize] += r3 * r3;
-        c[Block::Route as usize] += r4 * r4;
-        c[Block::ImitationD as usize] += r8 * r8;
-        if let Some(l) = lin.as_deref_mut() {
-            l.g2[k] = p.w_route * p.w_route + p.w_imitation_d * p.w_imitation_d;
-            l.gr[k] = p.w_route * r4 + p.w_imitation_d * r8;
-            l.diag[k] = 0.0;
-            l.diag_b[k] = 0.0;
-            l.band1[k] = r3;
-            l.band2[k] = 0.0;
-        }
-    }
-    let mut total = 0.0;
-    for blk in Block::D_PART {
-        let i = blk as usize;
-        costs[i] += 0.5 * c[i];
-        total += 0.5 * c[i];
-    }
-    total
-}
-
-/// ½‖r‖² per block at `u` (f32, the solver's own arithmetic).
-pub fn block_costs(v: &ProblemView<'_>, u: &[f32; N_VARS]) -> [f32; N_BLOCKS] {
-    let mut costs = [0.0f32; N_BLOCKS];
-    let us: &[f32; N] = u[..N].try_into().expect("N_VARS = 2N");
-    let ud: &[f32; N] = u[N..].try_into().expect("N_VARS = 2N");
-    eval_s(v, us, &mut costs, None);
-    eval_d(v, ud, &mut costs, None);
-    costs
-}
-
-/// c_f(s) and its slope from the prefix sums of one frame starting at `base` (f32; mirrors
-/// `safety_frame` in `shaders/gauss_newton.wgsl`).
-#[inline]
-pub fn safety_frame(pq: &[[f32; 2]], base: usize, stride: usize, s: f32, ds: f32) -> (f32, f32) {
-    let n = ceil_f32(s / ds).clamp(0.0, (stride - 1) as f32) as usize;
-    let e = pq[base + n];
-    (s * e[0] - e[1], e[0])
-}
-
-/// Normal equations of the s-part at `us`: lower triangle of JᵀJ (row-major 50 x 50) and Jᵀr.
-pub fn linearize_s(v: &ProblemView<'_>, us: &[f32; N], h: &mut [f32; N * N], b: &mut [f32; N]) {
-    let mut lin = Lin::new();
-    let mut costs = [0.0; N_BLOCKS];
-    eval_s(v, us, &mut costs, Some(&mut lin));
-    let dt = v.params.dt;
-    let a = v.params.w_accel / dt;
-    let c = v.params.w_jerk / (dt * dt);
-    assemble(&lin, dt, h, b);
-    for k in 0..N {
-        add_band(h, b, k, &[(0, a), (1, -a)], lin.band1[k]);
-        add_band(h, b, k, &[(0, c), (1, -2.0 * c), (2, c)], lin.band2[k]);
-    }
-}
-
-/// Normal equations of the d-part at `ud`; see [`linearize_s`].
-pub fn linearize_d(v: &ProblemView<'_>, ud: &[f32; N], h: &mut [f32; N * N], b: &mut [f32; N]) {
-    let mut lin = Lin::new();
-    let mut costs = [0.0; N_BLOCKS];
-    eval_d(v, ud, &mut costs, Some(&mut lin));
-    let dt = v.params.dt;
-    let la = v.params.w_lat_accel / dt;
-    assemble(&lin, dt, h, b);
-    for k in 0..N {
-        add_band(h, b, k, &[(0, la), (1, -la)], lin.band1[k]);
-    }
-}
-
-/// Suffix-sum and diagonal part: H_ij = dt²·Σ_{k≥i} G_k for j ≤ i, b_i = dt·Σ_{k≥i} GR_k.
-fn assemble(lin: &Lin, dt: f32, h: &mut [f32; N * N], b: &mut [f32; N]) {
-    let (mut sg, mut sr) = (0.0f32, 0.0f32);
-    for i in (0..N).rev() {
-        sg += lin.g2[i];
-        sr += lin.gr[i];
-        let hv = dt * dt * sg;
-        h[i * N..i * N + i + 1].fill(hv);
-        h[i * N + i] += lin.diag[i];
-        b[i] = dt * sr + lin.diag_b[i];
-    }
-}
-
-/// Adds one banded residual row k (coefficients on variables k − lag) to the lower triangle.
-#[inline]
-fn add_band(h: &mut [f32; N * N], b: &mut [f32; N], k: usize, coefs: &[(usize, f32)], r: f32) {
-    for &(lp, cp) in coefs {
-        if lp > k {
-            continue;
-        }
-        let pcol = k - lp;
-        b[pcol] += cp * r;
-        for &(lq, cq) in coefs {
-            // Lower triangle only: row pcol ≥ column qcol, i.e. lq ≥ lp.
-            if lq > k || lq < lp {
-                continue;
-            }
-            h[pcol * N + (k - lq)] += cp * cq;
-        }
-    }
 }

@@ -1,7 +1,7 @@
 //! CPU twins of the three refiner kernels. Each is written as a loop over the kernel's
-//! invocations, reading the same [`crate::gpu::layout`] structs and flat buffers as the WGSL,
-//! so `tests/gpu_refine.rs` can compare them element by element. They are also the fallback
-//! path of [`crate::refine::Refiner`] (called per problem, with rayon over problems).
+//! invocations, reading the same [`crate::refine::layout`] structs and flat buffers as the
+//! WGSL, so `tests/gpu/gpu_refine.rs` can compare them element by element. They are also the
+//! fallback path of [`crate::refine::Refiner`] (called per problem, with rayon over problems).
 //!
 //! | twin | shader |
 //! |---|---|

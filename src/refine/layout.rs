@@ -1,9 +1,10 @@
 //! `#[repr(C)]` bytemuck mirrors of every WGSL struct of the refiner kernels.
 //!
 //! Keep in sync with `shaders/common.wgsl` (same field order, names and types). The test
-//! `layout_sizes_match_naga` in `tests/gpu_refine.rs` compares each `size_of` here with the
+//! `layout_sizes_match_naga` in `tests/gpu/gpu_refine.rs` compares each `size_of` here with the
 //! span naga reflects from the WGSL, so drift fails on CPU-only CI too. The CPU twins in
-//! `refine::cpu` take these same structs, so both sides read one definition of the inputs.
+//! [`crate::refine::cpu`] take these same structs, so both sides read one definition of the
+//! inputs.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -14,17 +15,16 @@ use bytemuck::{Pod, Zeroable};
 pub struct FrenetParams {
     /// Problems in this dispatch.
     pub n_problems: u32,
-    /// Index of the dispatch's first problem in the batch (geometry and outputs are indexed
-    /// by `problem_offset + local`, the chunked occupancy and c_ogm buffers by `local`).
+    /// Index of the dispatch's first problem in the batch: geometry, problems and outputs
+    /// are indexed by `problem_offset + local`, the chunked occupancy buffer by `local`.
     pub problem_offset: u32,
     /// Stations S.
     pub n_stations: u32,
-    /// Lateral cells D.
+    /// Lateral cells D of the corridor (their spacing is per problem,
+    /// [`GnProblem::lateral_spacing_m`]).
     pub n_lateral: u32,
     /// Station spacing, metres.
     pub station_spacing_m: f32,
-    /// Lateral spacing, metres.
-    pub lateral_spacing_m: f32,
     /// Occupancy grid side in pixels (128).
     pub grid_size: u32,
     /// Frames F (current + predicted = 6).
@@ -35,12 +35,12 @@ pub struct FrenetParams {
     pub sdc_row: f32,
     /// Column of the SDC (64).
     pub sdc_col: f32,
-    /// ε of s_safe.
+    /// ε: a station is confident when its column mass exceeds it.
     pub epsilon: f32,
-    /// λ_u for vehicle, pedestrian, cyclist, occluded (WGSL `vec4<f32>`, offset 48).
-    pub class_weights: [f32; 4],
+    /// Padding to 16 bytes.
+    pub _pad: u32,
 }
-const _: () = assert!(core::mem::size_of::<FrenetParams>() == 64);
+const _: () = assert!(core::mem::size_of::<FrenetParams>() == 48);
 
 /// Parameters of `gauss_newton` (a uniform). Keep in sync with `struct GnParams` in
 /// `shaders/common.wgsl`; the meaning of each field is documented on
@@ -68,7 +68,8 @@ pub struct GnParams {
     pub w_imitation_s: f32,
     pub w_imitation_d: f32,
     pub w_reverse: f32,
-    pub red_light_margin_m: f32,
+    /// red_light_margin_m + red_light_slack_m.
+    pub red_light_offset_m: f32,
     pub lambda_init: f32,
     pub lambda_up: f32,
     pub lambda_down: f32,
@@ -83,7 +84,7 @@ pub struct GnParams {
 }
 const _: () = assert!(core::mem::size_of::<GnParams>() == 112);
 
-/// One Gauss-Newton problem: the ego's Frenet state and the scalars of the costs.
+/// One problem: the ego's Frenet state, its size and the scalars of the costs.
 /// Keep in sync with `struct GnProblem` in `shaders/common.wgsl`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
@@ -104,13 +105,17 @@ pub struct GnProblem {
     pub s_red: f32,
     /// Distance from the ego's reference point to its front bumper, metres.
     pub ego_front_m: f32,
+    /// Distance from the ego's reference point to its rear bumper, metres: occupancy counts
+    /// for the safety cost from the planned rear onwards.
+    pub ego_rear_m: f32,
+    /// Spacing of the corridor's lateral cells, metres: the corridor spans the ego's width
+    /// plus the configured margin.
+    pub lateral_spacing_m: f32,
     /// 1 when a red light applies, else 0.
     pub has_red: u32,
     /// 0 when the host accepted the inputs; otherwise a [`crate::refine::Termination`] code,
-    /// and the kernel leaves the problem untouched.
+    /// and the kernels leave the problem untouched.
     pub status: u32,
-    /// Padding to 16 bytes.
-    pub _pad: [u32; 2],
 }
 const _: () = assert!(core::mem::size_of::<GnProblem>() == 48);
 
@@ -123,7 +128,7 @@ pub struct GnSummary {
     pub costs: [f32; 10],
     /// Total cost at the initial iterate.
     pub initial_cost: f32,
-    /// Iterations in which at least one of the two subsystems was still being solved.
+    /// Damped Gauss-Newton iterations of the s-part (the d-part is linear: one solve).
     pub iterations: u32,
     /// [`crate::refine::Termination`] code.
     pub termination: u32,

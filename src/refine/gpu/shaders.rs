@@ -1,6 +1,6 @@
 //! WGSL sources of the refiner kernels, each assembled as `common.wgsl` + the kernel's file
 //! (one entry point `main` per kernel). The same strings are parsed and validated by naga in
-//! `tests/gpu_refine.rs`, so a shader error fails on CPU-only CI too.
+//! `tests/gpu/gpu_refine.rs`, so a shader error fails on CPU-only CI too.
 
 /// Which kernel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -14,21 +14,21 @@ pub enum ShaderId {
 }
 
 /// Shared structs and helpers (`shaders/common.wgsl`).
-pub const COMMON: &str = include_str!("../../shaders/common.wgsl");
+pub const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 /// `common.wgsl` + `frenet_gather.wgsl`.
 pub const FRENET_GATHER: &str = concat!(
-    include_str!("../../shaders/common.wgsl"),
-    include_str!("../../shaders/frenet_gather.wgsl")
+    include_str!("../../../shaders/common.wgsl"),
+    include_str!("../../../shaders/frenet_gather.wgsl")
 );
 /// `common.wgsl` + `occupancy_cost.wgsl`.
 pub const OCCUPANCY_COST: &str = concat!(
-    include_str!("../../shaders/common.wgsl"),
-    include_str!("../../shaders/occupancy_cost.wgsl")
+    include_str!("../../../shaders/common.wgsl"),
+    include_str!("../../../shaders/occupancy_cost.wgsl")
 );
 /// `common.wgsl` + `gauss_newton.wgsl`.
 pub const GAUSS_NEWTON: &str = concat!(
-    include_str!("../../shaders/common.wgsl"),
-    include_str!("../../shaders/gauss_newton.wgsl")
+    include_str!("../../../shaders/common.wgsl"),
+    include_str!("../../../shaders/gauss_newton.wgsl")
 );
 
 impl ShaderId {
@@ -52,5 +52,14 @@ impl ShaderId {
             ShaderId::OccupancyCost => "opgp.occupancy_cost",
             ShaderId::GaussNewton => "opgp.gauss_newton",
         }
+    }
+
+    /// Its compute pipeline and bind-group layout (uniform at 0, `n_storage` storage buffers).
+    pub fn pipeline(
+        self,
+        device: &wgpu::Device,
+        n_storage: u32,
+    ) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
+        crate::gpu::buffers::make_pipeline(device, self.label(), self.source(), n_storage)
     }
 }
