@@ -25,7 +25,9 @@ use crate::features::{FeatureConfig, Sample};
 
 pub mod build;
 mod codec;
-pub use build::{ShardReport, build_shard, shard_path};
+pub use build::{
+    Failure, FailuresFile, RepairRecord, ShardReport, build_shard, failures_path, shard_path,
+};
 pub use codec::{decode_sample, encode_sample};
 
 /// File magic.
@@ -83,6 +85,17 @@ pub enum CacheError {
     /// The input TFRecord could not be read.
     #[error(transparent)]
     Input(#[from] crate::womd::tfrecord::TfRecordError),
+    /// A record whose CRC is right but whose contents do not fit the config: wrong shapes or
+    /// lengths, or a non-finite vector value ([`Sample::check_shapes`]).
+    #[error("{path}: record {record}: {reason}")]
+    BadRecord {
+        /// File.
+        path: PathBuf,
+        /// Record index in the shard.
+        record: usize,
+        /// What does not fit.
+        reason: String,
+    },
     /// Index beyond the cache.
     #[error("sample {index} requested, the cache holds {len}")]
     OutOfRange {
@@ -260,6 +273,8 @@ impl Shard {
 /// Random access to the samples of a cache folder (or one shard file), memory-mapped.
 pub struct CacheReader {
     shards: Vec<Shard>,
+    /// The config every record is checked against on read.
+    cfg: FeatureConfig,
     /// (shard, record) of each global index.
     order: Vec<(usize, usize)>,
 }
@@ -290,7 +305,7 @@ impl CacheReader {
             order.extend((0..s.index.len()).map(|r| (si, r)));
             shards.push(s);
         }
-        Ok(Self { shards, order })
+        Ok(Self { shards, order, cfg: cfg.clone() })
     }
 
     /// Samples in the cache.
@@ -303,7 +318,8 @@ impl CacheReader {
         self.order.is_empty()
     }
 
-    /// Decodes sample `index` (CRC-checked).
+    /// Decodes sample `index`: CRC-checked, then its shapes and lengths checked against the
+    /// config ([`Sample::check_shapes`]), so every sample returned fits the batching code.
     pub fn get(&self, index: usize) -> Result<Sample, CacheError> {
         let &(si, r) =
             self.order.get(index).ok_or(CacheError::OutOfRange { index, len: self.order.len() })?;
@@ -314,7 +330,13 @@ impl CacheReader {
         if crc32c::crc32c(bytes) != crc {
             return Err(bad(format!("record {r}: CRC mismatch")));
         }
-        decode_sample(bytes).map_err(|e| bad(format!("record {r}: {e}")))
+        let sample = decode_sample(bytes).map_err(|e| bad(format!("record {r}: {e}")))?;
+        sample.check_shapes(&self.cfg).map_err(|reason| CacheError::BadRecord {
+            path: s.path.clone(),
+            record: r,
+            reason,
+        })?;
+        Ok(sample)
     }
 }
 

@@ -128,16 +128,22 @@ impl Image {
         text(self, 3 * u, y0 + 2 * u, label, [235, 235, 235], u);
     }
 
-    /// Writes the image as an 8-bit RGB PNG.
+    /// Writes the image as an 8-bit RGB PNG, atomically ([`crate::atomic_file`]).
     pub fn write_png(&self, path: &Path) -> std::io::Result<()> {
-        let file = std::fs::File::create(path)?;
-        let mut enc =
-            png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut w = enc.write_header().map_err(std::io::Error::other)?;
-        w.write_image_data(&self.rgb).map_err(std::io::Error::other)?;
-        w.finish().map_err(std::io::Error::other)
+        let mut bytes = Vec::new();
+        {
+            let mut enc = png::Encoder::new(
+                BufWriter::new(&mut bytes),
+                self.width as u32,
+                self.height as u32,
+            );
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut w = enc.write_header().map_err(std::io::Error::other)?;
+            w.write_image_data(&self.rgb).map_err(std::io::Error::other)?;
+            w.finish().map_err(std::io::Error::other)?;
+        }
+        crate::atomic_file::write(path, &bytes)
     }
 }
 

@@ -1,17 +1,22 @@
 //! Building cache shards from TFRecord files: one shard per input file, resumable.
+//!
+//! Beside each shard, `<shard>.failures.json` ([`FailuresFile`]) lists the anchors that were
+//! skipped (with their reason) and the repairs validation made, per scenario. It is written
+//! atomically before the shard is renamed into place, so a complete shard always has its
+//! complete failures file (none when nothing was skipped or repaired).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::{CacheError, ShardWriter, shard_header};
-use crate::features::{FeatureConfig, anchor_steps, build_sample};
+use crate::features::{FeatureConfig, anchor_steps, scenario_samples};
 use crate::womd::tfrecord::{ReaderOptions, RecordReader};
 
 /// A scenario (anchor) that could not be turned into a sample.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Failure {
     /// Scenario id.
     pub scenario_id: String,
@@ -21,6 +26,54 @@ pub struct Failure {
     pub reason: String,
     /// The full message.
     pub error: String,
+}
+
+/// Repairs validation made to one scenario, for one reason.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RepairRecord {
+    /// Scenario id.
+    pub scenario_id: String,
+    /// Stable reason label (`Repair::reason`).
+    pub reason: String,
+    /// How many items (agents, points, states, limits) were repaired.
+    pub count: u64,
+}
+
+/// The contents of `<shard>.failures.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FailuresFile {
+    /// Anchors not turned into samples.
+    pub skipped: Vec<Failure>,
+    /// Repairs, per scenario and reason.
+    pub repaired: Vec<RepairRecord>,
+}
+
+impl FailuresFile {
+    /// Reads one; `None` when absent. An older build wrote a bare list of failures: read too.
+    pub fn read(path: &Path) -> Result<Option<Self>, CacheError> {
+        let bytes = match std::fs::read(path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(source) => return Err(CacheError::Io { path: path.to_path_buf(), source }),
+        };
+        let corrupt = |e: serde_json::Error| CacheError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("not a failures file: {e}"),
+        };
+        match serde_json::from_slice::<Self>(&bytes) {
+            Ok(f) => Ok(Some(f)),
+            Err(e) => serde_json::from_slice::<Vec<Failure>>(&bytes)
+                .map(|skipped| Some(Self { skipped, repaired: Vec::new() }))
+                .map_err(|_| corrupt(e)),
+        }
+    }
+}
+
+/// `<shard>.failures.json` beside `shard`.
+pub fn failures_path(shard: &Path) -> PathBuf {
+    let mut p = shard.as_os_str().to_owned();
+    p.push(".failures.json");
+    PathBuf::from(p)
 }
 
 /// What building one shard did.
@@ -36,6 +89,8 @@ pub struct ShardReport {
     pub bytes: u64,
     /// Failed anchors.
     pub failures: Vec<Failure>,
+    /// Repairs made by validation, per scenario and reason.
+    pub repairs: Vec<RepairRecord>,
     /// Corrupt records skipped (with `skip_corrupt`).
     pub corrupt_records: usize,
 }
@@ -49,6 +104,15 @@ impl ShardReport {
         }
         if self.corrupt_records > 0 {
             m.insert("corrupt_record".into(), self.corrupt_records);
+        }
+        m
+    }
+
+    /// Repairs counted by reason.
+    pub fn repair_counts(&self) -> BTreeMap<String, u64> {
+        let mut m = BTreeMap::new();
+        for r in &self.repairs {
+            *m.entry(r.reason.clone()).or_default() += r.count;
         }
         m
     }
@@ -108,31 +172,56 @@ pub fn build_shard(
         if batch.is_empty() {
             break;
         }
-        let results: Vec<_> = batch
-            .par_iter()
-            .map(|s| {
-                anchor_steps(s, cfg)
-                    .into_iter()
-                    .map(|a| (s.scenario_id().to_string(), a, build_sample(s, cfg, a)))
-                    .collect::<Vec<_>>()
-            })
-            .collect();
+        let results: Vec<_> = batch.par_iter().map(|s| scenario_samples(s, cfg)).collect();
         report.scenarios += batch.len();
-        for (scenario_id, anchor_step, r) in results.into_iter().flatten() {
-            match r {
-                Ok(sample) => writer.push(&sample)?,
-                Err(e) => report.failures.push(Failure {
-                    scenario_id,
-                    anchor_step,
-                    reason: e.reason().to_string(),
-                    error: e.to_string(),
-                }),
+        for (s, r) in batch.iter().zip(results) {
+            let scenario_id = s.scenario_id().to_string();
+            let samples = match r {
+                Ok(r) => {
+                    report.repairs.extend(r.repairs.iter().map(|(reason, count)| RepairRecord {
+                        scenario_id: scenario_id.clone(),
+                        reason: reason.to_string(),
+                        count,
+                    }));
+                    r.samples
+                }
+                // A skip of the whole scenario counts at each of its anchors.
+                Err(e) => anchor_steps(s, cfg).into_iter().map(|a| (a, Err(e.clone()))).collect(),
+            };
+            for (anchor_step, r) in samples {
+                match r {
+                    Ok(sample) => writer.push(&sample)?,
+                    Err(e) => report.failures.push(Failure {
+                        scenario_id: scenario_id.clone(),
+                        anchor_step,
+                        reason: e.reason().to_string(),
+                        error: e.to_string(),
+                    }),
+                }
             }
         }
         progress(report.scenarios);
     }
     report.corrupt_records = reader.skipped().len();
     report.samples = writer.len();
+    // The failures file first, the shard last: a complete shard has its failures file.
+    let fpath = failures_path(dest);
+    if report.failures.is_empty() && report.repairs.is_empty() {
+        match std::fs::remove_file(&fpath) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(source) => return Err(CacheError::Io { path: fpath, source }),
+        }
+    } else {
+        let file =
+            FailuresFile { skipped: report.failures.clone(), repaired: report.repairs.clone() };
+        let json = serde_json::to_vec_pretty(&file).map_err(|e| CacheError::Corrupt {
+            path: fpath.clone(),
+            reason: format!("encoding the failures: {e}"),
+        })?;
+        crate::atomic_file::write(&fpath, &json)
+            .map_err(|source| CacheError::Io { path: fpath.clone(), source })?;
+    }
     report.bytes = writer.finish()?;
     Ok(report)
 }

@@ -244,10 +244,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     if shard.count == 1 {
         let json = args.out.join("report.json");
-        fs::write(&json, report.to_json())
+        opgp::atomic_file::write(&json, report.to_json().as_bytes())
             .with_context(|| format!("writing {}", json.display()))?;
         let md = args.out.join("report.md");
-        fs::write(&md, report.to_markdown())
+        opgp::atomic_file::write(&md, report.to_markdown().as_bytes())
             .with_context(|| format!("writing {}", md.display()))?;
     } else {
         eprintln!(

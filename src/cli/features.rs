@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use opgp::features::raster::{CLASSES, rasterise};
 use opgp::features::roadgraph::{ROADGRAPH_PLANES, render_roadgraph};
-use opgp::features::{FeatureConfig, build_sample};
+use opgp::features::{FeatureConfig, sample_at, validate};
 use serde_json::json;
 
 /// Rasterise one scenario (Waymo-exact occupancy, flow, road graph) and dump the grids.
@@ -57,13 +57,20 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 /// Runs the subcommand.
 pub fn run(args: FeaturesArgs) -> anyhow::Result<()> {
     let cfg = load_config(args.config.as_deref(), &args.grid)?;
-    let scenario = super::scenario_at(&args.input, args.index)?;
+    let original = super::scenario_at(&args.input, args.index)?;
+    // Validated like every scenario on its way to features; the dump shows the repaired one.
+    let valid = validate(&original, &cfg)
+        .with_context(|| format!("scenario {} fails validation", original.scenario_id()))?;
+    for (reason, n) in valid.repairs().iter() {
+        eprintln!("repaired: {n} x {reason}");
+    }
+    let scenario = valid.scenario();
     let anchor = scenario.current_time_index() as usize;
-    let (frame, _, r) = rasterise(&scenario, &cfg, anchor)
+    let (frame, _, r) = rasterise(scenario, &cfg, anchor)
         .with_context(|| format!("scenario {}", scenario.scenario_id()))?;
-    let rg = render_roadgraph(&scenario, &frame, &cfg.grid, anchor);
+    let rg = render_roadgraph(scenario, &frame, &cfg.grid, anchor);
     // The vector side and the route, summarised (a failure here does not stop the dump).
-    let vectors = match build_sample(&scenario, &cfg, anchor) {
+    let vectors = match sample_at(&valid, &cfg, anchor) {
         Ok(s) => {
             let r = &s.route;
             json!({

@@ -74,9 +74,10 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
     }
     let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1);
     if let Some(out) = &args.out {
-        fs::write(out, report.to_json()).with_context(|| format!("writing {}", out.display()))?;
+        opgp::atomic_file::write(out, report.to_json().as_bytes())
+            .with_context(|| format!("writing {}", out.display()))?;
         let md = out.with_extension("md");
-        fs::write(&md, report.to_markdown())
+        opgp::atomic_file::write(&md, report.to_markdown().as_bytes())
             .with_context(|| format!("writing {}", md.display()))?;
     }
     eprintln!("merged {} parts: {} scenes", parts.len(), report.scenes);

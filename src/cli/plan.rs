@@ -43,11 +43,18 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         .with_context(|| format!("loading the network from {}", args.checkpoint.display()))?;
     let refiner = Refiner::new(RefinerConfig::default(), compute.gpu())?;
     let scenario = super::scenario_at(&args.input, args.index)?;
+    let features = FeatureConfig::opgp();
+    // plan_scene validates too; here to say what validation skipped or repaired.
+    let valid = opgp::features::validate(&scenario, &features)
+        .with_context(|| format!("scenario {} fails validation", scenario.scenario_id()))?;
+    for (reason, n) in valid.repairs().iter() {
+        eprintln!("repaired: {n} x {reason}");
+    }
     let anchor =
         usize::try_from(scenario.current_time_index()).context("negative current_time_index")?;
     let img = plan_scene(
         &scenario,
-        &FeatureConfig::opgp(),
+        &features,
         anchor,
         &net,
         &refiner,

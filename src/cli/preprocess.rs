@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use opgp::cache::{build_shard, shard_path};
+use opgp::cache::{FailuresFile, build_shard, failures_path, shard_path};
 use opgp::features::FeatureConfig;
 use opgp::womd::tfrecord::{ReaderOptions, expand_paths};
 
@@ -15,8 +15,11 @@ use opgp::womd::tfrecord::{ReaderOptions, expand_paths};
 ///
 /// Each input file becomes one shard `DIR/<file name>.opgc`. Shards are written to a temp file
 /// and renamed when complete, so rerunning after an interruption redoes only missing shards.
-/// A folder built with another feature config is refused. Scenarios that cannot be processed
-/// are counted by reason and listed in `DIR/<file name>.opgc.failures.json`; they do not stop the run.
+/// A folder built with another feature config is refused. Every scenario is validated first
+/// (10 Hz timestamps, finite and bounded values, positive sizes, a valid SDC): scenarios that
+/// cannot be processed are skipped, and repairs (an agent dropped, a map point removed) made;
+/// both are counted by reason and listed in `DIR/<file name>.opgc.failures.json`
+/// (`{"skipped": [...], "repaired": [...]}`); they do not stop the run.
 #[derive(clap::Args, Debug)]
 pub struct PreprocessArgs {
     /// WOMD TFRecord files or globs (quote globs).
@@ -126,10 +129,11 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
     let (mut scenarios, mut samples, mut new_samples, mut bytes, mut resumed) =
         (0usize, 0usize, 0usize, 0u64, 0usize);
     let mut failures: BTreeMap<String, usize> = BTreeMap::new();
+    let mut repaired: BTreeMap<String, u64> = BTreeMap::new();
     for file in &files {
         let dest = shard_path(&args.out, file);
         let done = scenarios;
-        let report = pool
+        let mut report = pool
             .install(|| {
                 build_shard(file, &dest, &cfg, options, |n| {
                     bar.set_message(format!("{} scenarios", done + n))
@@ -140,6 +144,11 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
         samples += report.samples;
         if report.resumed {
             resumed += 1;
+            // The counts of a shard built earlier live in its failures file.
+            if let Some(f) = FailuresFile::read(&failures_path(&dest))? {
+                report.failures = f.skipped;
+                report.repairs = f.repaired;
+            }
         } else {
             new_samples += report.samples;
             bytes += report.bytes;
@@ -147,12 +156,8 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
         for (reason, n) in report.failure_counts() {
             *failures.entry(reason).or_default() += n;
         }
-        if !report.failures.is_empty() {
-            let mut p = dest.clone().into_os_string();
-            p.push(".failures.json");
-            let p = PathBuf::from(p);
-            fs::write(&p, serde_json::to_string_pretty(&report.failures)?)
-                .with_context(|| format!("writing {}", p.display()))?;
+        for (reason, n) in report.repair_counts() {
+            *repaired.entry(reason).or_default() += n;
         }
         bar.inc(1);
     }
@@ -165,6 +170,9 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
     );
     for (reason, n) in &failures {
         eprintln!("  not processed: {n} x {reason}");
+    }
+    for (reason, n) in &repaired {
+        eprintln!("  repaired: {n} x {reason}");
     }
     Ok(())
 }

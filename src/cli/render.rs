@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use opgp::features::build_sample;
+use opgp::features::{sample_at, validate};
 use opgp::render::{Future, render_scene};
 
 /// Draw one scenario: road graph, agents with history trails, future occupancy per class in
@@ -38,9 +38,13 @@ pub fn run(args: RenderArgs) -> anyhow::Result<()> {
     let cfg = super::features::load_config(args.config.as_deref(), &args.grid)?;
     let scenario = super::scenario_at(&args.input, args.index)?;
     let anchor = args.anchor.unwrap_or(scenario.current_time_index().max(0) as usize);
-    let sample = build_sample(&scenario, &cfg, anchor)
-        .with_context(|| format!("scenario {}", scenario.scenario_id()))?;
-    let img = render_scene(Some(&scenario), &sample, &cfg, args.scale, Future::Logged);
+    let what = || format!("scenario {}", scenario.scenario_id());
+    let valid = validate(&scenario, &cfg).with_context(what)?;
+    for (reason, n) in valid.repairs().iter() {
+        eprintln!("repaired: {n} x {reason}");
+    }
+    let sample = sample_at(&valid, &cfg, anchor).with_context(what)?;
+    let img = render_scene(Some(valid.scenario()), &sample, &cfg, args.scale, Future::Logged);
     img.write_png(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {} ({}x{})", args.out.display(), img.width, img.height);
     Ok(())

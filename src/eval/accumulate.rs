@@ -254,6 +254,10 @@ pub struct EvalAccumulator {
     pub scenes: u64,
     /// Scenes or records not evaluated, by reason (`corrupt_record`, `no_route`, …).
     pub skipped: BTreeMap<String, u64>,
+    /// Repairs scenario validation made, by reason (`agent_non_finite`, …), counted per item
+    /// (agents dropped, map points removed); `features::validation` lists them.
+    #[serde(default)]
+    pub repaired: BTreeMap<String, u64>,
     /// The top-scoring network plan, unrefined.
     pub vanilla_il: ExactPlanning,
     /// The refined plan.
@@ -274,6 +278,7 @@ impl EvalAccumulator {
         Self {
             scenes: 0,
             skipped: BTreeMap::new(),
+            repaired: BTreeMap::new(),
             vanilla_il: ExactPlanning::default(),
             opgp: ExactPlanning::default(),
             occupancy: OccupancyTable::default(),
@@ -287,6 +292,13 @@ impl EvalAccumulator {
     pub fn skip(&mut self, reason: &str, n: u64) {
         if n > 0 {
             *self.skipped.entry(reason.to_string()).or_default() += n;
+        }
+    }
+
+    /// Counts `n` repairs for `reason`.
+    pub fn repair(&mut self, reason: &str, n: u64) {
+        if n > 0 {
+            *self.repaired.entry(reason.to_string()).or_default() += n;
         }
     }
 
@@ -345,6 +357,9 @@ impl EvalAccumulator {
         self.scenes += o.scenes;
         for (k, v) in &o.skipped {
             *self.skipped.entry(k.clone()).or_default() += v;
+        }
+        for (k, v) in &o.repaired {
+            *self.repaired.entry(k.clone()).or_default() += v;
         }
         self.vanilla_il.merge(&o.vanilla_il);
         self.opgp.merge(&o.opgp);

@@ -117,10 +117,12 @@ pub fn plan_scene(
     config: &super::EvalConfig,
     scale: usize,
 ) -> Result<Image, super::EvalError> {
-    let sample = crate::features::build_sample(scenario, features, anchor).map_err(|e| {
-        super::EvalError::Shape(format!("featurising {}: {e}", scenario.scenario_id()))
-    })?;
-    plan_sample(Some(scenario), &sample, features, stage1, refiner, config, scale)
+    let featurising =
+        |e| super::EvalError::Shape(format!("featurising {}: {e}", scenario.scenario_id()));
+    // Validated like every scenario; the picture draws the repaired scene the network saw.
+    let valid = crate::features::validate(scenario, features).map_err(featurising)?;
+    let sample = crate::features::sample_at(&valid, features, anchor).map_err(featurising)?;
+    plan_sample(Some(valid.scenario()), &sample, features, stage1, refiner, config, scale)
 }
 
 /// [`plan_scene`] for a sample (e.g. read from a cache), with boxes from `scenario` where

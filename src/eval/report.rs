@@ -148,6 +148,9 @@ pub struct EvalReport {
     pub scenes: u64,
     /// Not evaluated, by reason.
     pub skipped: BTreeMap<String, u64>,
+    /// Repaired by scenario validation, by reason (items: agents, map points, states).
+    #[serde(default)]
+    pub repaired: BTreeMap<String, u64>,
     /// Refiner outcomes.
     pub refine: RefineSummary,
     /// The scenes refinement changed most: (scenario id, anchor step, mean change m).
@@ -173,6 +176,7 @@ impl EvalReport {
             stage1: stage1.to_string(),
             scenes: acc.scenes,
             skipped: acc.skipped.clone(),
+            repaired: acc.repaired.clone(),
             refine: RefineSummary {
                 converged: r.converged,
                 max_iterations: r.max_iterations,
@@ -201,11 +205,12 @@ impl EvalReport {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "Stage 1: {}; device: {}; {} scenes evaluated{}.\n",
+            "Stage 1: {}; device: {}; {} scenes evaluated{}{}.\n",
             self.stage1,
             self.device,
             self.scenes,
-            skipped_text(&self.skipped)
+            counts_text("skipped", &self.skipped),
+            counts_text("repaired", &self.repaired)
         );
         let _ = writeln!(
             s,
@@ -272,12 +277,12 @@ impl EvalReport {
     }
 }
 
-fn skipped_text(skipped: &BTreeMap<String, u64>) -> String {
-    if skipped.is_empty() {
+fn counts_text(label: &str, counts: &BTreeMap<String, u64>) -> String {
+    if counts.is_empty() {
         return String::new();
     }
-    let parts: Vec<String> = skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
-    format!(", skipped: {}", parts.join(", "))
+    let parts: Vec<String> = counts.iter().map(|(k, v)| format!("{v} {k}")).collect();
+    format!(", {label}: {}", parts.join(", "))
 }
 
 /// The paper's Table I (OPGP-REFERENCE.md §8): collision %, off-route %, red-light %, jerk,

@@ -1,13 +1,16 @@
 //! [`evaluate`]: stream a dataset through stage 1 and stage 2 in batches and accumulate both
 //! tables, one shard at a time, with partial results that survive interruption.
 //!
-//! - Input: TFRecord files (scenario → [`build_sample`] at every anchor step) or a sample
+//! - Input: TFRecord files (scenario → [`scenario_samples`]: validation, then a sample at
+//!   every anchor step) or a sample
 //!   cache ([`CacheReader`]). The unit of sharding is a stream item: a good scenario record in
 //!   file order, or a cached sample; shard I of N owns items i ≡ I (mod N). The j-th corrupt
 //!   record of the stream is counted by shard j mod N, so merged skip counts are exact too.
 //! - Skips, counted by reason, never errors: corrupt records (`corrupt_record`), scenarios
-//!   that cannot be featurised (`FeatureError::reason`, e.g. `no_route`), samples whose route
-//!   is unusable (`no_route`).
+//!   that fail validation or cannot be featurised (`FeatureError::reason`, e.g.
+//!   `bad_timestamps`, `no_route`), samples whose route is unusable (`no_route`), cached
+//!   records that do not fit the config (`bad_record`). Repairs validation made are counted
+//!   in `repaired` (for a cache, from `preprocess`'s failures files).
 //! - Partial results: after every batch the shard's [`Partial`] is written to
 //!   `OUT/part-IIIII-of-NNNNN.json` (temp file + rename, so a crash leaves the previous
 //!   complete file). A rerun with `resume` continues after the items already counted; results
@@ -19,10 +22,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rayon::prelude::*;
-use serde::Deserialize;
 
-use crate::cache::{CacheReader, shard_files};
-use crate::features::{FeatureConfig, Sample, anchor_steps, build_sample};
+use crate::cache::{CacheError, CacheReader, FailuresFile, failures_path, shard_files};
+use crate::features::{FeatureConfig, Sample, anchor_steps, scenario_samples};
 use crate::refine::Refiner;
 use crate::womd::Scenario;
 use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
@@ -256,19 +258,24 @@ impl Run<'_> {
         features: &FeatureConfig,
     ) -> Result<(), EvalError> {
         let t0 = Instant::now();
-        let built: Vec<Result<Sample, &'static str>> = scenarios
-            .par_iter()
-            .flat_map_iter(|s| {
-                anchor_steps(s, features)
-                    .into_iter()
-                    .map(move |a| build_sample(s, features, a).map_err(|e| e.reason()))
-            })
-            .collect();
+        let built: Vec<_> = scenarios.par_iter().map(|s| scenario_samples(s, features)).collect();
         let mut samples = Vec::with_capacity(built.len());
-        for b in built {
+        let acc = &mut self.state.accumulator;
+        for (s, b) in scenarios.iter().zip(built) {
             match b {
-                Ok(s) => samples.push(s),
-                Err(reason) => self.state.accumulator.skip(reason, 1),
+                Ok(r) => {
+                    for (reason, n) in r.repairs.iter() {
+                        acc.repair(reason, n);
+                    }
+                    for (_, sample) in r.samples {
+                        match sample {
+                            Ok(x) => samples.push(x),
+                            Err(e) => acc.skip(e.reason(), 1),
+                        }
+                    }
+                }
+                // A skip of the whole scenario counts at each of its anchors.
+                Err(e) => acc.skip(e.reason(), anchor_steps(s, features).len() as u64),
             }
         }
         self.state.timings.features_s += t0.elapsed().as_secs_f64();
@@ -287,9 +294,14 @@ impl Run<'_> {
             && shard.index == 0
             && self.state.accumulator.skipped.is_empty()
         {
-            // Scenarios `opgp preprocess` could not turn into samples, listed beside each shard.
-            for (reason, n) in preprocess_failures(path) {
+            // Scenarios `opgp preprocess` could not turn into samples, and its repairs, listed
+            // beside each shard.
+            let (skipped, repaired) = preprocess_failures(path)?;
+            for (reason, n) in skipped {
                 self.state.accumulator.skip(&reason, n);
+            }
+            for (reason, n) in repaired {
+                self.state.accumulator.repair(&reason, n);
             }
         }
         let mine: Vec<usize> = (0..reader.len())
@@ -302,6 +314,9 @@ impl Run<'_> {
             for &i in chunk {
                 match reader.get(i) {
                     Ok(s) => samples.push(s),
+                    Err(CacheError::BadRecord { .. }) => {
+                        self.state.accumulator.skip("bad_record", 1)
+                    }
                     Err(_) => self.state.accumulator.skip("corrupt_record", 1),
                 }
             }
@@ -358,25 +373,21 @@ impl Run<'_> {
     }
 }
 
-/// Failures recorded by `opgp preprocess` (`*.opgc.failures.json`), counted by reason.
-fn preprocess_failures(path: &Path) -> BTreeMap<String, u64> {
-    #[derive(Deserialize)]
-    struct F {
-        reason: String,
-    }
-    let mut out = BTreeMap::new();
-    let files: Vec<PathBuf> = match shard_files(path) {
-        Ok(v) => v,
-        Err(_) => return out,
-    };
-    for f in files {
-        let mut p = f.into_os_string();
-        p.push(".failures.json");
-        let Ok(text) = fs::read(PathBuf::from(p)) else { continue };
-        let Ok(list) = serde_json::from_slice::<Vec<F>>(&text) else { continue };
-        for x in list {
-            *out.entry(x.reason).or_default() += 1;
+/// Skips and repairs recorded by `opgp preprocess` (`*.opgc.failures.json`), counted by
+/// reason. An unreadable failures file is an error: its counts would be lost.
+fn preprocess_failures(path: &Path) -> Result<(Counts, Counts), EvalError> {
+    let (mut skipped, mut repaired) = (Counts::new(), Counts::new());
+    for f in shard_files(path)? {
+        let Some(file) = FailuresFile::read(&failures_path(&f))? else { continue };
+        for x in file.skipped {
+            *skipped.entry(x.reason).or_default() += 1;
+        }
+        for x in file.repaired {
+            *repaired.entry(x.reason).or_default() += x.count;
         }
     }
-    out
+    Ok((skipped, repaired))
 }
+
+/// Counts by reason.
+type Counts = BTreeMap<String, u64>;

@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::FeatureError;
+use super::validation::ValidationConfig;
 
 /// Geometry of one BEV grid (Waymo's occupancy-flow convention: the SDC faces row 0).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -129,6 +130,10 @@ pub struct RouteConfig {
     pub min_point_gap_m: f32,
     /// Extra length built ahead beyond the last station before straight extrapolation, m.
     pub lookahead_margin_m: f32,
+    /// Longest route spline, m: 5,000 (a route follows a 9 s log plus about 120 m of lanes
+    /// ahead, a few hundred metres). A longer one is a `no_route` skip: it bounds the station
+    /// search, which walks the whole spline every `spacing_m`.
+    pub max_length_m: f32,
 }
 
 impl Default for RouteConfig {
@@ -145,6 +150,7 @@ impl Default for RouteConfig {
             entry_extension_below: 40,
             min_point_gap_m: 0.5,
             lookahead_margin_m: 20.0,
+            max_length_m: 5000.0,
         }
     }
 }
@@ -177,6 +183,9 @@ pub struct FeatureConfig {
     pub vectors: VectorConfig,
     /// Reference route.
     pub route: RouteConfig,
+    /// The bounds every scenario is validated against before features
+    /// ([`super::validation`]).
+    pub validation: ValidationConfig,
 }
 
 impl Default for FeatureConfig {
@@ -198,6 +207,7 @@ impl FeatureConfig {
             anchor_stride: 0,
             vectors: VectorConfig::default(),
             route: RouteConfig::default(),
+            validation: ValidationConfig::default(),
         }
     }
 
@@ -251,14 +261,24 @@ impl FeatureConfig {
         {
             return bad("max_agents must be positive and polylines need 2+ points");
         }
-        if self.route.spacing_m.is_nan()
-            || self.route.spacing_m <= 0.0
-            || self.route.stations_ahead < 2
-            || self.route.waypoint_stride == 0
+        // Loop bounds: every loop over geometry steps by one of these.
+        let r = &self.route;
+        if !(r.spacing_m.is_finite() && r.spacing_m >= 1e-3)
+            || r.stations_ahead < 2
+            || r.stations_ahead + r.stations_behind > 1_000_000
+            || r.waypoint_stride == 0
+            || !(r.max_length_m.is_finite() && r.max_length_m > 0.0)
         {
-            return bad("route spacing, stations and waypoint stride must be positive");
+            return bad(
+                "route spacing (>= 1 mm), stations (2..1e6), waypoint stride and max length must be positive",
+            );
         }
-        Ok(())
+        let v = &self.vectors;
+        let positive = |x: f32| x.is_finite() && x > 0.0;
+        if !positive(v.lane_search_m) || !positive(v.lane_point_spacing_m) {
+            return bad("lane search radius and lane point spacing must be positive");
+        }
+        self.validation.check()
     }
 
     /// A stable 64-bit FNV-1a hash of the canonical JSON of this config (field order is the

@@ -39,6 +39,31 @@ pub enum FeatureError {
     /// No lane of the map is near the SDC with a consistent heading.
     #[error("no route: {0}")]
     NoRoute(String),
+    /// The timestamps are missing, one per step is not what they are, or a step is not
+    /// 10 Hz within the tolerance ([`super::validation::ValidationConfig`]).
+    #[error("timestamps: {0}")]
+    BadTimestamps(String),
+    /// The SDC's current state has a non-finite value or an implausible speed.
+    #[error("the SDC's current state: {0}")]
+    SdcBadState(String),
+    /// The SDC's current box is outside the plausible size ranges.
+    #[error("the SDC's current box is {length} x {width} m, outside the plausible sizes")]
+    SdcBadSize {
+        /// Length, m.
+        length: f32,
+        /// Width, m.
+        width: f32,
+    },
+    /// The SDC's current position is too far from the origin for f32 grid arithmetic.
+    #[error("the SDC is at ({x}, {y}) m, beyond ±{limit} m")]
+    OutOfRange {
+        /// x, m.
+        x: f64,
+        /// y, m.
+        y: f64,
+        /// The bound, m.
+        limit: f64,
+    },
     /// A configuration value makes no sense (e.g. zero grid size).
     #[error("bad feature config: {0}")]
     BadConfig(String),
@@ -53,6 +78,10 @@ impl FeatureError {
             Self::SdcInvalid(_) => "sdc_invalid",
             Self::RaggedTracks { .. } => "ragged_tracks",
             Self::NoRoute(_) => "no_route",
+            Self::BadTimestamps(_) => "bad_timestamps",
+            Self::SdcBadState(_) => "sdc_bad_state",
+            Self::SdcBadSize { .. } => "sdc_bad_size",
+            Self::OutOfRange { .. } => "coordinates_out_of_range",
             Self::BadConfig(_) => "bad_config",
         }
     }

@@ -3,6 +3,8 @@
 //! Everything is expressed in one frame: the SDC's pose at the scenario's current step
 //! (`current_time_index`, 10 in WOMD), see [`frame`]. From there:
 //!
+//! - [`validation`]: the one check every scenario passes first (10 Hz timestamps, finite and
+//!   bounded values, positive sizes, a valid SDC): a counted skip or a counted repair;
 //! - [`raster`]: Waymo-exact box-sampling rasteriser (occupancy, backward flow, ego masks) and
 //!   the road-graph raster;
 //! - [`vectors`]: agent histories, the SDC's route lanes and nearby crosswalks as vectors;
@@ -21,6 +23,7 @@ pub mod roadgraph;
 pub mod route;
 pub mod sample;
 pub mod spline;
+pub mod validation;
 pub mod vectors;
 
 pub use config::{FeatureConfig, GridConfig, RouteConfig, VectorConfig};
@@ -28,4 +31,7 @@ pub use error::FeatureError;
 pub use frame::EgoFrame;
 pub use raster::{AgentRaster, BitPlanes, FlowPlanes};
 pub use route::RefRoute;
-pub use sample::{Sample, anchor_steps, build_sample};
+pub use sample::{
+    Sample, ScenarioSamples, anchor_steps, build_sample, sample_at, scenario_samples,
+};
+pub use validation::{Repair, Repairs, ValidScenario, ValidationConfig, validate};

@@ -10,6 +10,9 @@
 //! station included). Where the lanes run out the route continues straight along its last
 //! tangent (the published code repeats the last point instead, which stalls the Frenet frame).
 //!
+//! Every loop here is bounded: the lanes followed ahead (50), the control points (the map's
+//! vertices), and the station search, by `RouteConfig::max_length_m` / `spacing_m`.
+//!
 //! Per station: position and yaw in the ego frame, curvature, the speed limit of the lane the
 //! station was built from, and whether it lies inside a crosswalk. The red-light stop station
 //! is the first station at or ahead of the SDC within `red_light_radius_m` of the stop point of
@@ -156,6 +159,15 @@ pub fn build_route(
     let pts: Vec<(f64, f64)> = ctrl.iter().map(|c| c.0).collect();
     let spline = Spline2::new(&pts)
         .ok_or_else(|| FeatureError::NoRoute("fewer than two distinct route points".into()))?;
+    // The station search below walks the spline every `spacing_m`: bound it (a lane vertex
+    // kilometres away, which validation keeps within `max_distance_m`, would make it long).
+    let length = spline.length();
+    if length.is_nan() || length > f64::from(cfg.max_length_m) {
+        return Err(FeatureError::NoRoute(format!(
+            "route spline {length:.0} m long, longer than max_length_m {} m",
+            cfg.max_length_m
+        )));
+    }
     // Knot parameters and their lanes, for the per-station speed limit.
     let knot_lane: Vec<usize> = ctrl.iter().map(|c| c.1).collect();
     sample_route(&spline, &knot_lane, map, frame, cfg)

@@ -12,10 +12,13 @@ use crate::womd::proto::Scenario;
 use super::frame::EgoFrame;
 use super::lanes::LaneMap;
 use super::raster::{BitPlanes, FlowPlanes, rasterise};
+use super::roadgraph::NUM_ROADGRAPH_PLANES;
 use super::roadgraph::render_roadgraph;
 use super::route::{RefRoute, build_route};
+use super::validation::{Repairs, ValidScenario, validate};
 use super::vectors::{
-    AgentVectors, CrosswalkVectors, LaneVectors, agent_vectors, crosswalk_vectors, lane_vectors,
+    AGENT_FEATURES, AGENT_TYPES, AgentVectors, CROSSWALK_FEATURES, CrosswalkVectors, LANE_FEATURES,
+    LaneVectors, agent_vectors, crosswalk_vectors, lane_vectors,
 };
 use super::{FeatureConfig, FeatureError};
 
@@ -103,6 +106,123 @@ impl Sample {
     }
 }
 
+impl Sample {
+    /// Checks every array against the shapes `cfg` gives (and the vectors for finite values),
+    /// so a sample read back from disk can be trusted by the batching code, which indexes by
+    /// those shapes. The message names the first field that is wrong.
+    pub fn check_shapes(&self, cfg: &FeatureConfig) -> Result<(), String> {
+        let (h, w) = (cfg.grid.height, cfg.grid.width);
+        let (t, k) = (cfg.history_steps, cfg.num_waypoints);
+        let v = &cfg.vectors;
+        let planes = |name: &str, p: &BitPlanes, n: usize| -> Result<(), String> {
+            if (p.planes, p.height, p.width) != (n, h, w) || p.bits.len() != (n * h * w).div_ceil(8)
+            {
+                return Err(format!(
+                    "{name}: {} planes of {} x {} in {} bytes, expected {n} of {h} x {w}",
+                    p.planes,
+                    p.height,
+                    p.width,
+                    p.bits.len()
+                ));
+            }
+            Ok(())
+        };
+        let flow = |name: &str, f: &FlowPlanes, n: usize| -> Result<(), String> {
+            let cells = n * h * w;
+            if (f.planes, f.height, f.width) != (n, h, w)
+                || f.cells.len() != f.dxdy.len()
+                || f.cells.iter().any(|&c| c as usize >= cells)
+            {
+                return Err(format!(
+                    "{name}: {} planes of {} x {}, {} cells (expected {n} of {h} x {w}, cells below {cells})",
+                    f.planes,
+                    f.height,
+                    f.width,
+                    f.cells.len()
+                ));
+            }
+            Ok(())
+        };
+        let len = |name: &str, got: usize, want: usize| -> Result<(), String> {
+            if got != want {
+                return Err(format!("{name}: {got} values, expected {want}"));
+            }
+            Ok(())
+        };
+        let finite = |name: &str, x: &[f32]| -> Result<(), String> {
+            match x.iter().position(|v| !v.is_finite()) {
+                Some(i) => Err(format!("{name}[{i}] is {}", x[i])),
+                None => Ok(()),
+            }
+        };
+        planes("history", &self.history, t * 3)?;
+        planes("history_ego", &self.history_ego, t)?;
+        flow("history_flow", &self.history_flow, 3)?;
+        planes("roadgraph", &self.roadgraph, NUM_ROADGRAPH_PLANES)?;
+        planes("observed", &self.observed, k * 3)?;
+        planes("occluded", &self.occluded, k * 3)?;
+        planes("flow_origin", &self.flow_origin, k * 3)?;
+        flow("flow", &self.flow, k * 3)?;
+        planes("ego_future_mask", &self.ego_future_mask, k)?;
+        let (a, ag) = (v.max_agents, &self.agents);
+        len("agents.states", ag.states.len(), a * t * AGENT_FEATURES)?;
+        len("agents.valid", ag.valid.len(), a * t)?;
+        len("agents.types", ag.types.len(), a * AGENT_TYPES)?;
+        len("agents.size", ag.size.len(), a * 2)?;
+        len("agents.track", ag.track.len(), a)?;
+        len(
+            "lanes.points",
+            self.lanes.points.len(),
+            v.route_lanes * v.lane_points * LANE_FEATURES,
+        )?;
+        len("lanes.valid", self.lanes.valid.len(), v.route_lanes * v.lane_points)?;
+        len(
+            "crosswalks.points",
+            self.crosswalks.points.len(),
+            v.crosswalks * v.crosswalk_points * CROSSWALK_FEATURES,
+        )?;
+        len("crosswalks.valid", self.crosswalks.valid.len(), v.crosswalks)?;
+        len("ego_future", self.ego_future.len(), cfg.future_steps * EGO_FUTURE_FEATURES)?;
+        len("ego_future_valid", self.ego_future_valid.len(), cfg.future_steps)?;
+        let r = &self.route;
+        let n = cfg.route.stations_ahead + cfg.route.stations_behind;
+        for (name, got) in [
+            ("route.x", r.x.len()),
+            ("route.y", r.y.len()),
+            ("route.yaw", r.yaw.len()),
+            ("route.curvature", r.curvature.len()),
+            ("route.speed_limit", r.speed_limit.len()),
+            ("route.crosswalk", r.crosswalk.len()),
+        ] {
+            len(name, got, n)?;
+        }
+        if r.ego_index as usize != cfg.route.stations_behind || r.spacing_m != cfg.route.spacing_m {
+            return Err(format!(
+                "route: ego station {} at {} m spacing, expected {} at {} m",
+                r.ego_index, r.spacing_m, cfg.route.stations_behind, cfg.route.spacing_m
+            ));
+        }
+        if let Some(i) = r.red_light_station.filter(|&i| i as usize >= n) {
+            return Err(format!("route: red-light station {i} beyond the {n} stations"));
+        }
+        finite("agents.states", &ag.states)?;
+        finite("agents.size", &ag.size)?;
+        finite("lanes.points", &self.lanes.points)?;
+        finite("crosswalks.points", &self.crosswalks.points)?;
+        finite("ego_future", &self.ego_future)?;
+        for (name, x) in [
+            ("route.x", &r.x),
+            ("route.y", &r.y),
+            ("route.yaw", &r.yaw),
+            ("route.curvature", &r.curvature),
+            ("route.speed_limit", &r.speed_limit),
+        ] {
+            finite(name, x)?;
+        }
+        Ok(())
+    }
+}
+
 /// Anchor steps of a scenario: the current step, then every `anchor_stride` steps while the
 /// history and future still fit.
 pub fn anchor_steps(scenario: &Scenario, cfg: &FeatureConfig) -> Vec<usize> {
@@ -142,12 +262,48 @@ fn ego_future(
     (v, valid)
 }
 
-/// Builds the sample of `scenario` at `anchor`.
+/// Validates `scenario` ([`validate`]) and builds its sample at `anchor`; what validation
+/// repaired is dropped (use [`scenario_samples`] or [`validate`] + [`sample_at`] to count it).
 pub fn build_sample(
     scenario: &Scenario,
     cfg: &FeatureConfig,
     anchor: usize,
 ) -> Result<Sample, FeatureError> {
+    sample_at(&validate(scenario, cfg)?, cfg, anchor)
+}
+
+/// Every sample of one validated scenario: its repairs, then per anchor step
+/// ([`anchor_steps`]) the sample or why there is none.
+#[derive(Clone, Debug)]
+pub struct ScenarioSamples {
+    /// What validation repaired (counted once per scenario, whatever the anchors).
+    pub repairs: Repairs,
+    /// (anchor step, sample or why not), in anchor order.
+    pub samples: Vec<(usize, Result<Sample, FeatureError>)>,
+}
+
+/// The one place where scenarios become samples in bulk (`preprocess`, `eval`): validation,
+/// then [`sample_at`] at every anchor step. `Err` is a skip of the whole scenario (it counts
+/// once per anchor step, [`anchor_steps`]).
+pub fn scenario_samples(
+    scenario: &Scenario,
+    cfg: &FeatureConfig,
+) -> Result<ScenarioSamples, FeatureError> {
+    let valid = validate(scenario, cfg)?;
+    let samples = anchor_steps(valid.scenario(), cfg)
+        .into_iter()
+        .map(|a| (a, sample_at(&valid, cfg, a)))
+        .collect();
+    Ok(ScenarioSamples { repairs: valid.repairs().clone(), samples })
+}
+
+/// Builds the sample of a validated scenario at `anchor`.
+pub fn sample_at(
+    valid: &ValidScenario<'_>,
+    cfg: &FeatureConfig,
+    anchor: usize,
+) -> Result<Sample, FeatureError> {
+    let scenario = valid.scenario();
     let (frame, tracks, r) = rasterise(scenario, cfg, anchor)?;
     let sdc = tracks.sdc;
     let map = LaneMap::new(scenario, anchor);

@@ -20,4 +20,5 @@ mod refine;
 mod stats;
 mod synth;
 mod train;
+mod validation;
 mod womd_io;

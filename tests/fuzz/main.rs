@@ -198,6 +198,8 @@ fn mutated_records_give_typed_errors_or_valid_scenarios_with_bounded_memory() {
     let decoded = std::cell::Cell::new(0usize);
     let errors = std::cell::Cell::new(0usize);
     let worst_ratio = std::cell::Cell::new(0.0f64);
+    let worst_peak = std::cell::Cell::new(0isize);
+    let started = std::time::Instant::now();
     runner
         .run(&(mutation(), any::<bool>(), 0u8..8), |(muts, skip, mode)| {
             let input = apply(&base, &muts);
@@ -213,15 +215,19 @@ fn mutated_records_give_typed_errors_or_valid_scenarios_with_bounded_memory() {
             let bound = 8 * input_len as isize + (4 << 20);
             prop_assert!(peak <= bound, "peak heap {} B for a {} B input", peak, input_len);
             worst_ratio.set(worst_ratio.get().max(peak as f64 / input_len.max(1) as f64));
+            worst_peak.set(worst_peak.get().max(peak));
             decoded.set(decoded.get() + ok);
             errors.set(errors.get() + errs);
             Ok(())
         })
         .expect("property holds");
     let (decoded, errors) = (decoded.get(), errors.get());
+    // Reported, not asserted: the README quotes these numbers for the 1,000,000-case run.
     eprintln!(
-        "{cases} mutated inputs: {decoded} scenarios decoded, {errors} typed errors, worst peak heap / input {:.1}",
-        worst_ratio.get()
+        "{cases} mutated inputs: {decoded} scenarios decoded, {errors} typed errors, peak heap {} B (worst peak / input {:.1}), {:.1} s",
+        worst_peak.get(),
+        worst_ratio.get(),
+        started.elapsed().as_secs_f64()
     );
     // Both outcomes must occur, or the mutations are not exercising the reader.
     assert!(
