@@ -13,6 +13,8 @@ mod cache;
 mod cli;
 mod eval;
 mod features;
+mod hostile;
+mod kill;
 mod model;
 mod occupancy_metrics;
 mod planning_metrics;
