@@ -7,7 +7,8 @@
 //! - [`gpu`]: the one wgpu device of the process, shared with burn.
 //! - [`compute`]: which device runs the network and the refiner.
 //! - [`eval`]: stage 1 → stage 2 over a dataset: Table I and Table II, sharded and mergeable.
-//! - [`features`]: ego frame, Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
+//! - [`features`]: scenario validation (a counted skip or repair per violation), ego frame,
+//!   Waymo-exact rasters, vectors, reference route, the [`features::Sample`].
 //! - [`model`]: stage 1, the occupancy-prediction and planning network (burn).
 //! - [`metrics`]: Waymo's occupancy metrics (mergeable across shards) and planning metrics.
 //! - [`atomic_file`]: files that appear whole or not at all (temp file, sync, rename).
