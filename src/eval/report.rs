@@ -317,6 +317,9 @@ pub struct EvalReport {
     pub scenes: u64,
     /// Not evaluated, by reason.
     pub skipped: BTreeMap<String, u64>,
+    /// Repaired by scenario validation, by reason (items: agents, map points, states).
+    #[serde(default)]
+    pub repaired: BTreeMap<String, u64>,
     /// Refiner outcomes.
     pub refine: RefineSummary,
     /// The scenes refinement changed most: (scenario id, anchor step, mean change m).
@@ -363,6 +366,7 @@ impl EvalReport {
             stage1: stage1.to_string(),
             scenes: acc.scenes,
             skipped: acc.skipped.clone(),
+            repaired: acc.repaired.clone(),
             refine: RefineSummary {
                 converged: r.converged,
                 max_iterations: r.max_iterations,
@@ -392,11 +396,12 @@ impl EvalReport {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "Stage 1: {}; device: {}; {} scenes evaluated{}.\n",
+            "Stage 1: {}; device: {}; {} scenes evaluated{}{}.\n",
             self.stage1,
             self.device,
             self.scenes,
-            skipped_text(&self.skipped)
+            counts_text("skipped", &self.skipped),
+            counts_text("repaired", &self.repaired)
         );
         self.table_i_markdown(&mut s);
         let _ = writeln!(
@@ -532,12 +537,12 @@ fn with_ci(v: f64, ci: Option<[f64; 2]>) -> String {
     }
 }
 
-fn skipped_text(skipped: &BTreeMap<String, u64>) -> String {
-    if skipped.is_empty() {
+fn counts_text(label: &str, counts: &BTreeMap<String, u64>) -> String {
+    if counts.is_empty() {
         return String::new();
     }
-    let parts: Vec<String> = skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
-    format!(", skipped: {}", parts.join(", "))
+    let parts: Vec<String> = counts.iter().map(|(k, v)| format!("{v} {k}")).collect();
+    format!(", {label}: {}", parts.join(", "))
 }
 
 /// The paper's Table I (OPGP-REFERENCE.md §8): collision %, off-route %, red-light %, jerk,
