@@ -81,18 +81,6 @@ struct GnSummary {
     _pad2: u32,
 }
 
-// Nearest pixel of an ego-frame point, or -1 outside the grid. Mirrors refine::cpu::pixel_of:
-// floor(v + 0.5), not round(), which rounds ties to even in WGSL.
-fn pixel_of(p: FrenetParams, x: f32, y: f32) -> i32 {
-    let row = floor(p.sdc_row + 0.5 - p.pixels_per_m * x);
-    let col = floor(p.sdc_col + 0.5 - p.pixels_per_m * y);
-    let size = f32(p.grid_size);
-    if (row >= 0.0 && row < size && col >= 0.0 && col < size) {
-        return i32(row) * i32(p.grid_size) + i32(col);
-    }
-    return -1;
-}
-
 // Lateral offset of cell j in a corridor of `spacing`. Mirrors
 // refine::cpu::frenet_gather::lateral_offset.
 fn lateral_offset(p: FrenetParams, spacing: f32, j: u32) -> f32 {

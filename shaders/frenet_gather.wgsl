@@ -28,13 +28,20 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (prob.status == 0u) {
         let geo = geometry[g * s_n + i];
         let px = params.grid_size * params.grid_size;
+        let size = f32(params.grid_size);
+        // Row and column of r_i + d·n_i as functions of d (refine::cpu::frenet_gather::PixelLine).
+        let row0 = params.sdc_row + 0.5 - params.pixels_per_m * geo.x;
+        let row_per_m = params.pixels_per_m * geo.w;
+        let col0 = params.sdc_col + 0.5 - params.pixels_per_m * geo.y;
+        let col_per_m = params.pixels_per_m * geo.z;
         for (var j = 0u; j < params.n_lateral; j++) {
             let d = lateral_offset(params, prob.lateral_spacing_m, j);
-            let pix = pixel_of(params, geo.x - d * geo.w, geo.y + d * geo.z);
-            if (pix < 0) {
+            let row = floor(row0 + row_per_m * d);
+            let col = floor(col0 - col_per_m * d);
+            if (!(row >= 0.0 && row < size && col >= 0.0 && col < size)) {
                 continue;
             }
-            let p = u32(pix);
+            let p = u32(row) * params.grid_size + u32(col);
             for (var f = 0u; f < f_n; f++) {
                 let byte = (b * f_n + f) * px + p;
                 sums[f] += (occupancy[byte / 4u] >> (8u * (byte % 4u))) & 0xffu;

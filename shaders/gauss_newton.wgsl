@@ -429,6 +429,17 @@ fn iterate(b: u32) {
     var accepted = false;
     if (band_cholesky()) {
         band_solve();
+        // The step's predicted decrease (refine::cpu::gauss_newton::solve).
+        var pred = 0.0;
+        for (var k = 0u; k < N; k++) {
+            pred += grad[k] * step[k] + (lambda * band[k][0] + 1e-6) * step[k] * step[k];
+        }
+        pred *= 0.5;
+        if (!is_nonfinite(pred) && pred <= params.cost_tol_rel * cost + params.cost_tol_abs) {
+            sc[slot(S_LAMBDA, b)] = lambda;
+            stop(b, T_CONVERGED);
+            return;
+        }
         for (var k = 0u; k < N; k++) {
             ev[k] = ev[k] - step[k];
         }

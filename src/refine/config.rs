@@ -95,8 +95,10 @@ pub struct RefinerConfig {
     /// λ above this ends the solve as [`crate::refine::Termination::Stalled`]: no descent left
     /// at f32 precision; the best iterate is returned. Default 1e8.
     pub lambda_max: f32,
-    /// Relative cost decrease below which an accepted step counts as converged. Default 1e-5
-    /// (the code uses an absolute error tolerance of 1e-2 on ½‖r‖²).
+    /// Relative cost decrease below which an accepted step (or the predicted decrease of the
+    /// next damped step, before it is tried) counts as converged. Default 1e-5 (the code uses
+    /// an absolute error tolerance of 1e-2 on ½‖r‖²). The predicted test ends the solves that
+    /// would otherwise reject steps until the damping runs out (`Stalled`).
     pub cost_tol_rel: f32,
     /// Absolute cost decrease below which an accepted step counts as converged. Default 1e-6.
     pub cost_tol_abs: f32,

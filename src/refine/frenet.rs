@@ -84,34 +84,43 @@ impl ReferenceLine {
             cum.push(cum[cum.len() - 1] + f64::from(dot(v, v)).sqrt());
         }
         let s_origin = project_polyline(&pts, &cum, origin);
-        // Stations, and the points half a station either side for the tangents, are at
-        // increasing arc lengths: one cursor per sequence walks the segments (the end segments
-        // extended straight), O(stations + points) instead of a search per point.
-        let eval = |arc: f64, seg: &mut usize| -> [f32; 2] {
-            while *seg + 2 < pts.len() && cum[*seg + 1] <= arc {
-                *seg += 1;
-            }
-            let k = *seg;
-            let t = (arc - cum[k]) / (cum[k + 1] - cum[k]);
+        // The stations and the points half a station either side of each (for the tangents:
+        // central differences of the resampled line, so the ends are not special) lie at
+        // increasing arc lengths s_origin + j·Δs/2, so one cursor walks the segments (the end
+        // segments extended straight): O(stations + points) instead of a search per point.
+        let mut seg = 0usize;
+        let half = f64::from(ds) * 0.5;
+        // The current segment's start, direction and 1/length (f64), refreshed when the cursor
+        // moves on: the samples are dense (20 per metre), the segments much longer.
+        let segment = |k: usize| {
             let (a, b) = (pts[k], pts[k + 1]);
-            [
-                (f64::from(a[0]) + t * f64::from(b[0] - a[0])) as f32,
-                (f64::from(a[1]) + t * f64::from(b[1] - a[1])) as f32,
-            ]
+            let (ax, ay) = (f64::from(a[0]), f64::from(a[1]));
+            let (dx, dy) = (f64::from(b[0] - a[0]), f64::from(b[1] - a[1]));
+            (ax, ay, dx, dy, cum[k], 1.0 / (cum[k + 1] - cum[k]))
         };
-        let h = f64::from(ds) * 0.5;
-        let (mut c_mid, mut c_lo, mut c_hi) = (0, 0, 0);
-        let mut points = Vec::with_capacity(n_stations);
-        let mut tangents = Vec::with_capacity(n_stations);
-        for i in 0..n_stations {
-            let arc = s_origin + i as f64 * f64::from(ds);
-            points.push(eval(arc, &mut c_mid));
-            // Tangents by central differences of the resampled line half a station either side,
-            // so the ends are not special.
-            let v = sub(eval(arc + h, &mut c_hi), eval(arc - h, &mut c_lo));
-            let n = dot(v, v).sqrt();
-            tangents.push(if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] });
-        }
+        let mut cur = segment(0);
+        let mut at = |arc: f64| -> [f32; 2] {
+            if seg + 2 < pts.len() && cum[seg + 1] <= arc {
+                while seg + 2 < pts.len() && cum[seg + 1] <= arc {
+                    seg += 1;
+                }
+                cur = segment(seg);
+            }
+            let (ax, ay, dx, dy, c0, inv) = cur;
+            let t = (arc - c0) * inv;
+            [(ax + t * dx) as f32, (ay + t * dy) as f32]
+        };
+        // Point j at s_origin + (j − 1)·Δs/2: odd j are stations, even j the midpoints.
+        let samples: Vec<[f32; 2]> =
+            (0..2 * n_stations + 1).map(|j| at(s_origin + (j as f64 - 1.0) * half)).collect();
+        let points: Vec<[f32; 2]> = (0..n_stations).map(|i| samples[2 * i + 1]).collect();
+        let tangents: Vec<[f32; 2]> = (0..n_stations)
+            .map(|i| {
+                let v = sub(samples[2 * i + 2], samples[2 * i]);
+                let n = dot(v, v).sqrt();
+                if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] }
+            })
+            .collect();
         Ok(Self { ds, points, tangents })
     }
 

@@ -17,20 +17,42 @@
 use crate::refine::cpu::floor_f32;
 use crate::refine::layout::{FrenetParams, GnProblem};
 
-/// The one pixel mapping of the refiner (mirrored by `pixel_of` in `shaders/common.wgsl`):
-/// ego-frame point (x forward, y left, metres) → index `row * size + col` of the nearest pixel,
-/// with row = ⌊row_sdc + ½ − ppm·x⌋ and col = ⌊col_sdc + ½ − ppm·y⌋ (pixel centres at integer
-/// coordinates; x forward is up = decreasing row, y left is decreasing column). `None` outside
-/// the grid. Written as floor(v + ½) rather than `round` because WGSL rounds ties to even.
-#[inline]
-pub fn pixel_of(p: &FrenetParams, x: f32, y: f32) -> Option<usize> {
-    let row = floor_f32(p.sdc_row + 0.5 - p.pixels_per_m * x);
-    let col = floor_f32(p.sdc_col + 0.5 - p.pixels_per_m * y);
-    let size = p.grid_size as f32;
-    if row >= 0.0 && row < size && col >= 0.0 && col < size {
-        Some(row as usize * p.grid_size as usize + col as usize)
-    } else {
-        None
+/// The one pixel mapping of the refiner: the corridor's cell at lateral offset d of station i,
+/// the point r_i + d·n_i (x forward, y left, metres), lies in pixel row
+/// ⌊(row_sdc + ½ − ppm·x_i) + ppm·t_y·d⌋ and column ⌊(col_sdc + ½ − ppm·y_i) − ppm·t_x·d⌋
+/// (pixel centres at integer coordinates; x forward is up = decreasing row, y left is
+/// decreasing column; floor(v + ½) rather than `round`, which rounds ties to even in WGSL),
+/// with the station's terms computed once. Mirrored in `shaders/frenet_gather.wgsl`.
+#[derive(Clone, Copy, Debug)]
+pub struct PixelLine {
+    row0: f32,
+    row_per_m: f32,
+    col0: f32,
+    col_per_m: f32,
+}
+
+impl PixelLine {
+    /// The line of station geometry `g` = (x, y, t_x, t_y).
+    #[inline]
+    pub fn new(p: &FrenetParams, g: &[f32; 4]) -> Self {
+        Self {
+            row0: p.sdc_row + 0.5 - p.pixels_per_m * g[0],
+            row_per_m: p.pixels_per_m * g[3],
+            col0: p.sdc_col + 0.5 - p.pixels_per_m * g[1],
+            col_per_m: p.pixels_per_m * g[2],
+        }
+    }
+
+    /// Pixel row (before the bounds check) of the cell at offset `d`.
+    #[inline]
+    pub fn row(&self, d: f32) -> f32 {
+        floor_f32(self.row0 + self.row_per_m * d)
+    }
+
+    /// Pixel column (before the bounds check) of the cell at offset `d`.
+    #[inline]
+    pub fn col(&self, d: f32) -> f32 {
+        floor_f32(self.col0 - self.col_per_m * d)
     }
 }
 
@@ -71,8 +93,9 @@ pub fn frenet_gather(
 
 /// [`frenet_gather`] with caller-owned scratch. The loop order and the skips are
 /// optimisations; each mass equals what one WGSL invocation computes (integer sums of the
-/// same cells, then one division). Skipped, exactly: a station whose two outermost cells lie
-/// beyond the same grid edge (the pixel row and column are monotone in j), and a station
+/// same cells, then one division). Skipped, exactly: a station farther from every occupied
+/// block than the corridor reaches, a station whose two outermost cells lie beyond the same
+/// grid edge (the pixel row and column are monotone in j), and a station
 /// whose corridor lies in free 4 x 4 blocks only (the corridor's cells lie in the bounding box
 /// of its end cells' pixels: their rows and columns are monotone in j).
 pub fn frenet_gather_with(
@@ -105,34 +128,57 @@ pub fn frenet_gather_with(
         }
         // Which pixels and blocks are occupied in any frame: most corridor cells are free,
         // and one byte (one flag per block) tells so without reading six.
+        // 16 bytes at a time (the plain byte loop is not vectorised).
         any.copy_from_slice(&occ[..px]);
         for plane in occ.chunks_exact(px).skip(1) {
-            for (a, &o) in any.iter_mut().zip(plane) {
+            let (a16, a_rest) = any.as_chunks_mut::<16>();
+            let (p16, p_rest) = plane.as_chunks::<16>();
+            for (a, o) in a16.iter_mut().zip(p16) {
+                *a = (u128::from_ne_bytes(*a) | u128::from_ne_bytes(*o)).to_ne_bytes();
+            }
+            for (a, &o) in a_rest.iter_mut().zip(p_rest) {
                 *a |= o;
             }
         }
-        // One u32 word is the 4 pixels of one block row (a grid row is 4-aligned: 128 pixels).
+        // A u32 word is the 4 pixels of one block row (grid rows are 4-aligned: 128 pixels).
         blocks.fill(!size.is_multiple_of(BLOCK));
-        for (w, word) in any.chunks_exact(BLOCK).enumerate().filter(|_| size.is_multiple_of(BLOCK)) {
-            if u32::from_ne_bytes(word.try_into().expect("4 bytes")) != 0 {
-                let (row, col) = (w * BLOCK / size, (w * BLOCK % size) / BLOCK);
-                blocks[(row / BLOCK) * blocks_per_row + col] = true;
+        if size.is_multiple_of(BLOCK) {
+            for (row, line) in any.chunks_exact(size).enumerate() {
+                let flags = &mut blocks[(row / BLOCK) * blocks_per_row..][..blocks_per_row];
+                for (flag, word) in flags.iter_mut().zip(line.chunks_exact(BLOCK)) {
+                    *flag |= u32::from_ne_bytes(word.try_into().expect("4 bytes")) != 0;
+                }
             }
         }
         if !blocks.iter().any(|&x| x) {
             continue;
         }
+        // The occupied pixels' bounding box in ego metres, widened by the corridor's half
+        // width and a pixel: a station whose point lies outside cannot reach it (one cheap
+        // test before the pixel arithmetic).
+        let (mut r_lo, mut r_hi, mut c_lo, mut c_hi) = (size, 0, size, 0);
+        for (bi, _) in blocks.iter().enumerate().filter(|(_, b)| **b) {
+            let (br, bc) = (bi / blocks_per_row * BLOCK, bi % blocks_per_row * BLOCK);
+            (r_lo, r_hi) = (r_lo.min(br), r_hi.max(br + BLOCK - 1));
+            (c_lo, c_hi) = (c_lo.min(bc), c_hi.max(bc + BLOCK - 1));
+        }
+        let reach = 0.5 * (params.n_lateral as f32 - 1.0) * problems[g].lateral_spacing_m
+            + 2.0 / params.pixels_per_m;
+        let x_of = |row: usize| (params.sdc_row - row as f32) / params.pixels_per_m;
+        let y_of = |col: usize| (params.sdc_col - col as f32) / params.pixels_per_m;
+        let (x_lo, x_hi) = (x_of(r_hi) - reach, x_of(r_lo) + reach);
+        let (y_lo, y_hi) = (y_of(c_hi) - reach, y_of(c_lo) + reach);
         let spacing = problems[g].lateral_spacing_m;
         offsets.clear();
         offsets.extend((0..params.n_lateral).map(|j| lateral_offset(params, spacing, j)));
         let (d_first, d_last) = (offsets[0], offsets[d_n - 1]);
         for (i, gi) in geo.iter().enumerate() {
-            let rows = [d_first, d_last].map(|d| {
-                floor_f32(params.sdc_row + 0.5 - params.pixels_per_m * (gi[0] - d * gi[3]))
-            });
-            let cols = [d_first, d_last].map(|d| {
-                floor_f32(params.sdc_col + 0.5 - params.pixels_per_m * (gi[1] + d * gi[2]))
-            });
+            if gi[0] < x_lo || gi[0] > x_hi || gi[1] < y_lo || gi[1] > y_hi {
+                continue;
+            }
+            let line = PixelLine::new(params, gi);
+            let rows = [d_first, d_last].map(|d| line.row(d));
+            let cols = [d_first, d_last].map(|d| line.col(d));
             if outside(rows[0], rows[1]) || outside(cols[0], cols[1]) {
                 continue;
             }
@@ -149,14 +195,29 @@ pub fn frenet_gather_with(
             }
             let mut sums = [0u32; MAX_FRAMES];
             let mut occupied = false;
+            // Neighbouring cells (0.13 m) mostly share a pixel (0.625 m): its six values are
+            // read once per run of cells (integer sums, so the total is the same).
+            let mut last = (usize::MAX, [0u32; MAX_FRAMES]);
             for &d in offsets.iter() {
-                let Some(pix) = pixel_of(params, gi[0] - d * gi[3], gi[1] + d * gi[2]) else {
+                let (row, col) = (line.row(d), line.col(d));
+                if !(row >= 0.0 && row < sizef && col >= 0.0 && col < sizef) {
                     continue;
-                };
+                }
+                let pix = row as usize * size + col as usize;
+                if pix != last.0 {
+                    last.0 = pix;
+                    if any[pix] != 0 {
+                        for (f, v) in last.1.iter_mut().enumerate().take(f_n) {
+                            *v = u32::from(occ[f * px + pix]);
+                        }
+                    } else {
+                        last.1 = [0; MAX_FRAMES];
+                    }
+                }
                 if any[pix] != 0 {
                     occupied = true;
-                    for (s, plane) in sums.iter_mut().zip(occ.chunks_exact(px)) {
-                        *s += u32::from(plane[pix]);
+                    for (s, v) in sums.iter_mut().zip(&last.1) {
+                        *s += v;
                     }
                 }
             }

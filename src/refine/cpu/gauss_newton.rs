@@ -15,8 +15,9 @@
 //!   diagonal of the one-variable blocks (red light, safety, imitation) and the reverse rows
 //!   where active, factors, solves, and evaluates the trial, whose residuals and slopes become
 //!   the next linearisation when it is accepted (one evaluation per iteration).
-//! - It stops as [`Termination::Converged`] when ‖Jᵀr‖∞ < grad_tol or an accepted step lowers
-//!   the cost by less than cost_tol_rel·cost + cost_tol_abs, as [`Termination::Stalled`] when
+//! - It stops as [`Termination::Converged`] when ‖Jᵀr‖∞ < grad_tol, when an accepted step
+//!   lowers the cost by less than cost_tol_rel·cost + cost_tol_abs, or when the damped step's
+//!   predicted decrease is below that before it is tried, as [`Termination::Stalled`] when
 //!   λ exceeds λ_max (no descent left at f32 precision), and as
 //!   [`Termination::MaxIterations`] at the iteration limit.
 //!
@@ -238,12 +239,11 @@ pub fn eval_s(
     let red = red_light_active(q);
     let s_stop = q.s_red - par.red_light_offset_m;
     let starts = frame_starts(v, p);
-    let mut r = [[0.0f32; N]; 7];
-    let mut slope = [[0.0f32; N]; 2];
-    let mut back = [false; N];
     let (mut prev_p, mut prev_v, mut prev_a) = (q.s0, q.v0, q.a0);
-    let mut c = [0.0f32; 7];
-    for k in 0..N {
+    // Per step: the seven s-residuals, the slopes of red light and safety, and whether the
+    // ego reverses there.
+    let mut steps = [[0.0f32; 10]; N];
+    for (k, step) in steps.iter_mut().enumerate() {
         let s = p[k];
         let sd = (s - prev_p) / dt;
         let acc = (sd - prev_v) / dt;
@@ -266,43 +266,47 @@ pub fn eval_s(
         };
         let ((c0, dc0), (c1, dc1)) = (frame(f0), frame(f0 + 1));
         let g4 = if s >= q.s0 { par.w_safety * ((1.0 - alpha) * dc0 + alpha * dc1) } else { 0.0 };
-        back[k] = sd < 0.0;
-        let rows = [
+        let back = sd < 0.0;
+        (prev_p, prev_v, prev_a) = (s, sd, acc);
+        *step = [
             par.w_progress * (sd - q.v_limit),
             par.w_accel * acc,
             par.w_jerk * jerk,
             r3,
             par.w_safety * ((1.0 - alpha) * c0 + alpha * c1),
             par.w_imitation_s * (s - v.targets[k][0]),
-            if back[k] { par.w_reverse * sd } else { 0.0 },
+            if back { par.w_reverse * sd } else { 0.0 },
+            g3,
+            g4,
+            if back { 1.0 } else { 0.0 },
         ];
-        for ((ci, rb), row) in c.iter_mut().zip(r.iter_mut()).zip(rows) {
-            *ci += row * row;
-            rb[k] = row;
+    }
+    let mut c = [0.0f32; 7];
+    for row in &steps {
+        for (ci, r) in c.iter_mut().zip(&row[..7]) {
+            *ci += r * r;
         }
-        slope[0][k] = g3;
-        slope[1][k] = g4;
-        (prev_p, prev_v, prev_a) = (s, sd, acc);
     }
     if let Some((g, h)) = lin {
         let st = &cb.stencils;
         let w_is = par.w_imitation_s;
         *h = cb.s;
         for i in 0..N {
-            let mut gi = slope[0][i] * r[3][i] + slope[1][i] * r[4][i] + w_is * r[5][i];
+            let si = &steps[i];
+            let mut gi = si[7] * si[3] + si[8] * si[4] + w_is * si[5];
             // Residual k touches p_i through stencil coefficient k − i from the end.
-            for k in i..N.min(i + BAND) {
+            for (k, sk) in steps.iter().enumerate().take(N.min(i + BAND)).skip(i) {
                 let m = BAND - 1 - (k - i);
-                gi += st.progress[m] * r[0][k] + st.accel[m] * r[1][k] + st.jerk[m] * r[2][k];
-                if back[k] {
-                    gi += st.reverse[m] * r[6][k];
+                gi += st.progress[m] * sk[0] + st.accel[m] * sk[1] + st.jerk[m] * sk[2];
+                if sk[9] != 0.0 {
+                    gi += st.reverse[m] * sk[6];
                 }
             }
             g[i] = gi;
-            h[i][0] += slope[0][i] * slope[0][i] + slope[1][i] * slope[1][i] + w_is * w_is;
+            h[i][0] += si[7] * si[7] + si[8] * si[8] + w_is * w_is;
         }
-        for (k, &b) in back.iter().enumerate() {
-            if b {
+        for (k, sk) in steps.iter().enumerate() {
+            if sk[9] != 0.0 {
                 add_row(h, k, &st.reverse);
             }
         }
@@ -477,6 +481,18 @@ pub fn solve(
         if band_cholesky(&mut a) {
             let mut step = g_cur;
             band_solve(&a, &mut step);
+            // The step's predicted decrease, m(0) − m(δ) = ½gᵀδ + ½Σ(λH_ii + 10⁻⁶)δ_i² for
+            // the damped system (H + diag(λH_ii + 10⁻⁶))δ = g: below the tolerance, no step
+            // can lower the cost measurably, and the solve is done.
+            let mut pred = 0.0f32;
+            for i in 0..N {
+                pred += g_cur[i] * step[i] + (lambda * h_cur[i][0] + 1e-6) * step[i] * step[i];
+            }
+            pred *= 0.5;
+            if pred.is_finite() && pred <= par.cost_tol_rel * cur.cost + par.cost_tol_abs {
+                termination = Termination::Converged;
+                break;
+            }
             let trial: [f32; N] = std::array::from_fn(|k| p[k] - step[k]);
             let tl = eval_s(v, cb, &trial, Some((&mut g_try, &mut h_try)));
             // `<` is false for NaN, so a non-finite trial is a rejected step.

@@ -13,7 +13,7 @@ pub mod frenet_gather;
 pub mod gauss_newton;
 pub mod occupancy_cost;
 
-pub use frenet_gather::{frenet_gather, pixel_of};
+pub use frenet_gather::{PixelLine, frenet_gather};
 pub use gauss_newton::gauss_newton;
 pub use occupancy_cost::occupancy_cost;
 
