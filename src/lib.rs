@@ -16,6 +16,8 @@
 //!   kernels with CPU twins).
 //! - [`render`]: PNG pictures of scenes.
 //! - [`shapes`]: the grid, plan and class constants every stage agrees on.
+//! - [`sim`]: the closed-loop simulator (IDM sim agents, the ego's plan tracker, Waymax-style
+//!   metrics) behind `opgp eval --closed-loop`.
 //! - [`synth`]: the synthetic WOMD-format scenario generator (`opgp synth`).
 //! - [`train`]: `opgp train` (AdamW, cosine warm restarts, checkpoints, resume).
 //!
@@ -33,6 +35,7 @@ pub mod refine;
 pub mod render;
 pub mod rng;
 pub mod shapes;
+pub mod sim;
 pub mod synth;
 pub mod train;
 pub mod womd;

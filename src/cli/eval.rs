@@ -8,6 +8,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use opgp::cache::CacheReader;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::eval::accumulate::{ChangedScene, EvalAccumulator};
+use opgp::eval::closed_loop::picture::write_rollouts;
+use opgp::eval::closed_loop::{ClosedLoopConfig, ClosedLoopPart, simulate_batch};
 use opgp::eval::picture::{plan_sample, plan_scene};
 use opgp::eval::run::evaluate_with_progress;
 use opgp::eval::{
@@ -16,6 +18,7 @@ use opgp::eval::{
 };
 use opgp::features::FeatureConfig;
 use opgp::refine::{Refiner, RefinerConfig};
+use opgp::sim::AgentMode;
 use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream, expand_paths};
 
 /// The bundled synthetic validation shard (relative to the project root).
@@ -94,6 +97,44 @@ pub struct EvalArgs {
     /// Worker threads for featurisation and the CPU refiner (default: all cores).
     #[arg(long, value_name = "N")]
     pub jobs: Option<usize>,
+    /// Also evaluate in closed loop: each scene simulated at 10 Hz from its current step, the
+    /// ego replanning from the simulated scene (methods log, constant_velocity, vanilla_il,
+    /// opgp), Waymax-style metrics in `closed_loop` of the report. TFRecord input only.
+    #[arg(long)]
+    pub closed_loop: bool,
+    /// Closed-loop agents: `idm` (reactive: logged path, IDM speed) or `log` (replay).
+    #[arg(long, value_parser = ["log", "idm"], requires = "closed_loop")]
+    pub agents: Option<String>,
+    /// Closed loop: seconds between replans (a multiple of 0.1 in [0.1, 5]; default 1.0).
+    #[arg(long, value_name = "S", requires = "closed_loop")]
+    pub replan_s: Option<f64>,
+    /// Closed loop: seconds simulated (default 8; shorter where the log ends).
+    #[arg(long, value_name = "S", requires = "closed_loop")]
+    pub horizon_s: Option<f64>,
+    /// A TOML `ClosedLoopConfig` (IDM, tracker and metric numbers; defaults documented in
+    /// the library); --agents, --replan-s and --horizon-s override it.
+    #[arg(long, value_name = "FILE", requires = "closed_loop")]
+    pub closed_loop_config: Option<PathBuf>,
+}
+
+/// The closed-loop protocol from the arguments, if `--closed-loop`.
+fn closed_loop_of(args: &EvalArgs) -> anyhow::Result<Option<ClosedLoopConfig>> {
+    if !args.closed_loop {
+        return Ok(None);
+    }
+    let mut c: ClosedLoopConfig =
+        toml_or_default(args.closed_loop_config.as_deref(), "closed-loop config")?;
+    if let Some(a) = &args.agents {
+        c.agents = if a == "log" { AgentMode::Log } else { AgentMode::Idm };
+    }
+    if let Some(r) = args.replan_s {
+        c.replan_s = r;
+    }
+    if let Some(h) = args.horizon_s {
+        c.horizon_s = h;
+    }
+    c.validate()?;
+    Ok(Some(c))
 }
 
 /// Reads a TOML config, or the default.
@@ -197,6 +238,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         skip_corrupt: !args.strict,
         device: device.clone(),
         config: cfg,
+        closed_loop: closed_loop_of(&args)?,
     };
     // The global pool (not `install`): a stage 1 need not be `Send`.
     if let Some(n) = args.jobs {
@@ -224,7 +266,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     let p = &outcome.partial;
-    let report = EvalReport::new(&p.accumulator, &p.device, &p.stage1);
+    let report = EvalReport::new(&p.accumulator, &p.device, &p.stage1)
+        .with_closed_loop(p.closed_loop.as_ref());
     let t = &p.timings;
     eprintln!(
         "shard {}/{}: {} scenes ({} resumed items); stage 1 {:.1} samples/s ({:.2} s), stage 2 {:.1} scenes/s ({:.2} s), features {:.2} s, metrics {:.2} s",
@@ -239,6 +282,22 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         t.features_s,
         t.metrics_s
     );
+    if let Some(c) = &p.closed_loop {
+        let t = &c.timings;
+        eprintln!(
+            "closed loop: {} scenes, {} scene-steps in {:.1} s: {:.1} scene-steps/s (4 rollouts each; features {:.1} s, stage 1 {:.1} s for {} samples, stage 2 {:.1} s, simulation {:.1} s, metrics {:.1} s)",
+            c.accumulator.scenes,
+            t.scene_steps,
+            t.total_s,
+            t.scene_steps_per_s(),
+            t.features_s,
+            t.stage1_s,
+            t.stage1_samples,
+            t.stage2_s,
+            t.sim_s,
+            t.metrics_s
+        );
+    }
     if let Some(path) = &outcome.path {
         eprintln!("partial result: {}", path.display());
     }
@@ -271,6 +330,21 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "wrote {written} pictures of the scenes refinement changed most to {}",
             args.out.display()
         );
+        if let Some(part) = &p.closed_loop {
+            let written = render_closed_loop(
+                n,
+                &input,
+                part,
+                stage1.as_ref(),
+                &refiner,
+                &options,
+                &args.out,
+            )?;
+            eprintln!(
+                "wrote {written} animated pictures of the worst OPGP closed-loop rollouts (IL left, OPGP right) to {}",
+                args.out.display()
+            );
+        }
     }
     if args.json {
         println!("{}", report.to_json());
@@ -344,6 +418,54 @@ fn render_worst(
                 }
             }
         }
+    }
+    Ok(written)
+}
+
+/// Animated pictures (APNG) of the Vanilla-IL and OPGP rollouts of the `n` scenes whose OPGP
+/// rollout went worst, re-read from the input and simulated again (the same rollouts: the
+/// simulation is deterministic).
+fn render_closed_loop(
+    n: usize,
+    input: &EvalInput,
+    part: &ClosedLoopPart,
+    stage1: &dyn Stage1,
+    refiner: &Refiner,
+    options: &EvalOptions,
+    out: &Path,
+) -> anyhow::Result<usize> {
+    let EvalInput::TfRecord { files, features } = input else { return Ok(0) };
+    let wanted: Vec<&str> =
+        part.accumulator.worst.iter().take(n).map(|w| w.scenario_id.as_str()).collect();
+    let reader = ReaderOptions { skip_corrupt: true, ..ReaderOptions::default() };
+    let mut chosen: Vec<(usize, opgp::womd::Scenario)> = Vec::new();
+    for item in ScenarioStream::new(files.clone(), reader) {
+        let (_, scenario) = item.context("re-reading scenes to draw")?;
+        if let Some(rank) = wanted.iter().position(|w| *w == scenario.scenario_id())
+            && !chosen.iter().any(|(r, _)| *r == rank)
+        {
+            chosen.push((rank, scenario));
+        }
+    }
+    chosen.sort_by_key(|(r, _)| *r);
+    let (ranks, scenarios): (Vec<usize>, Vec<opgp::womd::Scenario>) = chosen.into_iter().unzip();
+    let mut scratch = ClosedLoopPart::new(&part.config);
+    let sims = simulate_batch(
+        &scenarios,
+        features,
+        stage1,
+        refiner,
+        &options.config,
+        &part.config,
+        &mut scratch,
+    )?;
+    let mut written = 0;
+    for (rank, sim) in ranks.iter().zip(&sims) {
+        let Ok(sim) = sim else { continue };
+        let path = out.join(format!("closed-loop-{rank:02}-{}.png", sim.scene.log.scenario_id()));
+        write_rollouts(&path, &sim.scene, &sim.rollouts, 480)
+            .with_context(|| format!("writing {}", path.display()))?;
+        written += 1;
     }
     Ok(written)
 }

@@ -72,7 +72,8 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
         }
         eprintln!("warning: {msg}: the numbers cover only the shards given");
     }
-    let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1);
+    let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
+        .with_closed_loop(merged.closed_loop.as_ref());
     if let Some(out) = &args.out {
         fs::write(out, report.to_json()).with_context(|| format!("writing {}", out.display()))?;
         let md = out.with_extension("md");

@@ -10,6 +10,8 @@
 //! - [`report`]: the JSON object (`planning.vanilla_il`, `planning.opgp`, `occupancy`, …) and
 //!   Markdown tables next to the paper's numbers.
 //! - [`picture`]: a scene with its network plans, refined plan and logged future (PNG).
+//! - [`closed_loop`]: `--closed-loop`: the scene simulated at 10 Hz with reactive agents
+//!   ([`crate::sim`]), the ego replanning from the simulated scene; Waymax-style metrics.
 //! - [`run`]: [`evaluate`] streams TFRecord files or a sample cache in batches, selects a
 //!   [`shard`], writes [`partial`] results atomically after every batch and resumes from them;
 //!   [`merge_partials`] adds shards up.
@@ -18,6 +20,7 @@
 //! plan, both scored on the same scenes (OPGP-REFERENCE.md §8).
 
 pub mod accumulate;
+pub mod closed_loop;
 pub mod config;
 pub mod network;
 pub mod partial;

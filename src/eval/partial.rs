@@ -6,6 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::closed_loop::ClosedLoopPart;
 use super::{EvalAccumulator, EvalConfig, EvalError, ShardSpec};
 use crate::refine::RefinerConfig;
 
@@ -70,6 +71,9 @@ pub struct Partial {
     pub timings: Timings,
     /// The sums.
     pub accumulator: EvalAccumulator,
+    /// The closed-loop section (`--closed-loop` runs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closed_loop: Option<ClosedLoopPart>,
 }
 
 impl Partial {
@@ -81,6 +85,8 @@ impl Partial {
             && self.features_hash == o.features_hash
             && self.eval_config == o.eval_config
             && self.refiner_config == o.refiner_config
+            && self.closed_loop.as_ref().map(|c| &c.config)
+                == o.closed_loop.as_ref().map(|c| &c.config)
     }
 
     /// Reads a partial file.
@@ -120,6 +126,7 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
     let mut seen = vec![false; n];
     let mut merged = first.clone();
     merged.accumulator = EvalAccumulator::new(&first.eval_config);
+    merged.closed_loop = first.closed_loop.as_ref().map(|c| ClosedLoopPart::new(&c.config));
     merged.timings = Timings::default();
     merged.items_done = 0;
     let mut devices: Vec<String> = Vec::new();
@@ -141,6 +148,9 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
             return Err(EvalError::Merge(format!("shard {}/{n} given twice", p.shard.index)));
         }
         merged.accumulator.merge(&p.accumulator);
+        if let (Some(m), Some(c)) = (&mut merged.closed_loop, &p.closed_loop) {
+            m.merge(c);
+        }
         merged.timings.merge(&p.timings);
         merged.items_done += p.items_done;
         complete &= p.complete;

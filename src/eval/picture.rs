@@ -1,72 +1,38 @@
-//! Pictures of evaluated scenes: [`crate::render::render_scene`] three times, with the logged,
+//! Pictures of evaluated scenes: [`crate::render::scene_canvas`] three times, with the logged,
 //! the network's and stage 2's occupancy (flow-warped, thresholded, the SDC's own cells
-//! cleared), and the plans on top of each (the k network plans thin, the
-//! top-scoring one and the refined one bold, the logged future dotted).
+//! cleared), and the plans on top of each: the k network plans as thin grey lines, the
+//! top-scoring one (Vanilla-IL: red casing, square marks every second) and the refined one
+//! (OPGP: white casing, discs), both coloured by time inside, the logged future as a dashed
+//! yellow line; a time colour bar, the legends and a metre scale bar.
 
 use crate::features::{FeatureConfig, Sample};
-use crate::render::{Future, Image, legend, render_scene};
+use crate::render::{Canvas, Future, Image, Marker, Rgb, SCENE_LEGEND, scene_canvas, text_unit};
+use crate::shapes::PLAN_DT_S;
 use crate::womd::Scenario;
 
 use super::stage1::Plan;
 
 /// Colour of the network's other plans.
-pub const MODES: [u8; 3] = [150, 150, 150];
+pub const MODES: Rgb = [150, 150, 150];
 /// Colour of the top-scoring network plan (Vanilla-IL).
-pub const VANILLA_IL: [u8; 3] = [255, 80, 80];
+pub const VANILLA_IL: Rgb = [255, 80, 80];
 /// Colour of the refined plan (OPGP).
-pub const OPGP: [u8; 3] = [255, 255, 255];
+pub const OPGP: Rgb = [255, 255, 255];
 /// Colour of the logged future.
-pub const LOG: [u8; 3] = [250, 220, 60];
+pub const LOG: Rgb = [250, 220, 60];
 
-/// Draws a square dot of `radius` pixels.
-fn dot(img: &mut Image, x: f32, y: f32, radius: i64, c: [u8; 3]) {
-    let (cx, cy) = (x.round() as i64, y.round() as i64);
-    for yy in cy - radius..=cy + radius {
-        for xx in cx - radius..=cx + radius {
-            if xx >= 0 && yy >= 0 && (xx as usize) < img.width && (yy as usize) < img.height {
-                let i = (yy as usize * img.width + xx as usize) * 3;
-                img.rgb[i..i + 3].copy_from_slice(&c);
-            }
-        }
-    }
-}
-
-/// Draws a polyline of ego-frame points (x forward, y left) as densely spaced dots.
-pub fn draw_path(
-    img: &mut Image,
-    cfg: &FeatureConfig,
-    scale: usize,
-    pts: &[[f32; 2]],
-    radius: i64,
-    c: [u8; 3],
-    step_px: f32,
-) {
-    let g = &cfg.grid;
-    let s = scale.max(1) as f32;
-    let px = |p: [f32; 2]| {
-        (
-            (g.sdc_col as f32 - p[1] * g.pixels_per_meter + 0.5) * s,
-            (g.sdc_row as f32 - p[0] * g.pixels_per_meter + 0.5) * s,
-        )
-    };
-    let mut prev = px([0.0, 0.0]);
-    for &p in pts {
-        let q = px(p);
-        let n = (((q.0 - prev.0).hypot(q.1 - prev.1) / step_px.max(0.5)).ceil() as usize)
-            .clamp(1, 10_000);
-        for i in 1..=n {
-            let t = i as f32 / n as f32;
-            dot(img, prev.0 + (q.0 - prev.0) * t, prev.1 + (q.1 - prev.1) * t, radius, c);
-        }
-        prev = q;
-    }
+/// A plan's points (ego frame) with the ego (the origin) first.
+pub fn plan_points(p: &Plan) -> Vec<[f64; 2]> {
+    std::iter::once([0.0, 0.0])
+        .chain(p.iter().map(|q| [f64::from(q[0]), f64::from(q[1])]))
+        .collect()
 }
 
 /// The scene with its plans, three panels side by side: the logged future occupancy, the
 /// network's `predicted` occupancy and `refiner_input`, what stage 2 refined against (both
 /// `[4][5][H][W]`); on each `modes` (all network plans), `top` (Vanilla-IL), `refined`
 /// (OPGP) and the logged future of `sample`. Boxes from `scenario` where given
-/// ([`render_scene`]).
+/// ([`scene_canvas`]).
 #[allow(clippy::too_many_arguments, reason = "one picture of one scene: every input is drawn")]
 pub fn plan_picture(
     scenario: Option<&Scenario>,
@@ -79,27 +45,28 @@ pub fn plan_picture(
     top: &Plan,
     refined: &Plan,
 ) -> Image {
-    let xy = |p: &Plan| p.iter().map(|q| [q[0], q[1]]).collect::<Vec<_>>();
-    let log: Vec<[f32; 2]> = (0..sample.ego_future_valid.len())
-        .filter(|&k| sample.ego_future_valid[k] != 0)
-        .map(|k| [sample.ego_future[k * 5], sample.ego_future[k * 5 + 1]])
+    let log: Vec<[f64; 2]> = std::iter::once([0.0, 0.0])
+        .chain((0..sample.ego_future_valid.len()).filter(|&k| sample.ego_future_valid[k] != 0).map(
+            |k| [f64::from(sample.ego_future[k * 5]), f64::from(sample.ego_future[k * 5 + 1])],
+        ))
         .collect();
+    let sf = scale.max(1) as f32;
+    let unit = text_unit(scale);
     let panel = |future: Future<'_>, label: &str| {
-        let mut img = render_scene(scenario, sample, cfg, scale, future);
+        let mut c: Canvas = scene_canvas(scenario, sample, cfg, scale, future);
         for m in modes {
-            draw_path(&mut img, cfg, scale, &xy(m), 0, MODES, 1.0);
+            c.line(&plan_points(m), MODES, 0.7, (0.3 * sf).max(1.0), None);
         }
-        draw_path(&mut img, cfg, scale, &log, 0, LOG, 6.0);
-        draw_path(&mut img, cfg, scale, &xy(top), 1, VANILLA_IL, 1.0);
-        draw_path(&mut img, cfg, scale, &xy(refined), 1, OPGP, 1.0);
-        legend(
-            &mut img,
-            &[("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)],
-            scale,
-            true,
-        );
-        img.label(label, scale);
-        img
+        c.line(&log, LOG, 0.95, (0.45 * sf).max(1.5), Some([3.0 * sf, 2.0 * sf]));
+        c.plan(&plan_points(top), PLAN_DT_S, VANILLA_IL, Marker::Square, (0.4 * sf).max(1.5));
+        c.plan(&plan_points(refined), PLAN_DT_S, OPGP, Marker::Disc, (0.4 * sf).max(1.5));
+        let items = [("MODES", MODES), ("IL", VANILLA_IL), ("OPGP", OPGP), ("LOG", LOG)];
+        c.legend(&items, unit, false);
+        c.time_bar(8.0 * unit * items.len() as f32 + 4.0, 5.0, unit, false);
+        c.legend(&SCENE_LEGEND[..5], unit, true);
+        c.scale_bar(unit);
+        c.label(label, unit);
+        c.into_image()
     };
     panel(Future::Logged, "LOGGED")
         .beside(&panel(Future::Predicted(predicted), "NETWORK"), 4)

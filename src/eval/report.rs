@@ -152,6 +152,10 @@ pub struct EvalReport {
     pub refine: RefineSummary,
     /// The scenes refinement changed most: (scenario id, anchor step, mean change m).
     pub most_changed: Vec<(String, u32, f32)>,
+    /// Closed-loop evaluation (`--closed-loop` runs only; set by the caller from the
+    /// partial's closed-loop section).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closed_loop: Option<super::closed_loop::ClosedLoopReport>,
 }
 
 impl EvalReport {
@@ -188,6 +192,7 @@ impl EvalReport {
                 .iter()
                 .map(|c| (c.scenario_id.clone(), c.anchor_step, c.change_m))
                 .collect(),
+            closed_loop: None,
         }
     }
 
@@ -267,6 +272,9 @@ impl EvalReport {
                     r.auc, r.soft_iou, r.frames_counted
                 );
             }
+        }
+        if let Some(c) = &self.closed_loop {
+            s.push_str(&c.to_markdown());
         }
         s
     }

@@ -27,6 +27,7 @@ use crate::refine::Refiner;
 use crate::womd::Scenario;
 use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
+use super::closed_loop::{ClosedLoopConfig, ClosedLoopPart, evaluate_scenarios};
 pub use super::partial::{PARTIAL_FORMAT, Partial, Timings, merge_partials};
 pub use super::shard::ShardSpec;
 use super::stage1::predict_checked;
@@ -90,6 +91,9 @@ pub struct EvalOptions {
     pub device: String,
     /// The protocol.
     pub config: EvalConfig,
+    /// Also evaluate in closed loop ([`super::closed_loop`]) with this protocol (TFRecord
+    /// input only: the simulation needs the scenarios). Default none.
+    pub closed_loop: Option<ClosedLoopConfig>,
 }
 
 impl Default for EvalOptions {
@@ -102,6 +106,7 @@ impl Default for EvalOptions {
             skip_corrupt: true,
             device: "cpu".into(),
             config: EvalConfig::default(),
+            closed_loop: None,
         }
     }
 }
@@ -142,6 +147,14 @@ pub fn evaluate_with_progress(
     }
     let features = input.features();
     features.validate().map_err(EvalError::Features)?;
+    if let Some(c) = &options.closed_loop {
+        c.validate()?;
+        if matches!(input, EvalInput::Cache { .. }) {
+            return Err(EvalError::Config(
+                "closed-loop evaluation simulates scenarios: give TFRecord files, not a sample cache".into(),
+            ));
+        }
+    }
     let fresh = Partial {
         format: PARTIAL_FORMAT,
         shard: options.shard,
@@ -156,6 +169,7 @@ pub fn evaluate_with_progress(
         refiner_config: refiner.config().clone(),
         timings: Timings::default(),
         accumulator: EvalAccumulator::new(&options.config),
+        closed_loop: options.closed_loop.as_ref().map(ClosedLoopPart::new),
     };
     let path = match &options.out_dir {
         Some(dir) => {
@@ -272,6 +286,16 @@ impl Run<'_> {
             }
         }
         self.state.timings.features_s += t0.elapsed().as_secs_f64();
+        if let Some(part) = &mut self.state.closed_loop {
+            evaluate_scenarios(
+                scenarios,
+                features,
+                self.stage1,
+                self.refiner,
+                &self.options.config,
+                part,
+            )?;
+        }
         self.samples_batch(&samples, scenarios.len() as u64)
     }
 

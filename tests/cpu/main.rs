@@ -11,6 +11,7 @@ mod common;
 
 mod cache;
 mod cli;
+mod closed_loop;
 mod eval;
 mod features;
 mod model;

@@ -265,6 +265,7 @@ fn shipped_tiny_model_beats_the_constant_velocity_baseline() {
         skip_corrupt: false,
         device: "cpu".into(),
         config: EvalConfig::default(),
+        closed_loop: None,
     };
     let report = |s: &dyn opgp::eval::Stage1| {
         let out = evaluate(&input, s, &refiner, &opts).expect("evaluate");
