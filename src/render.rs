@@ -75,13 +75,6 @@ impl Image {
         out
     }
 
-    /// Writes `label` in the bottom-left corner on a dark box, sized for `scale`.
-    pub fn label(&mut self, label: &str, scale: usize) {
-        let mut c = Canvas::from_image(self);
-        c.label(label, text_unit(scale));
-        *self = c.into_image();
-    }
-
     /// Writes the image as an 8-bit RGB PNG.
     pub fn write_png(&self, path: &Path) -> std::io::Result<()> {
         write_apng(path, std::slice::from_ref(self), 0.0)
@@ -836,12 +829,4 @@ fn raster_map(c: &mut Canvas, sample: &Sample, cfg: &FeatureConfig, s: usize) {
             }
         }
     }
-}
-
-/// Draws a legend box of coloured squares and names in the top-left corner (top-right with
-/// `right`), sized for `scale` pixels per grid cell.
-pub fn legend(img: &mut Image, items: &[(&str, Rgb)], scale: usize, right: bool) {
-    let mut c = Canvas::from_image(img);
-    c.legend(items, text_unit(scale), right);
-    *img = c.into_image();
 }

@@ -501,3 +501,64 @@ fn closed_loop_refuses_a_cache_and_bad_settings() {
     }
     assert!(ClosedLoopConfig::default().validate().is_ok());
 }
+
+fn opgp(args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_opgp"))
+        .args(args)
+        .output()
+        .expect("run opgp");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `eval --closed-loop` end to end: the JSON section, the Markdown table, and an animated PNG
+/// per rendered scene (an `acTL` chunk with one frame per 0.2 s, IL and OPGP side by side);
+/// closed-loop options without `--closed-loop` and a cache input are one-line errors.
+#[test]
+fn eval_closed_loop_cli_prints_the_section_and_draws_animated_rollouts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("cl");
+    let data = bundled();
+    let (ok, json, err) = opgp(&[
+        "eval",
+        "--baseline",
+        "cv",
+        "--data",
+        data.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--closed-loop",
+        "--agents",
+        "log",
+        "--horizon-s",
+        "2",
+        "--render-worst",
+        "1",
+        "--json",
+    ]);
+    assert!(ok, "eval --closed-loop: {err}");
+    let v: serde_json::Value =
+        serde_json::from_str(json.trim().lines().last().expect("one JSON line")).expect("JSON");
+    assert_eq!(v["closed_loop"]["agents"], "log");
+    assert_eq!(v["closed_loop"]["horizon_s"], 2.0);
+    assert_eq!(v["closed_loop"]["scenes"], 24);
+    assert!(err.contains("scene-steps/s"), "throughput line in {err}");
+    let md = std::fs::read_to_string(out.join("report.md")).expect("report.md");
+    assert!(md.contains("Closed loop (log agents") && md.contains("| OPGP |"), "{md}");
+    let apng: Vec<_> = std::fs::read_dir(&out)
+        .expect("out dir")
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("closed-loop-"))
+        .collect();
+    assert_eq!(apng.len(), 1, "one rollout picture; stderr: {err}");
+    let bytes = std::fs::read(apng[0].path()).expect("png");
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    let actl = bytes.windows(4).position(|w| w == b"acTL").expect("an animated PNG");
+    let frames = u32::from_be_bytes(bytes[actl + 4..actl + 8].try_into().expect("4 bytes"));
+    assert_eq!(frames, 11, "2 s at one frame per 0.2 s, both ends");
+    let (ok, _, err) = opgp(&["eval", "--agents", "idm", "--out", out.to_str().expect("utf-8")]);
+    assert!(!ok && err.contains("--closed-loop"), "{err}");
+}
