@@ -84,12 +84,11 @@ impl ReferenceLine {
             cum.push(cum[cum.len() - 1] + f64::from(dot(v, v)).sqrt());
         }
         let s_origin = project_polyline(&pts, &cum, origin);
-        // The stations and the points half a station either side of each (for the tangents:
-        // central differences of the resampled line, so the ends are not special) lie at
-        // increasing arc lengths s_origin + j·Δs/2, so one cursor walks the segments (the end
-        // segments extended straight): O(stations + points) instead of a search per point.
+        // The stations, and one more either end, lie at increasing arc lengths
+        // s_origin + (j − 1)·Δs, so one cursor walks the segments (the end segments extended
+        // straight): O(stations + points) instead of a search per point. Tangents are central
+        // differences of the neighbouring stations, so the ends are not special.
         let mut seg = 0usize;
-        let half = f64::from(ds) * 0.5;
         // The current segment's start, direction and 1/length (f64), refreshed when the cursor
         // moves on: the samples are dense (20 per metre), the segments much longer.
         let segment = |k: usize| {
@@ -110,13 +109,14 @@ impl ReferenceLine {
             let t = (arc - c0) * inv;
             [(ax + t * dx) as f32, (ay + t * dy) as f32]
         };
-        // Point j at s_origin + (j − 1)·Δs/2: odd j are stations, even j the midpoints.
+        let step = f64::from(ds);
         let samples: Vec<[f32; 2]> =
-            (0..2 * n_stations + 1).map(|j| at(s_origin + (j as f64 - 1.0) * half)).collect();
-        let points: Vec<[f32; 2]> = (0..n_stations).map(|i| samples[2 * i + 1]).collect();
-        let tangents: Vec<[f32; 2]> = (0..n_stations)
-            .map(|i| {
-                let v = sub(samples[2 * i + 2], samples[2 * i]);
+            (0..n_stations + 2).map(|j| at(s_origin + (j as f64 - 1.0) * step)).collect();
+        let points: Vec<[f32; 2]> = samples[1..=n_stations].to_vec();
+        let tangents: Vec<[f32; 2]> = samples
+            .windows(3)
+            .map(|w| {
+                let v = sub(w[2], w[0]);
                 let n = dot(v, v).sqrt();
                 if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] }
             })

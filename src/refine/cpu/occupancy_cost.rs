@@ -21,21 +21,20 @@ pub fn occupancy_cost(params: &FrenetParams, mass: &[f32], pq: &mut [[f32; 2]], 
             let c = &mass[g * s_n..][..s_n];
             let out = &mut pq[g * (s_n + 1)..][..s_n + 1];
             let nx = &mut next[g * (s_n + 1)..][..s_n + 1];
-            if c.iter().all(|&m| m == 0.0) {
-                // An empty frame (most of them): the scans would write exactly this.
-                out.fill([0.0, 0.0]);
-                nx.fill(params.n_stations);
-                continue;
-            }
+            // Past the last station with mass the sums are constant and no station is
+            // confident: the scans stop there and the rest is filled (an empty frame, most of
+            // them, is all fill). The values are what the full scans would write.
+            let end = c.iter().rposition(|&m| m != 0.0).map_or(0, |i| i + 1);
             let (mut p, mut q) = (0.0f32, 0.0f32);
             out[0] = [0.0, 0.0];
-            for (i, &m) in c.iter().enumerate() {
+            for (i, &m) in c[..end].iter().enumerate() {
                 p += m;
                 q += (i as f32 * params.station_spacing_m) * m;
                 out[i + 1] = [p, q];
             }
-            nx[s_n] = params.n_stations;
-            for i in (0..s_n).rev() {
+            out[end + 1..].fill([p, q]);
+            nx[end..].fill(params.n_stations);
+            for i in (0..end).rev() {
                 nx[i] = if c[i] > params.epsilon { i as u32 } else { nx[i + 1] };
             }
         }
