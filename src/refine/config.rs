@@ -26,10 +26,11 @@ pub struct RefinerConfig {
     /// Half-width of the corridor beyond half the ego's width, metres: the D cells span the
     /// ego's width plus twice this. Default 0.25, so the corridor is the collision box of the
     /// published metric (SDC width + 0.5 m; ±1.42 m for the Waymo SDC's 2.33 m). Measured with
-    /// logged (oracle) occupancy on 1,000 held-out scenes: ±0.95 m and ±1.4 m both gave
-    /// 4.4-4.5 % collisions, while the published code's ±3.1 m (at D = 20) doubled them to
-    /// 15.6 %: it reaches into the neighbouring lanes (3.6 m wide), so passing traffic reads
-    /// as an obstacle.
+    /// logged (oracle) occupancy on the dev split (`opgp eval --occupancy oracle`, 1,000
+    /// scenes): this corridor collides in 3.6 % of scenes (Vanilla-IL 10.3 %), the published
+    /// code's ±3.1 m (margin 1.93 m) in 14.4 % with jerk 55 m/s³: it reaches into the
+    /// neighbouring lanes (3.6 m wide), so passing traffic reads as an obstacle. (An earlier
+    /// patch measured ±0.95 m and ±1.4 m alike, 4.4-4.5 %, on 1,000 other held-out scenes.)
     pub corridor_margin_m: f32,
     /// ε: a station is confident, and can start the safety cost, when its column mass C(i)
     /// (the sum of the corridor's D cells, each an occupancy in [0, 1]) exceeds it. Default
