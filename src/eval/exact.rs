@@ -43,13 +43,14 @@ pub struct Moments {
 
 impl Moments {
     /// Adds `v` if finite; returns whether it was counted.
-    pub fn add(&mut self, v: f32) -> bool {
-        if !v.is_finite() {
+    pub fn add(&mut self, v: impl Into<f64>) -> bool {
+        let x: f64 = v.into();
+        if !x.is_finite() {
             return false;
         }
-        let x = f64::from(v).clamp(-CLAMP, CLAMP);
+        let x = x.clamp(-CLAMP, CLAMP);
         self.n += 1;
-        self.sum += fix(v);
+        self.sum += (x * FIX).round() as i128;
         self.sum_sq += ((x * x).min(CLAMP_SQ) * FIX_SQ).round() as i128;
         true
     }

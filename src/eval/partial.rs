@@ -11,7 +11,7 @@ use super::{EvalAccumulator, EvalConfig, EvalError, ShardSpec};
 use crate::refine::RefinerConfig;
 
 /// Version of the partial-result file format.
-pub const PARTIAL_FORMAT: u32 = 3;
+pub const PARTIAL_FORMAT: u32 = 4;
 
 /// Wall-clock seconds by stage (summed over batches; merged parts add up).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]

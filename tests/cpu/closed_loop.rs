@@ -6,8 +6,8 @@
 
 use std::path::PathBuf;
 
-use opgp::eval::closed_loop::accumulate::MeanSums;
 use opgp::eval::closed_loop::{ClosedLoopAccumulator, ClosedLoopConfig, METHODS, Method};
+use opgp::eval::exact::Moments;
 use opgp::eval::run::merge_partials;
 use opgp::eval::{
     ConstantVelocity, EvalError, EvalInput, EvalOptions, EvalReport, ShardSpec, evaluate,
@@ -393,7 +393,7 @@ fn closed_loop_metrics_match_hand_derived_values() {
 
 #[test]
 fn accumulator_sums_are_exact_and_paired_counts_hand_derived() {
-    let mut s = MeanSums::default();
+    let mut s = Moments::default();
     for x in [1.0, 2.0, 3.0, 4.0] {
         s.add(x);
     }
@@ -412,8 +412,8 @@ fn accumulator_sums_are_exact_and_paired_counts_hand_derived() {
     {
         acc.add_scene(&format!("s{i}"), &[m(false), m(false), m(*il), m(*op)]);
     }
-    assert_eq!(acc.paired[0].removed, 1);
-    assert_eq!(acc.paired[0].added, 1);
+    assert_eq!(acc.paired[0].first_only, 1, "removed");
+    assert_eq!(acc.paired[0].second_only, 1, "added");
     assert_eq!(acc.methods[Method::Opgp.index()].rates[0].k, 2);
     assert_eq!(acc.worst.first().map(|w| w.scenario_id.as_str()), Some("s1"));
     assert_eq!(METHODS.len(), acc.methods.len());

@@ -169,20 +169,15 @@ fn gauss_newton_matches_cpu() {
     }
 }
 
-#[test]
-fn refine_gpu_matches_cpu_on_edge_cases() {
-    let Some((gpu, _)) = gpu_or_skip("refine_gpu_matches_cpu_on_edge_cases") else {
-        return;
+/// Refines `batch` on the CPU twins and on `gpu`; asserts equal terminations and finite GPU
+/// plans within 0.1 m of the CPU's at every step; returns the GPU result and the worst
+/// difference.
+fn refine_both(gpu: &GpuContext, batch: &RefineBatch) -> (opgp::refine::RefinedBatch, f32) {
+    let refine = |g| {
+        Refiner::new(RefinerConfig::default(), g).expect("refiner").refine(batch).expect("refine")
     };
-    let batch = edge_case_batch();
-    let cpu_out = Refiner::new(RefinerConfig::default(), None)
-        .expect("cpu")
-        .refine(&batch)
-        .expect("cpu refine");
-    let gpu_out = Refiner::new(RefinerConfig::default(), Some(gpu))
-        .expect("gpu")
-        .refine(&batch)
-        .expect("gpu refine");
+    let (cpu_out, gpu_out) = (refine(None), refine(Some(gpu)));
+    let mut worst = 0.0f32;
     for (b, (g, c)) in gpu_out.plans.iter().zip(&cpu_out.plans).enumerate() {
         assert_eq!(g.termination, c.termination, "problem {b}");
         for (k, (pg, pc)) in g.plan.iter().zip(&c.plan).enumerate() {
@@ -191,8 +186,18 @@ fn refine_gpu_matches_cpu_on_edge_cases() {
                 e < 0.1 && pg.iter().all(|x| x.is_finite()),
                 "problem {b} step {k}: gpu {pg:?} cpu {pc:?}"
             );
+            worst = worst.max(e);
         }
     }
+    (gpu_out, worst)
+}
+
+#[test]
+fn refine_gpu_matches_cpu_on_edge_cases() {
+    let Some((gpu, _)) = gpu_or_skip("refine_gpu_matches_cpu_on_edge_cases") else {
+        return;
+    };
+    let (gpu_out, _) = refine_both(gpu, &edge_case_batch());
     assert_eq!(gpu_out.plans[edge::NAN_PLAN].termination, Termination::NonFiniteInput);
     assert_eq!(gpu_out.plans[edge::ZERO_WIDTH].termination, Termination::NonFiniteInput);
 }
@@ -202,24 +207,8 @@ fn refine_gpu_matches_cpu_end_to_end() {
     let Some((gpu, _)) = gpu_or_skip("refine_gpu_matches_cpu_end_to_end") else {
         return;
     };
-    let batch = synthetic_batch(64, 5);
-    let cpu_out = Refiner::new(RefinerConfig::default(), None)
-        .expect("cpu")
-        .refine(&batch)
-        .expect("cpu refine");
-    let gpu_out = Refiner::new(RefinerConfig::default(), Some(gpu))
-        .expect("gpu")
-        .refine(&batch)
-        .expect("gpu refine");
-    let mut worst = 0.0f32;
-    for (b, (g, c)) in gpu_out.plans.iter().zip(&cpu_out.plans).enumerate() {
-        assert_eq!(g.termination, c.termination, "problem {b}");
-        for (pg, pc) in g.plan.iter().zip(&c.plan) {
-            worst = worst.max(((pg[0] - pc[0]).powi(2) + (pg[1] - pc[1]).powi(2)).sqrt());
-        }
-    }
+    let (gpu_out, worst) = refine_both(gpu, &synthetic_batch(64, 5));
     eprintln!("refine end to end B=64: worst plan difference {worst} m; gpu {:?}", gpu_out.timings);
-    assert!(worst < 0.1, "plans differ by {worst} m");
 }
 
 /// Occupancy chunks of 3 problems: batches of 7 and 64 cross chunk boundaries (including a

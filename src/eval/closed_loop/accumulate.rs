@@ -1,97 +1,16 @@
 //! [`ClosedLoopAccumulator`]: the closed-loop sums, exact under merge like
-//! [`crate::eval::EvalAccumulator`]: counts are `u64`, means are Σx and Σx² in 2⁻⁴⁰ fixed
-//! point (`i128`, values clamped to ±10⁶ first, so Σx² of 10⁹ scenes still fits), so N merged shards give exactly the
-//! numbers of one run, intervals included ([`crate::metrics::stats`] computes them from the
-//! merged sums).
+//! [`crate::eval::EvalAccumulator`] and with the same types ([`crate::eval::exact`]): counts
+//! are `u64`, means are fixed-point Σx and Σx², so N merged shards give exactly the numbers of
+//! one run, intervals included ([`crate::metrics::stats`] computes them from the merged sums).
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::eval::accumulate::FIX;
-use crate::metrics::stats::{t_interval_95, wilson_95};
+use crate::eval::exact::{Count, Discordance, Moments};
 use crate::sim::RolloutMetrics;
 
 use super::{ClosedLoopConfig, METHODS, Method};
-
-/// Values are clamped to ±this before fixing.
-const CLAMP: f64 = 1e6;
-
-/// `v` (already clamped) in 2⁻⁴⁰ fixed point.
-fn fix(v: f64) -> i128 {
-    (v * FIX).round() as i128
-}
-
-/// Count, Σx and Σx² of a per-scene value, exact under merge.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct MeanSums {
-    /// Values added.
-    pub n: u64,
-    /// Σx, fixed point.
-    pub sum: i128,
-    /// Σx², fixed point.
-    pub sum_sq: i128,
-}
-
-impl MeanSums {
-    /// Adds a value (non-finite values are not counted).
-    pub fn add(&mut self, x: f64) {
-        if x.is_finite() {
-            let x = x.clamp(-CLAMP, CLAMP);
-            self.n += 1;
-            self.sum += fix(x);
-            self.sum_sq += fix(x * x);
-        }
-    }
-
-    /// Adds another shard's sums.
-    pub fn merge(&mut self, o: &Self) {
-        self.n += o.n;
-        self.sum += o.sum;
-        self.sum_sq += o.sum_sq;
-    }
-
-    /// The mean (0 without values).
-    pub fn mean(&self) -> f64 {
-        if self.n == 0 { 0.0 } else { self.sum as f64 / FIX / self.n as f64 }
-    }
-
-    /// Student's t 95 % interval of the mean.
-    pub fn ci95(&self) -> [f64; 2] {
-        t_interval_95(self.n, self.sum as f64 / FIX, self.sum_sq as f64 / FIX)
-    }
-}
-
-/// A count of scenes with an event.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct RateSums {
-    /// Scenes with the event.
-    pub k: u64,
-    /// Scenes.
-    pub n: u64,
-}
-
-impl RateSums {
-    fn add(&mut self, event: bool) {
-        self.k += u64::from(event);
-        self.n += 1;
-    }
-
-    fn merge(&mut self, o: &Self) {
-        self.k += o.k;
-        self.n += o.n;
-    }
-
-    /// k / n (0 without scenes).
-    pub fn rate(&self) -> f64 {
-        if self.n == 0 { 0.0 } else { self.k as f64 / self.n as f64 }
-    }
-
-    /// Wilson's 95 % interval.
-    pub fn ci95(&self) -> [f64; 2] {
-        wilson_95(self.k, self.n)
-    }
-}
 
 /// A binary metric: its JSON name and its value for a rollout.
 pub type RateMetric = (&'static str, fn(&RolloutMetrics) -> bool);
@@ -121,16 +40,16 @@ pub const MEANS: [MeanMetric; 6] = [
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MethodSums {
     /// Per binary metric ([`RATES`] order).
-    pub rates: Vec<RateSums>,
+    pub rates: Vec<Count>,
     /// Per mean ([`MEANS`] order).
-    pub means: Vec<MeanSums>,
+    pub means: Vec<Moments>,
 }
 
 impl MethodSums {
     fn new() -> Self {
         Self {
-            rates: vec![RateSums::default(); RATES.len()],
-            means: vec![MeanSums::default(); MEANS.len()],
+            rates: vec![Count::default(); RATES.len()],
+            means: vec![Moments::default(); MEANS.len()],
         }
     }
 
@@ -153,15 +72,6 @@ impl MethodSums {
             a.merge(b);
         }
     }
-}
-
-/// Discordant scenes of a binary metric between OPGP and Vanilla-IL.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Discordant {
-    /// Vanilla-IL has the event and OPGP not.
-    pub removed: u64,
-    /// OPGP has the event and Vanilla-IL not.
-    pub added: u64,
 }
 
 /// A scene kept for pictures.
@@ -194,7 +104,7 @@ pub struct ClosedLoopAccumulator {
     /// Per method ([`METHODS`] order).
     pub methods: Vec<MethodSums>,
     /// OPGP vs Vanilla-IL per binary metric ([`RATES`] order).
-    pub paired: Vec<Discordant>,
+    pub paired: Vec<Discordance>,
     /// Scenes for pictures, worst first.
     pub worst: Vec<WorstScene>,
     /// How many `worst` keeps.
@@ -212,7 +122,7 @@ impl ClosedLoopAccumulator {
             replans: 0,
             stage2_fallbacks: 0,
             methods: METHODS.iter().map(|_| MethodSums::new()).collect(),
-            paired: vec![Discordant::default(); RATES.len()],
+            paired: vec![Discordance::default(); RATES.len()],
             worst: Vec::new(),
             keep_worst: cfg.keep_worst,
         }
@@ -233,8 +143,7 @@ impl ClosedLoopAccumulator {
         }
         let (il, op) = (&m[Method::VanillaIl.index()], &m[Method::Opgp.index()]);
         for (d, (_, f)) in self.paired.iter_mut().zip(RATES) {
-            d.removed += u64::from(f(il) && !f(op));
-            d.added += u64::from(f(op) && !f(il));
+            d.add(f(il), f(op));
         }
         self.push_worst(WorstScene {
             scenario_id: scenario_id.to_string(),
@@ -275,8 +184,7 @@ impl ClosedLoopAccumulator {
             a.merge(b);
         }
         for (a, b) in self.paired.iter_mut().zip(&o.paired) {
-            a.removed += b.removed;
-            a.added += b.added;
+            a.merge(b);
         }
         self.keep_worst = self.keep_worst.max(o.keep_worst);
         for w in &o.worst {

@@ -9,8 +9,6 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use crate::metrics::stats::mcnemar_exact;
-
 use super::accumulate::{MEANS, MethodSums, RATES};
 use super::{ClosedLoopAccumulator, ClosedLoopConfig, METHODS, Method};
 
@@ -139,11 +137,8 @@ impl ClosedLoopReport {
             .iter()
             .zip(&acc.paired)
             .map(|((name, _), d)| {
-                let p = PairedRow {
-                    removed: d.removed,
-                    added: d.added,
-                    p_value: mcnemar_exact(d.removed, d.added),
-                };
+                let p =
+                    PairedRow { removed: d.first_only, added: d.second_only, p_value: d.p_value() };
                 (name.to_string(), p)
             })
             .collect();
