@@ -21,6 +21,34 @@ use crate::refine::problem::ProblemView;
 use crate::refine::{N_BLOCKS, N_VARS, ReferenceLine, RefineError, RefinerConfig, Termination};
 use crate::shapes::{N_FRAMES, N_STEPS, REFINE_OCCUPANCY_LEN};
 
+/// Per-thread working memory of the CPU path (column masses, the P/Q and next tables, the
+/// station geometry, the gather's scratch), kept between calls: allocating and zeroing it
+/// per call was an eighth of a one-problem refinement. Every buffer is fully overwritten
+/// before it is read, so nothing carries over from one problem to the next.
+#[derive(Debug, Default)]
+struct CpuScratch {
+    mass: Vec<f32>,
+    pq: Vec<[f32; 2]>,
+    next: Vec<u32>,
+    geometry: Vec<[f32; 4]>,
+    gather: GatherScratch,
+}
+
+impl CpuScratch {
+    /// The buffers at the sizes of `n_stations` stations.
+    fn sized(&mut self, n_stations: usize) -> &mut Self {
+        self.mass.resize(N_FRAMES * n_stations, 0.0);
+        self.pq.resize(N_FRAMES * (n_stations + 1), [0.0; 2]);
+        self.next.resize(N_FRAMES * (n_stations + 1), 0);
+        self
+    }
+}
+
+thread_local! {
+    /// This thread's [`CpuScratch`] (taken for a problem and put back after it).
+    static CPU_SCRATCH: std::cell::Cell<CpuScratch> = std::cell::Cell::default();
+}
+
 /// One planning problem, everything in the SDC frame at the current step (x forward, y left).
 #[derive(Clone, Debug, PartialEq)]
 pub struct RefineProblem {
@@ -296,41 +324,33 @@ impl<'g> Refiner<'g> {
             .problems
             .par_iter()
             .enumerate()
-            .map_init(
-                || {
-                    (
-                        vec![0.0f32; N_FRAMES * s_n],
-                        vec![[0.0f32; 2]; N_FRAMES * (s_n + 1)],
-                        vec![0u32; N_FRAMES * (s_n + 1)],
-                        Vec::with_capacity(s_n),
-                        GatherScratch::default(),
-                    )
-                },
-                |(mass, pq, next, geometry, scratch), (b, p)| {
-                    let prep = prepare(cfg, p);
-                    let mut summary = GnSummary::default();
-                    let mut x = [0.0f32; N_VARS];
-                    if let Some(line) = &prep.line {
-                        geometry.clear();
-                        geometry.extend(line.geometry());
-                        let problems = [prep.problem];
-                        let occ = batch.occupancy_of(b);
-                        frenet_gather_with(scratch, &fp, &problems, geometry, occ, mass);
-                        cpu::occupancy_cost(&fp, mass, pq, next);
-                        let view = ProblemView {
-                            params: &gp,
-                            problem: &prep.problem,
-                            targets: &prep.targets,
-                            pq,
-                            next,
-                        };
-                        summary = cpu::gauss_newton::solve(&view, &cb, &prep.x_init, &mut x);
-                    } else {
-                        summary.termination = Termination::NonFiniteInput.code();
-                    }
-                    finish(cfg, &prep, p, &x, &summary)
-                },
-            )
+            .map(|(b, p)| {
+                let prep = prepare(cfg, p);
+                let mut summary = GnSummary::default();
+                let mut x = [0.0f32; N_VARS];
+                if let Some(line) = &prep.line {
+                    let mut guard = CPU_SCRATCH.with(|s| s.take());
+                    let CpuScratch { mass, pq, next, geometry, gather: scratch } = guard.sized(s_n);
+                    geometry.clear();
+                    geometry.extend(line.geometry());
+                    let problems = [prep.problem];
+                    let occ = batch.occupancy_of(b);
+                    frenet_gather_with(scratch, &fp, &problems, geometry, occ, mass);
+                    cpu::occupancy_cost(&fp, mass, pq, next);
+                    let view = ProblemView {
+                        params: &gp,
+                        problem: &prep.problem,
+                        targets: &prep.targets,
+                        pq,
+                        next,
+                    };
+                    summary = cpu::gauss_newton::solve(&view, &cb, &prep.x_init, &mut x);
+                    CPU_SCRATCH.with(|s| s.set(guard));
+                } else {
+                    summary.termination = Termination::NonFiniteInput.code();
+                }
+                finish(cfg, &prep, p, &x, &summary)
+            })
             .collect();
         let total = t0.elapsed().as_secs_f64();
         RefinedBatch {

@@ -14,7 +14,6 @@
 //! - `occupancy`: `[n_problems][F][128][128]` u8, indexed by the local `b`;
 //! - `mass` (C): `[n_batch][F][S]`, indexed by `problem_offset + b`.
 
-use crate::refine::cpu::floor_f32;
 use crate::refine::layout::{FrenetParams, GnProblem};
 
 /// The one pixel mapping of the refiner: the corridor's cell at lateral offset d of station i,
@@ -43,16 +42,18 @@ impl PixelLine {
         }
     }
 
-    /// Pixel row (before the bounds check) of the cell at offset `d`.
+    /// Continuous row coordinate of the cell at offset `d`: its pixel row is the floor. The
+    /// twin never takes that floor: v lies in [0, size) exactly when ⌊v⌋ does, and there
+    /// `v as usize` is ⌊v⌋ (NaN fails the range test, as ⌊NaN⌋ does in the kernel).
     #[inline]
     pub fn row(&self, d: f32) -> f32 {
-        floor_f32(self.row0 + self.row_per_m * d)
+        self.row0 + self.row_per_m * d
     }
 
-    /// Pixel column (before the bounds check) of the cell at offset `d`.
+    /// Continuous column coordinate of the cell at offset `d` (see [`PixelLine::row`]).
     #[inline]
     pub fn col(&self, d: f32) -> f32 {
-        floor_f32(self.col0 - self.col_per_m * d)
+        self.col0 - self.col_per_m * d
     }
 }
 
@@ -203,7 +204,9 @@ pub fn frenet_gather_with(
                 if !(row >= 0.0 && row < sizef && col >= 0.0 && col < sizef) {
                     continue;
                 }
-                let pix = row as usize * size + col as usize;
+                // In range, so the i32 conversion (one instruction; usize's is several) is
+                // exact.
+                let pix = row as i32 as usize * size + col as i32 as usize;
                 if pix != last.0 {
                     last.0 = pix;
                     if any[pix] != 0 {

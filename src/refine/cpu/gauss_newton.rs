@@ -199,7 +199,8 @@ pub struct SEval {
 /// `stations_behind` in the shader, NaN going to 0).
 #[inline]
 fn stations_behind(s: f32, ds: f32, n_stations: usize) -> usize {
-    ceil_f32(s / ds).clamp(0.0, n_stations as f32) as usize
+    // Clamped to [0, S], so the i32 conversion (shorter than usize's) is exact.
+    ceil_f32(s / ds).clamp(0.0, n_stations as f32) as i32 as usize
 }
 
 /// Where each frame's obstacle starts at positions `p`: the first confident station at or
@@ -294,9 +295,9 @@ pub fn eval_s(
         for i in 0..N {
             let si = &steps[i];
             let mut gi = si[7] * si[3] + si[8] * si[4] + w_is * si[5];
-            // Residual k touches p_i through stencil coefficient k − i from the end.
-            for (k, sk) in steps.iter().enumerate().take(N.min(i + BAND)).skip(i) {
-                let m = BAND - 1 - (k - i);
+            // Residual k = i + off touches p_i through stencil coefficient off from the end.
+            for (off, sk) in steps[i..(i + BAND).min(N)].iter().enumerate() {
+                let m = BAND - 1 - off;
                 gi += st.progress[m] * sk[0] + st.accel[m] * sk[1] + st.jerk[m] * sk[2];
                 if sk[9] != 0.0 {
                     gi += st.reverse[m] * sk[6];
