@@ -26,7 +26,7 @@ use crate::features::{FeatureConfig, Sample};
 pub mod build;
 mod codec;
 pub use build::{ShardReport, build_shard, shard_path};
-pub use codec::{decode_sample, encode_sample};
+pub use codec::{decode_sample, decode_scenario_id, encode_sample};
 
 /// File magic.
 pub const MAGIC: &[u8; 8] = b"OPGPCACH";
@@ -303,18 +303,33 @@ impl CacheReader {
         self.order.is_empty()
     }
 
-    /// Decodes sample `index` (CRC-checked).
-    pub fn get(&self, index: usize) -> Result<Sample, CacheError> {
+    /// The mapped bytes of sample `index`, its shard and record number.
+    fn record(&self, index: usize) -> Result<(&[u8], &Shard, usize), CacheError> {
         let &(si, r) =
             self.order.get(index).ok_or(CacheError::OutOfRange { index, len: self.order.len() })?;
         let s = &self.shards[si];
-        let (off, len, crc) = s.index[r];
-        let bytes = &s.map[off as usize..(off + len) as usize];
+        let (off, len, _) = s.index[r];
+        Ok((&s.map[off as usize..(off + len) as usize], s, r))
+    }
+
+    /// Decodes sample `index` (CRC-checked).
+    pub fn get(&self, index: usize) -> Result<Sample, CacheError> {
+        let (bytes, s, r) = self.record(index)?;
         let bad = |reason: String| CacheError::Corrupt { path: s.path.clone(), reason };
-        if crc32c::crc32c(bytes) != crc {
+        if crc32c::crc32c(bytes) != s.index[r].2 {
             return Err(bad(format!("record {r}: CRC mismatch")));
         }
         decode_sample(bytes).map_err(|e| bad(format!("record {r}: {e}")))
+    }
+
+    /// The scenario id of sample `index`, read from the head of its record without decoding
+    /// (or CRC-checking) the rest: what the training split needs for every sample up front.
+    pub fn scenario_id(&self, index: usize) -> Result<String, CacheError> {
+        let (bytes, s, r) = self.record(index)?;
+        decode_scenario_id(bytes).map_err(|e| CacheError::Corrupt {
+            path: s.path.clone(),
+            reason: format!("record {r}: {e}"),
+        })
     }
 }
 

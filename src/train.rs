@@ -1,10 +1,11 @@
-//! `opgp train`: AdamW with cosine warm restarts and gradient clipping on cached samples,
-//! validation each epoch, atomic checkpoints and resume.
+//! `opgp train`: AdamW with cosine warm restarts and global-norm gradient clipping
+//! ([`clip`]) on cached samples streamed from the memory-mapped cache ([`loader`]),
+//! validation each epoch, crash-safe checkpoints and resume ([`checkpoint`]).
 //!
 //! A run folder holds `config.toml` (the network and schedule), `metrics.csv` and
 //! `metrics.jsonl` (one row per epoch), and `checkpoint/` (`model.bpk`, `optimizer.bpk`,
-//! `state.json`), replaced atomically after every epoch (written to `checkpoint.tmp/`, then
-//! renamed), so an interrupted run resumes from its last finished epoch.
+//! `state.json`), replaced after every epoch so that a crash at any point leaves a complete
+//! checkpoint: an interrupted run resumes from its last finished epoch.
 //!
 //! Determinism: the weights come from `seed`; epoch `e` shuffles with a ChaCha stream of
 //! (`seed`, `e`) and reseeds burn's generator (dropout) with `seed + e`, so the same seed on
@@ -24,19 +25,26 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use burn::grad_clipping::GradientClippingConfig;
+use std::sync::Arc;
+
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
 use burn::tensor::Device;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::cache::{CacheError, CacheReader};
-use crate::features::{FeatureConfig, Sample};
+use crate::features::FeatureConfig;
 use crate::metrics::occupancy::{PrAuc, SoftIou};
-use crate::model::batching::host_batch;
-use crate::model::{ModelError, Opgp, OpgpConfig, TrainConfig, opgp_loss};
+use crate::model::{HostBatch, ModelError, Opgp, OpgpConfig, TrainConfig, opgp_loss};
+
+pub mod checkpoint;
+pub mod clip;
+pub mod loader;
+
+use checkpoint::{ResumePoint, Slot};
+use loader::{Batches, LoaderOptions};
 
 /// Why training stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -109,8 +117,10 @@ mod nan_as_null {
     }
 }
 
-/// One row of the metrics log.
+/// One row of the metrics log. Rows written by older builds lack the newer fields; they
+/// read back as 0.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct EpochMetrics {
     /// Epoch, from 1.
     pub epoch: usize,
@@ -128,6 +138,8 @@ pub struct EpochMetrics {
     pub train_plan: f64,
     /// Mean training mode-score loss.
     pub train_score: f64,
+    /// Mean global gradient norm before clipping.
+    pub train_grad_norm: f64,
     /// Mean validation loss (total); NaN without validation samples.
     #[serde(with = "nan_as_null")]
     pub val_loss: f64,
@@ -141,6 +153,19 @@ pub struct EpochMetrics {
     /// Validation minFDE over the k modes, m.
     #[serde(with = "nan_as_null")]
     pub val_min_fde: f64,
+    /// Validation ADE of the top-scoring mode (the plan Vanilla-IL runs and stage 2 refines), m.
+    #[serde(with = "nan_as_null")]
+    pub val_top1_ade: f64,
+    /// Validation FDE of the top-scoring mode, m.
+    #[serde(with = "nan_as_null")]
+    pub val_top1_fde: f64,
+    /// Fraction of validation samples whose top-scoring mode is the min-FDE mode.
+    #[serde(with = "nan_as_null")]
+    pub val_score_accuracy: f64,
+    /// Validation flow end-point error, cells: mean ‖pred − true‖ over cells with non-zero
+    /// true flow (NaN without a flow head).
+    #[serde(with = "nan_as_null")]
+    pub val_flow_epe: f64,
     /// Training samples per second.
     pub train_samples_per_s: f64,
     /// Wall seconds of the epoch (training + validation).
@@ -148,9 +173,10 @@ pub struct EpochMetrics {
 }
 
 impl EpochMetrics {
-    const CSV_HEADER: &'static str = "epoch,step,lr,train_loss,train_occupancy,train_flow,train_plan,train_score,val_loss,\
-val_auc_vehicle,val_auc_pedestrian,val_auc_cyclist,val_auc_occluded,val_iou_vehicle,val_iou_pedestrian,val_iou_cyclist,\
-val_iou_occluded,val_min_ade,val_min_fde,train_samples_per_s,seconds";
+    const CSV_HEADER: &'static str = "epoch,step,lr,train_loss,train_occupancy,train_flow,train_plan,train_score,\
+train_grad_norm,val_loss,val_auc_vehicle,val_auc_pedestrian,val_auc_cyclist,val_auc_occluded,val_iou_vehicle,\
+val_iou_pedestrian,val_iou_cyclist,val_iou_occluded,val_min_ade,val_min_fde,val_top1_ade,val_top1_fde,\
+val_score_accuracy,val_flow_epe,train_samples_per_s,seconds";
 
     fn csv_row(&self) -> String {
         let mut v = vec![self.epoch.to_string(), self.step.to_string()];
@@ -161,14 +187,24 @@ val_iou_occluded,val_min_ade,val_min_fde,train_samples_per_s,seconds";
             self.train_flow,
             self.train_plan,
             self.train_score,
+            self.train_grad_norm,
             self.val_loss,
         ];
         v.extend(f.iter().map(|x| format!("{x}")));
         v.extend(self.val_auc.iter().chain(&self.val_iou).map(|x| format!("{x}")));
         v.extend(
-            [self.val_min_ade, self.val_min_fde, self.train_samples_per_s, self.seconds]
-                .iter()
-                .map(|x| format!("{x}")),
+            [
+                self.val_min_ade,
+                self.val_min_fde,
+                self.val_top1_ade,
+                self.val_top1_fde,
+                self.val_score_accuracy,
+                self.val_flow_epe,
+                self.train_samples_per_s,
+                self.seconds,
+            ]
+            .iter()
+            .map(|x| format!("{x}")),
         );
         v.join(",")
     }
@@ -206,63 +242,52 @@ pub struct TrainOptions {
     pub progress: bool,
 }
 
-/// Loads every sample of a cache, split into (train, validation).
-fn load_samples(opts: &TrainOptions) -> Result<(Vec<Sample>, Vec<Sample>), TrainError> {
-    let read = |dir: &Path| -> Result<Vec<Sample>, TrainError> {
-        let r = CacheReader::open(dir, &opts.features)?;
-        (0..r.len()).map(|i| r.get(i).map_err(TrainError::from)).collect()
+/// The samples a run trains and validates on: indices into the (memory-mapped) caches.
+struct Split {
+    train_reader: Arc<CacheReader>,
+    train: Vec<usize>,
+    val_reader: Arc<CacheReader>,
+    val: Vec<usize>,
+}
+
+/// Opens the caches and splits them: all of `cache` and all of `val_cache` when one is given,
+/// else `cache` by the hashed `val_fraction` of the scenario ids (every anchor of a scenario
+/// on the same side).
+fn open_split(opts: &TrainOptions) -> Result<Split, TrainError> {
+    let train_reader = Arc::new(CacheReader::open(&opts.cache, &opts.features)?);
+    let split = match &opts.val_cache {
+        Some(v) => {
+            // A validation cache may differ in what does not change a sample's layout (e.g.
+            // one anchor per scene while training takes several): read it with its own config.
+            let features = crate::cache::folder_config(v)?.unwrap_or_else(|| opts.features.clone());
+            let val_reader = Arc::new(CacheReader::open(v, &features)?);
+            let val = (0..val_reader.len()).collect();
+            Split { train: (0..train_reader.len()).collect(), train_reader, val_reader, val }
+        }
+        None => {
+            let (mut train, mut val) = (Vec::new(), Vec::new());
+            for i in 0..train_reader.len() {
+                let id = train_reader.scenario_id(i)?;
+                if is_validation(&id, opts.config.train.val_fraction) {
+                    val.push(i);
+                } else {
+                    train.push(i);
+                }
+            }
+            Split { val_reader: train_reader.clone(), train_reader, train, val }
+        }
     };
-    let all = read(&opts.cache)?;
-    let (train, val) = match &opts.val_cache {
-        Some(v) => (all, read(v)?),
-        None => all
-            .into_iter()
-            .partition(|s| !is_validation(&s.scenario_id, opts.config.train.val_fraction)),
-    };
-    if train.is_empty() {
+    if split.train.is_empty() {
         return Err(TrainError::Invalid(format!(
             "no training samples in {}",
             opts.cache.display()
         )));
     }
-    Ok((train, val))
+    Ok(split)
 }
 
 fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
     crate::atomic_file::write(path, text.as_bytes()).map_err(io(path))
-}
-
-/// Writes `checkpoint.tmp/` and renames it over `checkpoint/`.
-fn save_checkpoint(
-    out: &Path,
-    model: &Opgp,
-    opt: &ModuleOptimizer,
-    state: &TrainState,
-) -> Result<(), TrainError> {
-    let tmp = out.join("checkpoint.tmp");
-    let dst = out.join("checkpoint");
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    model.save(tmp.join("model.bpk"))?;
-    opt.save(tmp.join("optimizer.bpk"))
-        .map_err(|e| TrainError::Invalid(format!("saving the optimiser state: {e}")))?;
-    let json = serde_json::to_string_pretty(state)
-        .map_err(|source| TrainError::Json { path: tmp.join("state.json"), source })?;
-    fs::write(tmp.join("state.json"), json).map_err(io(&tmp))?;
-    if dst.exists() {
-        let old = out.join("checkpoint.old");
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        fs::rename(&dst, &old).map_err(io(&dst))?;
-        fs::rename(&tmp, &dst).map_err(io(&dst))?;
-        fs::remove_dir_all(&old).map_err(io(&old))?;
-    } else {
-        fs::rename(&tmp, &dst).map_err(io(&dst))?;
-    }
-    Ok(())
 }
 
 fn write_logs(out: &Path, history: &[EpochMetrics]) -> Result<(), TrainError> {
@@ -282,86 +307,193 @@ fn write_logs(out: &Path, history: &[EpochMetrics]) -> Result<(), TrainError> {
     write_atomic(&out.join("metrics.jsonl"), &jsonl)
 }
 
-/// Losses, occupancy PR-AUC / soft-IoU per class and minADE / minFDE on `samples`.
-fn validate(
-    model: &Opgp,
-    cfg: &OpgpConfig,
-    samples: &[Sample],
-    device: &Device,
-    m: &mut EpochMetrics,
-) -> Result<(), TrainError> {
-    if samples.is_empty() {
-        m.val_loss = f64::NAN;
-        return Ok(());
+/// Per-mode (ADE, FDE) of one sample's plans against its logged future, over the valid steps
+/// (FDE at the last valid one); `None` when no step is valid.
+fn mode_errors(plans: &[f32], gt: &[f32], valid: &[f32], k: usize) -> Option<Vec<(f64, f64)>> {
+    let steps = valid.len();
+    (0..k)
+        .map(|mode| {
+            let (mut sum, mut cnt, mut last) = (0.0f64, 0usize, None);
+            for t in (0..steps).filter(|&t| valid[t] != 0.0) {
+                let p = &plans[(mode * steps + t) * 3..];
+                let g = &gt[t * 5..];
+                let d = f64::from(p[0] - g[0]).hypot(f64::from(p[1] - g[1]));
+                sum += d;
+                cnt += 1;
+                last = Some(d);
+            }
+            last.map(|fde| (sum / cnt as f64, fde))
+        })
+        .collect()
+}
+
+/// Index of the first maximum score; NaN never wins (as `Stage1Output::top_mode`).
+fn top_mode(scores: &[f32]) -> usize {
+    let mut best = (0, f32::NEG_INFINITY);
+    for (i, &s) in scores.iter().enumerate() {
+        if s > best.1 {
+            best = (i, s);
+        }
     }
-    let mut auc: [PrAuc; 4] = Default::default();
-    let mut iou: [SoftIou; 4] = Default::default();
-    let (mut loss_sum, mut batches) = (0.0f64, 0usize);
-    let (mut ade_sum, mut fde_sum, mut n) = (0.0f64, 0.0f64, 0usize);
-    let frames = cfg.input.occupancy_frames;
-    let cells = cfg.input.output_grid * cfg.input.output_grid;
-    for chunk in samples.chunks(cfg.train.batch_size.max(1)) {
-        let refs: Vec<&Sample> = chunk.iter().collect();
-        let (hi, ht) = host_batch(&refs, &cfg.input)?;
-        let input = hi.to_tensors(cfg, device)?;
-        let targets = ht.to_tensors(cfg, device)?;
+    best.0
+}
+
+fn read_back<const D: usize>(
+    t: burn::tensor::Tensor<D>,
+    what: &str,
+) -> Result<Vec<f32>, TrainError> {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| TrainError::Invalid(format!("reading {what}: {e:?}")))
+}
+
+/// Sums behind the validation metrics, filled batch by batch.
+#[derive(Default)]
+struct Validation {
+    auc: [PrAuc; 4],
+    iou: [SoftIou; 4],
+    loss_sum: f64,
+    batches: usize,
+    /// Samples with a valid future; sums of minADE, minFDE, top-1 ADE, top-1 FDE; hits.
+    plans: usize,
+    min_ade: f64,
+    min_fde: f64,
+    top1_ade: f64,
+    top1_fde: f64,
+    top1_is_min_fde: usize,
+    epe_sum: f64,
+    epe_cells: u64,
+    has_flow: bool,
+}
+
+impl Validation {
+    fn add(
+        &mut self,
+        model: &Opgp,
+        cfg: &OpgpConfig,
+        batch: &HostBatch,
+        device: &Device,
+    ) -> Result<(), TrainError> {
+        let input = batch.input.to_tensors(cfg, device)?;
+        let targets = batch.targets.to_tensors(cfg, device)?;
         let out = model.forward(&input);
-        loss_sum += f64::from(opgp_loss(&out, &targets, &cfg.loss).total.into_scalar::<f32>());
-        batches += 1;
-        let probs = burn::tensor::activation::sigmoid(out.occupancy)
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| TrainError::Invalid(format!("reading predictions: {e:?}")))?;
-        for (b, _) in chunk.iter().enumerate() {
+        self.loss_sum += f64::from(opgp_loss(&out, &targets, &cfg.loss).total.into_scalar::<f32>());
+        self.batches += 1;
+        let ht = &batch.targets;
+        let frames = cfg.input.occupancy_frames;
+        let cells = cfg.input.output_grid * cfg.input.output_grid;
+        let probs = read_back(burn::tensor::activation::sigmoid(out.occupancy), "predictions")?;
+        for b in 0..batch.len() {
             for c in 0..4 {
                 let o = ((b * 4 + c) * frames) * cells;
                 let (t, p) = (&ht.occupancy[o..o + frames * cells], &probs[o..o + frames * cells]);
-                auc[c].add(t, p);
-                iou[c].add(t, p);
+                self.auc[c].add(t, p);
+                self.iou[c].add(t, p);
             }
         }
-        let plans = out
-            .plans
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| TrainError::Invalid(format!("reading plans: {e:?}")))?;
-        let k = cfg.plan.modes;
-        let steps = cfg.input.future_steps;
-        for (b, s) in chunk.iter().enumerate() {
-            let (mut best_ade, mut best_fde) = (f64::INFINITY, f64::INFINITY);
-            for mode in 0..k {
-                let (mut sum, mut cnt, mut last) = (0.0f64, 0usize, None);
-                for t in 0..steps {
-                    if s.ego_future_valid[t] == 0 {
-                        continue;
+        if let Some(flow) = out.flow.filter(|_| !ht.flow.is_empty()) {
+            self.has_flow = true;
+            let pred = read_back(flow, "flow")?;
+            // [B, 2, T, H, W]: dx and dy planes of sample b, frame t are n = T·H·W apart.
+            let n = frames * cells;
+            for b in 0..batch.len() {
+                let o = b * 2 * n;
+                for i in 0..n {
+                    let (tx, ty) = (ht.flow[o + i], ht.flow[o + n + i]);
+                    if tx != 0.0 || ty != 0.0 {
+                        let dx = f64::from(pred[o + i] - tx);
+                        let dy = f64::from(pred[o + n + i] - ty);
+                        self.epe_sum += dx.hypot(dy);
+                        self.epe_cells += 1;
                     }
-                    let p = &plans[((b * k + mode) * steps + t) * 3..];
-                    let g = &s.ego_future[t * 5..];
-                    let d = f64::from(p[0] - g[0]).hypot(f64::from(p[1] - g[1]));
-                    sum += d;
-                    cnt += 1;
-                    last = Some(d);
                 }
-                if let Some(fde) = last {
-                    best_ade = best_ade.min(sum / cnt as f64);
-                    best_fde = best_fde.min(fde);
-                }
-            }
-            if best_ade.is_finite() {
-                ade_sum += best_ade;
-                fde_sum += best_fde;
-                n += 1;
             }
         }
+        let plans = read_back(out.plans, "plans")?;
+        let scores = read_back(out.scores, "scores")?;
+        let (k, steps) = (cfg.plan.modes, cfg.input.future_steps);
+        for b in 0..batch.len() {
+            let Some(err) = mode_errors(
+                &plans[b * k * steps * 3..(b + 1) * k * steps * 3],
+                &ht.ego_future[b * steps * 5..(b + 1) * steps * 5],
+                &ht.ego_future_valid[b * steps..(b + 1) * steps],
+                k,
+            ) else {
+                continue;
+            };
+            let top = top_mode(&scores[b * k..(b + 1) * k]);
+            // First minimum, as argmin.
+            let best_fde = (0..k).fold(0, |m, i| if err[i].1 < err[m].1 { i } else { m });
+            self.plans += 1;
+            self.min_ade += err.iter().map(|e| e.0).fold(f64::INFINITY, f64::min);
+            self.min_fde += err[best_fde].1;
+            self.top1_ade += err[top].0;
+            self.top1_fde += err[top].1;
+            self.top1_is_min_fde += usize::from(top == best_fde);
+        }
+        Ok(())
     }
-    m.val_loss = loss_sum / batches as f64;
-    for c in 0..4 {
-        m.val_auc[c] = auc[c].value();
-        m.val_iou[c] = iou[c].value();
+
+    fn finish(&self, m: &mut EpochMetrics) {
+        let mean = |sum: f64, n: usize| if n > 0 { sum / n as f64 } else { f64::NAN };
+        m.val_loss = mean(self.loss_sum, self.batches);
+        for c in 0..4 {
+            m.val_auc[c] = self.auc[c].value();
+            m.val_iou[c] = self.iou[c].value();
+        }
+        m.val_min_ade = mean(self.min_ade, self.plans);
+        m.val_min_fde = mean(self.min_fde, self.plans);
+        m.val_top1_ade = mean(self.top1_ade, self.plans);
+        m.val_top1_fde = mean(self.top1_fde, self.plans);
+        m.val_score_accuracy = mean(self.top1_is_min_fde as f64, self.plans);
+        m.val_flow_epe =
+            if self.has_flow { mean(self.epe_sum, self.epe_cells as usize) } else { f64::NAN };
     }
-    m.val_min_ade = if n > 0 { ade_sum / n as f64 } else { f64::NAN };
-    m.val_min_fde = if n > 0 { fde_sum / n as f64 } else { f64::NAN };
+}
+
+/// Losses, occupancy PR-AUC / soft-IoU per class, minADE / minFDE, top-1 ADE / FDE, score
+/// accuracy and flow EPE of `model` on samples `indices` of `reader`.
+fn validate(
+    model: &Opgp,
+    cfg: &OpgpConfig,
+    reader: &Arc<CacheReader>,
+    indices: &[usize],
+    device: &Device,
+    m: &mut EpochMetrics,
+) -> Result<(), TrainError> {
+    let mut v = Validation::default();
+    let opts = loader_options(&cfg.train);
+    for batch in Batches::new(reader.clone(), indices.to_vec(), &cfg.input, &opts) {
+        v.add(model, cfg, &batch?, device)?;
+    }
+    v.finish(m);
     Ok(())
+}
+
+fn loader_options(tc: &TrainConfig) -> LoaderOptions {
+    LoaderOptions {
+        batch_size: tc.batch_size.max(1),
+        threads: tc.loader_threads.max(1),
+        prefetch: tc.prefetch_batches.max(1),
+    }
+}
+
+/// The validation metrics (the `val_*` fields) of a trained run on every sample of `cache`
+/// (`opgp train --validate-only`).
+pub fn validate_run(
+    run: &Path,
+    cache: &Path,
+    features: &FeatureConfig,
+    device: &Device,
+) -> Result<EpochMetrics, TrainError> {
+    let (model, cfg) = load_run(run, device)?;
+    let reader = Arc::new(CacheReader::open(cache, features)?);
+    let indices: Vec<usize> = (0..reader.len()).collect();
+    let mut m = EpochMetrics::default();
+    let started = Instant::now();
+    validate(&model, &cfg, &reader, &indices, device, &mut m)?;
+    m.seconds = started.elapsed().as_secs_f64();
+    Ok(m)
 }
 
 /// Gradients (on the first device) and loss values (total, occupancy, flow, plan, score) of
@@ -371,8 +503,9 @@ fn validate(
 /// n_d / n, so the summed gradient is Σ_d (n_d / n)·∇L_d. That is exactly the whole batch's
 /// gradient for the terms normalised per sample (focal occupancy over every cell, mode
 /// score) and for the plan term when every sample has the same number of valid future steps
-/// (its normaliser); the flow term, normalised by the flow cells of each part, gets a close
-/// one. With one device this is plain forward and backward on `model`, in this thread.
+/// (its normaliser); the flow term, normalised by the flow cells of each part, and the
+/// occupancy term normalised by positive cells get a close one. With one device this is
+/// plain forward and backward on `model`, in this thread.
 ///
 /// burn keeps one random generator per process, so replicas take turns for the forward
 /// pass (where dropout draws), each reseeding it with `step_seed` and its index first:
@@ -380,7 +513,7 @@ fn validate(
 pub fn batch_gradients(
     model: &Opgp,
     cfg: &OpgpConfig,
-    batch: &[&Sample],
+    batch: &HostBatch,
     devices: &[Device],
     step_seed: u64,
 ) -> Result<(GradientsParams, [f32; 5]), TrainError> {
@@ -389,14 +522,13 @@ pub fn batch_gradients(
     };
     let forward_turn = std::sync::Mutex::new(());
     let step = |replica: &Opgp,
-                part: &[&Sample],
+                part: &HostBatch,
                 device: &Device,
                 share: f32,
                 reseed: Option<u64>|
      -> Result<(GradientsParams, [f32; 5]), TrainError> {
-        let (hi, ht) = host_batch(part, &cfg.input)?;
-        let input = hi.to_tensors(cfg, device)?;
-        let targets = ht.to_tensors(cfg, device)?;
+        let input = part.input.to_tensors(cfg, device)?;
+        let targets = part.targets.to_tensors(cfg, device)?;
         let terms = {
             let _turn = forward_turn.lock().unwrap_or_else(|e| e.into_inner());
             if let Some(seed) = reseed {
@@ -408,21 +540,25 @@ pub fn batch_gradients(
         let total = if share == 1.0 { terms.total } else { terms.total.mul_scalar(share) };
         Ok((GradientsParams::from_grads(total.backward(), replica), values))
     };
-    let parts = devices.len().min(batch.len()).max(1);
+    let n = batch.len();
+    let parts = devices.len().min(n).max(1);
     if parts == 1 {
         return step(model, batch, main, 1.0, None);
     }
-    let per = batch.len().div_ceil(parts);
+    let per = n.div_ceil(parts);
+    let pieces: Vec<HostBatch> =
+        (0..n).step_by(per).map(|a| batch.slice(a..(a + per).min(n))).collect();
     let results: Vec<Result<(GradientsParams, [f32; 5]), TrainError>> =
         std::thread::scope(|scope| {
-            let handles: Vec<_> = batch
-                .chunks(per)
+            let handles: Vec<_> = pieces
+                .iter()
                 .zip(devices)
                 .enumerate()
                 .map(|(d, (part, device))| {
                     let replica = model.clone().fork(device);
-                    let share = part.len() as f32 / batch.len() as f32;
+                    let share = part.len() as f32 / n as f32;
                     let seed = step_seed.wrapping_add((d as u64) << 32);
+                    let step = &step;
                     scope.spawn(move || step(&replica, part, device, share, Some(seed)))
                 })
                 .collect();
@@ -453,6 +589,33 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, 
     train_on(opts, std::slice::from_ref(device))
 }
 
+/// Where a run starts: a fresh network, or a checkpoint (`--resume`), with the message that
+/// says which.
+fn start_point(opts: &TrainOptions) -> Result<Option<ResumePoint>, TrainError> {
+    if !opts.resume {
+        return Ok(None);
+    }
+    let found = checkpoint::latest(&opts.out)?;
+    match &found {
+        Some(p) if p.slot == Slot::Current => {
+            eprintln!("resuming from {} (epoch {} done)", p.dir.display(), p.state.epochs_done)
+        }
+        Some(p) => eprintln!(
+            "resuming from {} (epoch {} done): {} is missing, the last save was interrupted between its renames",
+            p.dir.display(),
+            p.state.epochs_done,
+            opts.out.join(checkpoint::CURRENT).display()
+        ),
+        None => eprintln!(
+            "--resume: no checkpoint in {} ({} or {}), starting fresh",
+            opts.out.display(),
+            checkpoint::CURRENT,
+            checkpoint::PREVIOUS
+        ),
+    }
+    Ok(found)
+}
+
 /// [`train`], data-parallel over `devices` (see the module docs); the first holds the
 /// optimiser and runs validation. One device is exactly [`train`].
 pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetrics>, TrainError> {
@@ -464,21 +627,16 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
     let tc = &cfg.train;
     fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
     let config_path = opts.out.join("config.toml");
-    let ckpt = opts.out.join("checkpoint");
     let replicas: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
     let ad = replicas[0].clone();
 
-    let (train_set, val_set) = load_samples(opts)?;
+    let split = open_split(opts)?;
     let mut model;
-    let mut opt = AdamWConfig::new()
-        .with_weight_decay(tc.weight_decay as f32)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(tc.grad_clip_norm)))
-        .init();
+    // Clipping is ours (global norm, `clip`), not the optimiser's (per parameter).
+    let mut opt = AdamWConfig::new().with_weight_decay(tc.weight_decay as f32).init();
     let mut state;
-    if opts.resume && ckpt.join("state.json").is_file() {
-        let text = fs::read_to_string(ckpt.join("state.json")).map_err(io(&ckpt))?;
-        state = serde_json::from_str::<TrainState>(&text)
-            .map_err(|source| TrainError::Json { path: ckpt.join("state.json"), source })?;
+    if let Some(point) = start_point(opts)? {
+        state = point.state;
         if state.seed != tc.seed {
             return Err(TrainError::Invalid(format!(
                 "--resume with seed {} but the run was started with seed {}",
@@ -486,40 +644,40 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             )));
         }
         ad.seed(tc.seed);
-        model = Opgp::new(cfg, &ad)?.load(ckpt.join("model.bpk"))?;
+        model = Opgp::new(cfg, &ad)?.load(point.dir.join("model.bpk"))?;
         opt = opt
-            .load(ckpt.join("optimizer.bpk"))
+            .load(point.dir.join("optimizer.bpk"))
             .map_err(|e| TrainError::Invalid(format!("loading the optimiser state: {e}")))?;
     } else {
-        if opts.resume {
-            log::warn!("--resume: no checkpoint in {}, starting fresh", opts.out.display());
-        }
         ad.seed(tc.seed);
         model = Opgp::new(cfg, &ad)?;
         state = TrainState { epochs_done: 0, step: 0, seed: tc.seed, history: Vec::new() };
         write_atomic(&config_path, &cfg.to_toml_string()?)?;
     }
 
-    let steps_per_epoch = train_set.len().div_ceil(tc.batch_size.max(1));
+    let loader = loader_options(tc);
+    let steps_per_epoch = split.train.len().div_ceil(loader.batch_size);
     for epoch in state.epochs_done..tc.epochs {
         let started = Instant::now();
         ad.seed(tc.seed.wrapping_add(epoch as u64 + 1));
-        let mut order: Vec<usize> = (0..train_set.len()).collect();
+        let mut order = split.train.clone();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed);
         rng.set_stream(epoch as u64 + 1);
         order.shuffle(&mut rng);
         let bar = progress_bar(opts.progress, steps_per_epoch as u64, epoch + 1, tc.epochs);
         let mut sums = [0.0f64; 5];
+        let mut norm_sum = 0.0f64;
         let mut lr = tc.lr;
-        for (i, idx) in order.chunks(tc.batch_size.max(1)).enumerate() {
-            let refs: Vec<&Sample> = idx.iter().map(|&j| &train_set[j]).collect();
+        let batches = Batches::new(split.train_reader.clone(), order, &cfg.input, &loader);
+        for (i, batch) in batches.enumerate() {
+            let batch = batch?;
             // Several devices reseed burn's generator per step and replica (see batch_gradients).
             let step_seed = tc
                 .seed
                 .wrapping_add(epoch as u64 + 1)
                 .wrapping_mul(0x9E37_79B9_7F4A_7C15)
                 .wrapping_add(state.step);
-            let (grads, values) = batch_gradients(&model, cfg, &refs, &replicas, step_seed)?;
+            let (mut grads, values) = batch_gradients(&model, cfg, &batch, &replicas, step_seed)?;
             if !values[0].is_finite() {
                 return Err(TrainError::Invalid(format!(
                     "training loss is {} at epoch {} step {}; lower the learning rate",
@@ -531,6 +689,7 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             for (s, v) in sums.iter_mut().zip(values) {
                 *s += f64::from(v);
             }
+            norm_sum += clip::clip_grad_norm(&model, &mut grads, tc.grad_clip_norm);
             lr = learning_rate(tc, epoch as f64 + i as f64 / steps_per_epoch as f64);
             model = opt.step(lr, model, grads);
             state.step += 1;
@@ -549,13 +708,14 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             train_flow: sums[2] / n,
             train_plan: sums[3] / n,
             train_score: sums[4] / n,
-            train_samples_per_s: train_set.len() as f64 / train_seconds,
+            train_grad_norm: norm_sum / n,
+            train_samples_per_s: split.train.len() as f64 / train_seconds,
             ..EpochMetrics::default()
         };
-        validate(&model.valid(), cfg, &val_set, device, &mut m)?;
+        validate(&model.valid(), cfg, &split.val_reader, &split.val, device, &mut m)?;
         m.seconds = started.elapsed().as_secs_f64();
         eprintln!(
-            "epoch {}/{}: train loss {:.4}, val loss {:.4}, val AUC veh/ped/cyc/occ {:.3}/{:.3}/{:.3}/{:.3}, minADE {:.2} m, {:.2} samples/s",
+            "epoch {}/{}: train loss {:.4}, val loss {:.4}, val AUC veh/ped/cyc/occ {:.3}/{:.3}/{:.3}/{:.3}, minADE {:.2} m, top-1 FDE {:.2} m, top-1 = min-FDE {:.3}, flow EPE {:.2}, {:.2} samples/s",
             m.epoch,
             tc.epochs,
             m.train_loss,
@@ -565,11 +725,14 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             m.val_auc[2],
             m.val_auc[3],
             m.val_min_ade,
+            m.val_top1_fde,
+            m.val_score_accuracy,
+            m.val_flow_epe,
             m.train_samples_per_s
         );
         state.history.push(m);
         state.epochs_done = epoch + 1;
-        save_checkpoint(&opts.out, &model, &opt, &state)?;
+        checkpoint::save(&opts.out, &model, &opt, &state)?;
         write_logs(&opts.out, &state.history)?;
     }
     Ok(state.history)
@@ -590,9 +753,10 @@ fn progress_bar(show: bool, len: u64, epoch: usize, epochs: usize) -> indicatif:
 }
 
 /// Loads a trained network: `run` is a run folder (its `config.toml` and
-/// `checkpoint/model.bpk`).
+/// `checkpoint/model.bpk`, or `checkpoint.old/model.bpk` where an interrupted save left only
+/// that, [`checkpoint::model_file`]).
 pub fn load_run(run: &Path, device: &Device) -> Result<(Opgp, OpgpConfig), TrainError> {
     let cfg = OpgpConfig::from_file(run.join("config.toml"))?;
-    let model = Opgp::new(&cfg, device)?.load(run.join("checkpoint").join("model.bpk"))?;
+    let model = Opgp::new(&cfg, device)?.load(checkpoint::model_file(run))?;
     Ok((model, cfg))
 }

@@ -222,6 +222,12 @@ pub fn encode_sample(s: &Sample) -> Vec<u8> {
     e.b
 }
 
+/// The scenario id of an encoded sample (its first field), without decoding the rest.
+pub fn decode_scenario_id(bytes: &[u8]) -> Result<String, String> {
+    let mut d = Dec { b: bytes, pos: 0 };
+    String::from_utf8(d.bytes()?).map_err(|_| "scenario id is not UTF-8".into())
+}
+
 /// Decodes a sample written by [`encode_sample`].
 pub fn decode_sample(bytes: &[u8]) -> Result<Sample, String> {
     let mut d = Dec { b: bytes, pos: 0 };

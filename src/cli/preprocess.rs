@@ -45,6 +45,11 @@ pub struct PreprocessArgs {
     /// Skip corrupt TFRecord records (counted) instead of failing the file.
     #[arg(long)]
     pub skip_corrupt: bool,
+    /// Also take a sample every N steps after the current one while the future still fits
+    /// (the feature config's `anchor_stride`; 10 gives 4 samples per 9.1 s scene). Overrides
+    /// the preset's or the config file's value; part of the cache's config hash.
+    #[arg(long, value_name = "N")]
+    pub anchor_stride: Option<usize>,
 }
 
 /// (I, N) from `--shard`, or from the environment with `--num-shards`.
@@ -102,7 +107,10 @@ fn check_folder(out: &Path, cfg: &FeatureConfig) -> anyhow::Result<()> {
 
 /// Runs the subcommand.
 pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
-    let cfg = super::features::load_config(args.config.as_deref(), &args.grid)?;
+    let mut cfg = super::features::load_config(args.config.as_deref(), &args.grid)?;
+    if let Some(n) = args.anchor_stride {
+        cfg.anchor_stride = n;
+    }
     cfg.validate()?;
     let (shard, num_shards) = shard_of(&args)?;
     let files: Vec<PathBuf> = expand_paths(&args.input)?

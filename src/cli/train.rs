@@ -7,28 +7,33 @@ use opgp::cache::folder_config;
 use opgp::compute::{Compute, DeviceChoice};
 use opgp::features::FeatureConfig;
 use opgp::model::OpgpConfig;
-use opgp::train::{TrainOptions, train_on};
+use opgp::train::{TrainOptions, train_on, validate_run};
 
 /// Train the OPGP network (AdamW, cosine warm restarts, gradient clipping) on cached samples.
 ///
 /// The run folder gets `config.toml`, `metrics.csv` / `metrics.jsonl` (one row per epoch:
-/// train losses; validation loss, occupancy PR-AUC and soft-IoU per class, minADE / minFDE)
-/// and `checkpoint/` (replaced atomically after each epoch). Same seed on the CPU, same
-/// loss curve.
+/// train losses and gradient norm; validation loss, occupancy PR-AUC and soft-IoU per class,
+/// minADE / minFDE, top-1 ADE / FDE, top-1 = min-FDE rate, flow EPE) and `checkpoint/`
+/// (replaced after each epoch so a crash leaves a complete one). Same seed on the CPU, same
+/// loss curve. `--validate-only` prints a trained run's validation metrics on `--val-cache`.
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// Network and schedule, e.g. assets/configs/tiny.toml or assets/configs/paper.toml.
-    #[arg(long, value_name = "FILE")]
-    pub config: PathBuf,
+    /// Network and schedule, e.g. assets/configs/small.toml or assets/configs/paper.toml.
+    #[arg(long, value_name = "FILE", required_unless_present = "validate_only")]
+    pub config: Option<PathBuf>,
     /// Cache folder written by `opgp preprocess`.
-    #[arg(long, value_name = "DIR")]
-    pub cache: PathBuf,
+    #[arg(long, value_name = "DIR", required_unless_present = "validate_only")]
+    pub cache: Option<PathBuf>,
     /// Run folder (created).
     #[arg(long, value_name = "RUN")]
     pub out: PathBuf,
     /// Validation cache; without it a hashed `val_fraction` of --cache is held out.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", required_if_eq("validate_only", "true"))]
     pub val_cache: Option<PathBuf>,
+    /// Train nothing: print the validation metrics of the run folder's checkpoint on
+    /// `--val-cache` as one JSON line.
+    #[arg(long)]
+    pub validate_only: bool,
     /// Continue from the run folder's last checkpoint (same config and seed).
     #[arg(long)]
     pub resume: bool,
@@ -49,13 +54,32 @@ pub struct TrainArgs {
     pub devices: usize,
 }
 
+/// `--validate-only`: the run's validation metrics on `val_cache`, one JSON line.
+fn validate_only(args: &TrainArgs, val_cache: &std::path::Path) -> anyhow::Result<()> {
+    let features = folder_config(val_cache)?.unwrap_or_else(FeatureConfig::opgp);
+    let compute = Compute::resolve(args.device)?;
+    let device = compute.burn_devices(1)?.into_iter().next().context("no burn device")?;
+    eprintln!("validating {} on {}", args.out.display(), compute.describe());
+    let m = validate_run(&args.out, val_cache, &features, &device)
+        .with_context(|| format!("validating {}", args.out.display()))?;
+    println!("{}", serde_json::to_string(&m)?);
+    Ok(())
+}
+
 /// Runs the subcommand.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    if args.validate_only {
+        let val = args.val_cache.clone().context("--validate-only needs --val-cache")?;
+        return validate_only(&args, &val);
+    }
+    let (Some(config_file), Some(cache)) = (args.config.clone(), args.cache.clone()) else {
+        anyhow::bail!("--config and --cache are required to train");
+    };
     let mut config = if args.resume && args.out.join("config.toml").is_file() {
         // A resumed run keeps the config it started with.
         OpgpConfig::from_file(args.out.join("config.toml"))?
     } else {
-        OpgpConfig::from_file(&args.config)?
+        OpgpConfig::from_file(&config_file)?
     };
     if let Some(e) = args.epochs {
         config.train.epochs = e;
@@ -63,7 +87,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(s) = args.seed {
         config.train.seed = s;
     }
-    let features = folder_config(&args.cache)?.unwrap_or_else(FeatureConfig::opgp);
+    let features = folder_config(&cache)?.unwrap_or_else(FeatureConfig::opgp);
     let compute = Compute::resolve(args.device)?;
     let devices = compute.burn_devices(args.devices)?;
     eprintln!(
@@ -77,7 +101,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     );
     let opts = TrainOptions {
         config,
-        cache: args.cache.clone(),
+        cache,
         features,
         val_cache: args.val_cache,
         out: args.out.clone(),

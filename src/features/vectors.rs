@@ -27,6 +27,13 @@ pub const AGENT_TYPES: usize = 4;
 /// 13 signal state 0-8 at the anchor step; 14 signal stop point within `stop_point_radius_m`;
 /// 15 interpolating; 16 stop-sign controlled.
 pub const LANE_FEATURES: usize = 17;
+/// Route-lane features 0..10 are numbers (positions, headings, speed limit).
+pub const LANE_CONTINUOUS_FEATURES: usize = 10;
+/// The categorical route-lane features as (feature index, number of codes), the vocabularies
+/// of the released code's seven lane embeddings: lane type 4, left and right boundary type 11
+/// each, signal state 9, stop point, interpolating and stop sign 2 each.
+pub const LANE_CATEGORIES: [(usize, usize); 7] =
+    [(10, 4), (11, 11), (12, 11), (13, 9), (14, 2), (15, 2), (16, 2)];
 /// Crosswalk point features: x, y, heading.
 pub const CROSSWALK_FEATURES: usize = 3;
 

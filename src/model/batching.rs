@@ -10,13 +10,16 @@ use crate::features::Sample;
 use crate::features::vectors::{AGENT_FEATURES, AGENT_TYPES, LANE_FEATURES};
 
 use super::ModelError;
-use super::config::InputConfig;
-use super::input::{HostInput, HostTargets};
+use super::config::{HISTORY_FLOW_CHANNELS, InputConfig};
+use super::input::{HostBatch, HostInput, HostTargets};
 
 /// Metres → network units for vector positions (agents, lanes, crosswalks).
 pub const POSITION_SCALE: f32 = 0.05;
 /// m/s → network units for vector speeds (agent velocities, lane speed limits).
 pub const SPEED_SCALE: f32 = 0.1;
+/// Grid cells → network units for the history-flow channels: 16 cells (10 m in the 1 s the
+/// flow spans, 10 m/s) become 1.
+pub const HISTORY_FLOW_SCALE: f32 = 1.0 / 16.0;
 /// Features per agent step fed to the network: x, y, vx, vy, heading, type one-hot (4),
 /// length, width.
 pub const NETWORK_AGENT_FEATURES: usize = AGENT_FEATURES + AGENT_TYPES + 2;
@@ -34,7 +37,22 @@ fn check_layout(s: &Sample, cfg: &InputConfig) -> Result<(), ModelError> {
     if s.observed.height != cfg.output_grid {
         return Err(mismatch("occupancy grid", cfg.output_grid, s.observed.height));
     }
-    let visual = s.history.planes + s.roadgraph.planes;
+    let flow_channels = if cfg.history_flow {
+        if s.history_flow.planes * 2 != HISTORY_FLOW_CHANNELS
+            || s.history_flow.height != cfg.grid
+            || s.history_flow.width != cfg.grid
+        {
+            return Err(mismatch(
+                "history-flow channels",
+                HISTORY_FLOW_CHANNELS,
+                s.history_flow.planes * 2,
+            ));
+        }
+        HISTORY_FLOW_CHANNELS
+    } else {
+        0
+    };
+    let visual = s.history.planes + s.roadgraph.planes + flow_channels;
     if visual != cfg.visual_channels {
         return Err(mismatch("visual_channels", cfg.visual_channels, visual));
     }
@@ -87,9 +105,29 @@ pub fn ego_state(s: &Sample, cfg: &InputConfig) -> [f32; 5] {
     [st[0], st[1], st[4], st[2], st[3]]
 }
 
+/// Appends the history flow as channels `[class][dx, dy][H][W]`, scaled by
+/// [`HISTORY_FLOW_SCALE`] (the cache stores it sparse, `[class][cell][dx, dy]`).
+fn push_history_flow(s: &Sample, visual: &mut Vec<f32>) {
+    let f = &s.history_flow;
+    let n = f.height * f.width;
+    let start = visual.len();
+    visual.resize(start + f.planes * 2 * n, 0.0);
+    let out = &mut visual[start..];
+    for (&c, d) in f.cells.iter().zip(&f.dxdy) {
+        let (plane, cell) = (c as usize / n, c as usize % n);
+        if plane < f.planes {
+            out[(plane * 2) * n + cell] = f32::from(d[0]) * HISTORY_FLOW_SCALE;
+            out[(plane * 2 + 1) * n + cell] = f32::from(d[1]) * HISTORY_FLOW_SCALE;
+        }
+    }
+}
+
 fn push_inputs(s: &Sample, cfg: &InputConfig, hi: &mut HostInput) {
     hi.visual.extend(s.history_without_ego());
     hi.visual.extend(s.roadgraph.to_f32());
+    if cfg.history_flow {
+        push_history_flow(s, &mut hi.visual);
+    }
     for a in 0..cfg.agents {
         let types = &s.agents.types[a * AGENT_TYPES..(a + 1) * AGENT_TYPES];
         let size = &s.agents.size[a * 2..a * 2 + 2];
@@ -177,6 +215,11 @@ pub fn host_input(samples: &[&Sample], cfg: &InputConfig) -> Result<HostInput, M
         push_inputs(s, cfg, &mut hi);
     }
     Ok(hi)
+}
+
+/// The network inputs and training targets of a batch of samples, as one [`HostBatch`].
+pub fn training_batch(samples: &[&Sample], cfg: &InputConfig) -> Result<HostBatch, ModelError> {
+    host_batch(samples, cfg).map(|(input, targets)| HostBatch { input, targets })
 }
 
 /// The network inputs and training targets of a batch of samples.

@@ -8,6 +8,12 @@
 use serde::{Deserialize, Serialize};
 
 use super::ModelError;
+use crate::features::roadgraph::NUM_ROADGRAPH_PLANES;
+use crate::features::vectors::LANE_FEATURES;
+use crate::shapes::N_CURRENT_CLASSES;
+
+/// Visual channels of the history flow: (dx, dy) for each of the 3 observed classes.
+pub const HISTORY_FLOW_CHANNELS: usize = 2 * N_CURRENT_CLASSES;
 
 /// Shapes of the input and output tensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -18,9 +24,16 @@ pub struct InputConfig {
     /// Occupancy output side, cells. Paper: 128. When smaller than `grid` the visual features
     /// are centre-cropped to it (the released 256 → 128 layout).
     pub output_grid: usize,
-    /// Visual raster channels: 11 history frames × 3 classes + road-graph planes (+ 6 history
-    /// flow channels when the features include them). Default 33 + 9 = 42.
+    /// Visual raster channels: `history_steps` frames × 3 classes + 9 road-graph planes
+    /// (+ 6 history-flow channels with `history_flow`). Default 33 + 9 + 6 = 48; checked by
+    /// [`OpgpConfig::validate`] against [`OpgpConfig::expected_visual_channels`].
     pub visual_channels: usize,
+    /// Feed the cached history flow (backward flow drawn at the current step from 1 s before,
+    /// per class vehicle / pedestrian / cyclist × (dx, dy), cells) as 6 more visual channels
+    /// after the road graph. Paper: yes (DESIGN.md "visual input … (+ history flow)"); the
+    /// released code encodes it with its own patch embedding and Swin stage added to stage 0,
+    /// we feed it to the per-pixel MLP with the other channels (`visual` module docs).
+    pub history_flow: bool,
     /// Cells per metre of the grids. Paper: 1.6. Used for the coordinate channels.
     pub pixels_per_meter: f32,
     /// Row of the SDC in the input grid (it faces row 0). Paper: 96 on the 128 grid.
@@ -58,7 +71,8 @@ impl Default for InputConfig {
         Self {
             grid: 128,
             output_grid: 128,
-            visual_channels: 42,
+            visual_channels: 48,
+            history_flow: true,
             pixels_per_meter: 1.6,
             sdc_row: 96.0,
             sdc_col: 64.0,
@@ -123,8 +137,9 @@ pub struct VectorConfig {
     pub d_model: usize,
     /// Stacked LSTM layers of the agent encoders. Paper: 2.
     pub lstm_layers: usize,
-    /// Hidden width of the lane MLP. Paper: 384 (after a 512-wide embedding concat that we
-    /// replace by one linear layer: the lane features arrive as numbers/one-hots).
+    /// Hidden width of the lane encoder: a linear layer on the 10 numbers of a lane point plus
+    /// seven embeddings of its codes, summed (the `vector` module docs). Paper: 384 (after the
+    /// code's 512-wide concat of per-part layers and embeddings, which this sum folds in).
     pub lane_hidden: usize,
     /// Hidden widths of the crosswalk MLP. Paper: [64, 128].
     pub crosswalk_hidden: Vec<usize>,
@@ -163,11 +178,16 @@ pub struct OccupancyConfig {
     pub ff_ratio: usize,
     /// Predict the 2 backward-flow channels. Paper: true.
     pub flow: bool,
+    /// Kernel side of the per-frame pyramid convolutions and of the output head (odd). Code:
+    /// 3. A 1 makes them per-cell linear maps (the bilinear upsampling and the Swin windows
+    /// still mix neighbours): on burn-ndarray a 3 × 3 convolution's backward pass costs 9
+    /// full-size zero fills and slice writes, which dominate training at patch 2.
+    pub kernel: usize,
 }
 
 impl Default for OccupancyConfig {
     fn default() -> Self {
-        Self { heads: 8, ff_ratio: 4, flow: true }
+        Self { heads: 8, ff_ratio: 4, flow: true, kernel: 3 }
     }
 }
 
@@ -205,24 +225,59 @@ impl Default for PlanConfig {
     }
 }
 
+/// How each class's focal loss is reduced to one number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OccupancyNormalisation {
+    /// The mean over every cell of the batch (torchvision `reduction = 'mean'`, the released
+    /// code). A class's loss then scales with its positive rate: pedestrians and cyclists (a
+    /// few cells in 10⁴) contribute almost nothing next to vehicles and the plan loss.
+    Mean,
+    /// The sum over the batch's cells divided by that class's positive cells in the batch
+    /// (at least 1), the RetinaNet normalisation applied per class: every class weighs the
+    /// same per positive cell however rare it is. Only the weight of a class against the
+    /// others changes, not the probability its loss is minimised at (that is α's job).
+    Positives,
+}
+
+/// Which mode the score cross-entropy names as the right one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScoreTarget {
+    /// The plan loss's winner, argmin of ADE + `fde_select_weight` · FDE (the released code).
+    Winner,
+    /// The mode with the smallest final displacement error: what stage 2 needs (it refines
+    /// the top-scoring plan) and what the top-1 rate (`val_score_accuracy`,
+    /// `top1_min_fde_rate`) counts.
+    MinFde,
+}
+
 /// Loss weights and focal-loss parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LossConfig {
-    /// Focal γ. Code: 1.
+    /// Focal γ. Paper and code: 1.
     pub focal_gamma: f32,
     /// Focal α per class (vehicle, pedestrian, cyclist, occluded), torchvision semantics
-    /// (positives weighted α, negatives 1 − α). Code: [0.1, 0.01, 0.01, 0.05].
+    /// (positives weighted α, negatives 1 − α). Paper and code: [0.1, 0.01, 0.01, 0.05]. With
+    /// α = 0.01 a cell's loss is smallest at p ≈ 0.01 · r / (1 − r) even where the class is
+    /// there with frequency r, so pedestrian and cyclist probabilities stay under 1/99, the
+    /// lowest threshold bucket of Waymo's PR-AUC, and their ranking is not visible
+    /// (issue 18); `assets/configs/small.toml` chooses other values on the dev split.
     pub focal_alpha: Vec<f32>,
     /// Weight of (mean focal loss of the observed classes + focal loss of the occluded
-    /// class). Code: 100.
+    /// class). Paper and code: 100 (with `Mean`).
     pub occupancy_weight: f32,
+    /// Reduction of each class's focal loss. Paper and code: `mean`.
+    pub occupancy_normalisation: OccupancyNormalisation,
     /// Ego cells: false (code) sets their target to 0 and keeps them in the mean; true leaves
     /// them out of the loss altogether.
     pub exclude_ego_cells: bool,
     /// Weight of the flow smooth-L1 (ignored when the model has no flow head). Code: 1.
     pub flow_weight: f32,
-    /// Weight of the winner-take-all smooth-L1 on (x, y, heading). Code: 1.
+    /// Weight of the winner-take-all smooth-L1 on (x, y, heading). Code: 1. The heading
+    /// difference is wrapped to (−π, π] (the code compares raw angles, and its loader fed vy
+    /// as the heading target, OPGP-REFERENCE.md §13 #6).
     pub plan_weight: f32,
     /// Extra smooth-L1 weight at `keypoint_steps`. Code: 0.5.
     pub keypoint_weight: f32,
@@ -232,7 +287,10 @@ pub struct LossConfig {
     pub fde_select_weight: f32,
     /// Weight of the mode-score cross-entropy. Code: 2.
     pub score_weight: f32,
-    /// Label smoothing of that cross-entropy. Code: 0.2.
+    /// The mode the score cross-entropy teaches. Code: `winner`.
+    pub score_target: ScoreTarget,
+    /// Label smoothing of that cross-entropy. Code: 0.2 (with k = 6 its target gives the
+    /// right mode 0.83 and every other 0.03, which caps how sharply the scores can rank).
     pub label_smoothing: f32,
 }
 
@@ -242,6 +300,7 @@ impl Default for LossConfig {
             focal_gamma: 1.0,
             focal_alpha: vec![0.1, 0.01, 0.01, 0.05],
             occupancy_weight: 100.0,
+            occupancy_normalisation: OccupancyNormalisation::Mean,
             exclude_ego_cells: false,
             flow_weight: 1.0,
             plan_weight: 1.0,
@@ -249,6 +308,7 @@ impl Default for LossConfig {
             keypoint_steps: vec![9, 29, 49],
             fde_select_weight: 0.5,
             score_weight: 2.0,
+            score_target: ScoreTarget::Winner,
             label_smoothing: 0.2,
         }
     }
@@ -288,7 +348,10 @@ pub struct TrainConfig {
     pub restart_epochs: f64,
     /// AdamW decoupled weight decay. Code: 0.01 (torch's AdamW default).
     pub weight_decay: f64,
-    /// Gradient-norm clip. Code: 5.
+    /// Gradient clip: one L2 norm over every parameter's gradient; when it exceeds this, all
+    /// gradients are scaled by `grad_clip_norm / (norm + 1e-6)` (torch's `clip_grad_norm_`,
+    /// as the code calls it; burn's own `GradientClippingConfig::Norm` clips each parameter
+    /// separately). Code: 5. 0 turns clipping off.
     pub grad_clip_norm: f32,
     /// Epochs. Paper: 30.
     pub epochs: usize,
@@ -300,6 +363,11 @@ pub struct TrainConfig {
     /// (so the split does not depend on file order). Default 0.1. Ours: the code validates on
     /// WOMD's validation split; pass `--val-cache` to do the same.
     pub val_fraction: f64,
+    /// Worker threads that decode cached samples into batches ahead of the optimiser
+    /// (the code: 16 DataLoader workers). Does not change any result.
+    pub loader_threads: usize,
+    /// Batches decoded ahead per worker thread. Does not change any result.
+    pub prefetch_batches: usize,
 }
 
 impl Default for TrainConfig {
@@ -314,6 +382,8 @@ impl Default for TrainConfig {
             batch_size: 8,
             seed: 0,
             val_fraction: 0.1,
+            loader_threads: 2,
+            prefetch_batches: 2,
         }
     }
 }
@@ -387,10 +457,29 @@ impl OpgpConfig {
         i.agents + i.route_lanes * i.lane_points / sp + i.crosswalks * i.crosswalk_points / sp
     }
 
+    /// Visual raster channels the features give this config: `history_steps` × 3 occupancy
+    /// classes, the road-graph planes, and 6 history-flow channels with `input.history_flow`.
+    pub fn expected_visual_channels(&self) -> usize {
+        let i = &self.input;
+        i.history_steps * N_CURRENT_CLASSES
+            + NUM_ROADGRAPH_PLANES
+            + if i.history_flow { HISTORY_FLOW_CHANNELS } else { 0 }
+    }
+
     /// Checks that the sizes fit together (divisibility, one entry per stage/class…).
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |m: String| Err(ModelError::Config(m));
         let (i, v) = (&self.input, &self.visual);
+        if i.visual_channels != self.expected_visual_channels() {
+            return bad(format!(
+                "input.visual_channels = {} but {} history steps x 3 classes + {} road-graph planes{} make {}",
+                i.visual_channels,
+                i.history_steps,
+                NUM_ROADGRAPH_PLANES,
+                if i.history_flow { " + 6 history-flow channels" } else { "" },
+                self.expected_visual_channels()
+            ));
+        }
         let stages = v.depths.len();
         if stages == 0 || v.heads.len() != stages {
             return bad(format!(
@@ -434,6 +523,12 @@ impl OpgpConfig {
                 return bad(format!("{name} = {heads} does not divide the width {dim}"));
             }
         }
+        if i.lane_features != LANE_FEATURES {
+            return bad(format!(
+                "input.lane_features = {} but the features write {LANE_FEATURES} per lane point",
+                i.lane_features
+            ));
+        }
         let sp = self.vector.segment_points;
         if sp == 0 || i.lane_points % sp != 0 || i.crosswalk_points % sp != 0 {
             return bad(format!(
@@ -452,6 +547,9 @@ impl OpgpConfig {
         }
         if let Some(&k) = self.loss.keypoint_steps.iter().find(|&&k| k >= i.future_steps) {
             return bad(format!("loss.keypoint_steps entry {k} ≥ future_steps {}", i.future_steps));
+        }
+        if self.occupancy.kernel.is_multiple_of(2) {
+            return bad(format!("occupancy.kernel = {} must be odd", self.occupancy.kernel));
         }
         if self.plan.modes == 0 || !(0.0..1.0).contains(&self.dropout) {
             return bad("plan.modes must be > 0 and dropout in [0, 1)".into());

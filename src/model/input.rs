@@ -104,6 +104,75 @@ pub struct HostTargets {
     pub ego_future_valid: Vec<f32>,
 }
 
+/// Samples `range` of a flat batch buffer holding `batch` equal-sized samples (an empty
+/// buffer, e.g. a missing flow target, stays empty).
+fn part(v: &[f32], batch: usize, range: std::ops::Range<usize>) -> Vec<f32> {
+    if v.is_empty() || batch == 0 {
+        return Vec::new();
+    }
+    let per = v.len() / batch;
+    v[range.start * per..range.end * per].to_vec()
+}
+
+impl HostInput {
+    /// Samples `range` of the batch, as a batch of their own.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> HostInput {
+        let b = self.batch;
+        HostInput {
+            batch: range.len(),
+            visual: part(&self.visual, b, range.clone()),
+            agents: part(&self.agents, b, range.clone()),
+            agents_mask: part(&self.agents_mask, b, range.clone()),
+            lanes: part(&self.lanes, b, range.clone()),
+            lanes_mask: part(&self.lanes_mask, b, range.clone()),
+            crosswalks: part(&self.crosswalks, b, range.clone()),
+            crosswalks_mask: part(&self.crosswalks_mask, b, range.clone()),
+            ego_state: part(&self.ego_state, b, range),
+        }
+    }
+}
+
+impl HostTargets {
+    /// Samples `range` of the batch, as a batch of their own.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> HostTargets {
+        let b = self.batch;
+        HostTargets {
+            batch: range.len(),
+            occupancy: part(&self.occupancy, b, range.clone()),
+            ego_mask: part(&self.ego_mask, b, range.clone()),
+            flow: part(&self.flow, b, range.clone()),
+            ego_future: part(&self.ego_future, b, range.clone()),
+            ego_future_valid: part(&self.ego_future_valid, b, range),
+        }
+    }
+}
+
+/// Inputs and targets of one training batch on the host.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HostBatch {
+    /// Network inputs.
+    pub input: HostInput,
+    /// Training targets.
+    pub targets: HostTargets,
+}
+
+impl HostBatch {
+    /// Samples in the batch.
+    pub fn len(&self) -> usize {
+        self.input.batch
+    }
+
+    /// True for a batch of no samples.
+    pub fn is_empty(&self) -> bool {
+        self.input.batch == 0
+    }
+
+    /// Samples `range` of the batch, as a batch of their own.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> HostBatch {
+        HostBatch { input: self.input.slice(range.clone()), targets: self.targets.slice(range) }
+    }
+}
+
 fn tensor<const D: usize>(
     name: &'static str,
     v: &[f32],

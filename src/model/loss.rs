@@ -4,13 +4,16 @@
 //! cross-entropy that teaches the scores which mode won.
 //!
 //! Fixed relative to the released code: the heading target is the heading (the loader fed
-//! vy, §13 #6), invalid future steps are left out, and the flow normaliser is never zero.
+//! vy, §13 #6) and the heading error is wrapped to (−π, π] ([`wrap_angle`]), invalid future
+//! steps are left out, and the flow normaliser is never zero. Configurable beyond it
+//! ([`LossConfig`]): each class's focal loss normalised by its positive cells instead of all
+//! cells, and the score cross-entropy taught the min-FDE mode instead of the plan winner.
 
 use burn::tensor::activation::{log_sigmoid, log_softmax, sigmoid};
 use burn::tensor::{Int, Tensor};
 
 use super::OpgpOutput;
-use super::config::LossConfig;
+use super::config::{LossConfig, OccupancyNormalisation, ScoreTarget};
 use super::input::ModelTargets;
 
 /// Smooth-L1 (Huber, β = 1) elementwise: `0.5 d²` for |d| < 1, `|d| − 0.5` otherwise.
@@ -70,6 +73,30 @@ pub fn winner_take_all(
     (ade + fde.mul_scalar(fde_weight)).argmin(1).reshape([b])
 }
 
+/// An angle difference wrapped to (−π, π]: `d − 2π·⌈(d − π) / 2π⌉`. The multiple of 2π is a
+/// constant of the graph (it is piecewise constant), so the gradient is 1 everywhere.
+pub fn wrap_angle<const D: usize>(d: Tensor<D>) -> Tensor<D> {
+    let two_pi = std::f32::consts::TAU;
+    let turns = d.clone().sub_scalar(std::f32::consts::PI).div_scalar(two_pi).ceil().detach();
+    d - turns.mul_scalar(two_pi)
+}
+
+/// Index of the mode with the smallest final displacement error on (x, y) per sample: the
+/// error at the last valid future step (step 0 when none is valid).
+///
+/// # Shapes
+/// - plans: `[B, K, S, 3]`, gt: `[B, S, 5]`, valid: `[B, S]`
+/// - output: `[B]`
+pub fn min_fde_mode(plans: Tensor<4>, gt: Tensor<3>, valid: Tensor<2>) -> Tensor<1, Int> {
+    let [b, k, s, _] = plans.dims();
+    let device = plans.device();
+    let steps = Tensor::<1, Int>::arange(1..s as i64 + 1, &device).float().reshape([1, s]);
+    let last = (valid * steps).argmax(1).reshape([b, 1, 1]).expand([b, k, 1]);
+    let gt_xy = gt.narrow(2, 0, 2).unsqueeze_dim::<4>(1);
+    let d = (plans.detach().narrow(3, 0, 2) - gt_xy).square().sum_dim(3).reshape([b, k, s]);
+    d.gather(2, last).reshape([b, k]).argmin(1).reshape([b])
+}
+
 /// The individual loss terms (weighted) and their sum.
 #[derive(Debug, Clone)]
 pub struct LossTerms {
@@ -106,7 +133,8 @@ fn sum_5d(x: Tensor<5>) -> Tensor<1> {
     x.reshape([a * b * c, d * e]).sum_dim(1).sum_dim(0).reshape([1])
 }
 
-/// Occupancy focal loss, weighted.
+/// Occupancy focal loss, weighted: per class reduced as `cfg.occupancy_normalisation` says,
+/// then `occupancy_weight · (mean of the observed classes + the occluded class)`.
 fn occupancy_loss(logits: Tensor<5>, targets: &ModelTargets, cfg: &LossConfig) -> Tensor<1> {
     let k = logits.dims()[1];
     let not_ego: Tensor<5> = (targets.ego_mask.clone().neg().add_scalar(1.0)).unsqueeze_dim(1);
@@ -119,10 +147,15 @@ fn occupancy_loss(logits: Tensor<5>, targets: &ModelTargets, cfg: &LossConfig) -
                 cfg.focal_alpha[c],
                 cfg.focal_gamma,
             );
-            if cfg.exclude_ego_cells {
-                sum_5d(l * not_ego.clone()) / sum_5d(not_ego.clone()).clamp_min(1.0)
-            } else {
-                mean_5d(l)
+            let l = if cfg.exclude_ego_cells { l * not_ego.clone() } else { l };
+            match (cfg.occupancy_normalisation, cfg.exclude_ego_cells) {
+                (OccupancyNormalisation::Positives, _) => {
+                    sum_5d(l) / sum_5d(target.clone().narrow(1, c, 1)).clamp_min(1.0)
+                }
+                (OccupancyNormalisation::Mean, true) => {
+                    sum_5d(l) / sum_5d(not_ego.clone()).clamp_min(1.0)
+                }
+                (OccupancyNormalisation::Mean, false) => mean_5d(l),
             }
         })
         .collect();
@@ -147,6 +180,7 @@ fn plan_loss(
     let [b, k, s, _] = plans.dims();
     let device = plans.device();
     let valid = targets.ego_future_valid.clone();
+    let plans_for_score = plans.clone();
     let winner = winner_take_all(
         plans.clone(),
         targets.ego_future.clone(),
@@ -156,7 +190,9 @@ fn plan_loss(
     let index = winner.clone().reshape([b, 1, 1, 1]).expand([b, 1, s, 3]);
     let best = plans.gather(1, index).reshape([b, s, 3]);
     let gt = targets.ego_future.clone().narrow(2, 0, 3);
-    let err = smooth_l1(best - gt) * valid.clone().unsqueeze_dim::<3>(2); // [B, S, 3]
+    let diff = best - gt;
+    let diff = Tensor::cat(vec![diff.clone().narrow(2, 0, 2), wrap_angle(diff.narrow(2, 2, 1))], 2);
+    let err = smooth_l1(diff) * valid.clone().unsqueeze_dim::<3>(2); // [B, S, 3]
     let n_valid = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
     let mut plan_term = err.clone().sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n_valid;
     if !cfg.keypoint_steps.is_empty() {
@@ -177,7 +213,16 @@ fn plan_loss(
     }
     // Cross-entropy with label smoothing ε: target (1 − ε)·onehot + ε/K.
     let eps = cfg.label_smoothing;
-    let onehot = winner.one_hot::<2>(k).float();
+    let right = match cfg.score_target {
+        ScoreTarget::Winner => winner,
+        ScoreTarget::MinFde => min_fde_mode(
+            plans_for_score,
+            targets.ego_future.clone(),
+            targets.ego_future_valid.clone(),
+        ),
+    };
+    // One mode is always right (and burn's one_hot wants 2 classes): the target is all ones.
+    let onehot = if k > 1 { right.one_hot::<2>(k).float() } else { Tensor::ones([b, 1], &device) };
     let q = onehot.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);
     let ce = (q * log_softmax(scores, 1)).sum_dim(1).mean_dim(0).reshape([1]).neg();
     (plan_term.mul_scalar(cfg.plan_weight), ce.mul_scalar(cfg.score_weight))

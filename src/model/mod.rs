@@ -12,7 +12,7 @@
 //! Checkpoints: [`Opgp::save`] / [`Opgp::load`] write and read burn's burnpack record of the
 //! weights only; store the config that made them beside it ([`OpgpConfig::to_toml_string`]).
 //!
-//! Paper config: 19,964,689 parameters (`Opgp::num_params`, equal to a count from the layer
+//! Paper config: 19,978,897 parameters (`Opgp::num_params`, equal to a count from the layer
 //! shapes; the released code has ≈ 21.2 M: its 9 modes, embeddings, flow Swin stage and
 //! temporal Conv3d weights, see the submodule docs for each difference).
 
@@ -32,11 +32,13 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 pub use config::{
-    InputConfig, LossConfig, OccupancyConfig, OpgpConfig, PlanConfig, TrainConfig, VectorConfig,
-    VisualConfig,
+    InputConfig, LossConfig, OccupancyConfig, OccupancyNormalisation, OpgpConfig, PlanConfig,
+    ScoreTarget, TrainConfig, VectorConfig, VisualConfig,
 };
-pub use input::{HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
-pub use loss::{LossTerms, focal_loss, opgp_loss, smooth_l1, winner_take_all};
+pub use input::{HostBatch, HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
+pub use loss::{
+    LossTerms, focal_loss, min_fde_mode, opgp_loss, smooth_l1, winner_take_all, wrap_angle,
+};
 pub use plan_head::{PlanOutput, integrate_unicycle};
 
 use occupancy_head::OccupancyDecoder;

@@ -9,6 +9,8 @@
 //! 4 logits + 2 flow" is computed as one 3×3 conv at the low resolution with f²·6 outputs
 //! followed by depth-to-space: every output pixel of the original reads only a 3×3 low-res
 //! neighbourhood, so this represents it exactly (f² more head weights) at 1/f² of the cost.
+//! `occupancy.kernel` = 1 makes the pyramid and head convolutions 1 × 1 (a CPU-budget choice of
+//! `small.toml`, documented there); the paper's configs keep 3.
 //! Everything is channels-last.
 
 use burn::module::Module;
@@ -24,7 +26,8 @@ fn conv(cin: usize, cout: usize, k: usize, device: &Device) -> ConvSame {
     ConvSame::new(cin, cout, k, device)
 }
 
-/// One pyramid level: `GELU(conv3×3(up2(x))) + GELU(conv1×1(skip))`.
+/// One pyramid level: `GELU(conv_k×k(up2(x))) + GELU(conv1×1(skip))` (k = `occupancy.kernel`,
+/// 3 in the code).
 #[derive(Module, Debug)]
 pub struct PyramidLevel {
     up_conv: ConvSame,
@@ -60,10 +63,11 @@ impl OccupancyDecoder {
         let stages = cfg.visual.depths.len();
         let c = cfg.stage_channels(stages - 1);
         let oc = &cfg.occupancy;
+        let k = oc.kernel;
         let levels = (1..stages)
             .rev()
             .map(|s| PyramidLevel {
-                up_conv: conv(cfg.stage_channels(s), cfg.stage_channels(s - 1), 3, device),
+                up_conv: conv(cfg.stage_channels(s), cfg.stage_channels(s - 1), k, device),
                 skip_conv: conv(cfg.stage_channels(s - 1), cfg.stage_channels(s - 1), 1, device),
             })
             .collect();
@@ -81,7 +85,7 @@ impl OccupancyDecoder {
             head: conv(
                 c0,
                 final_up * final_up * (cfg.input.occupancy_classes + if oc.flow { 2 } else { 0 }),
-                3,
+                k,
                 device,
             ),
             classes: cfg.input.occupancy_classes,

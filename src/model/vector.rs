@@ -2,23 +2,33 @@
 //! polyline MLPs with sinusoidal point encodings and segment max-pooling, and a transformer
 //! fusing all scene tokens with a key-padding mask.
 //!
+//! Route-lane points: their numbers (centre, boundaries, speed limit) go through one linear
+//! layer, their seven categorical attributes (lane type, boundary types, signal state, stop
+//! point, interpolating, stop sign; [`LANE_CATEGORIES`]) through one burn `Embedding` each,
+//! summed with it before the ReLU. That is the released code's concat of per-part linear
+//! maps and embeddings followed by a linear layer, folded into one sum (a linear map of a
+//! concat is the sum of linear maps of its parts).
+//!
 //! Differences from the released code (OPGP-REFERENCE.md §4.1): agent types come in as
-//! one-hot input features instead of a type embedding; lane attributes come in as numbers /
-//! one-hots and go through one MLP instead of seven embeddings; a map segment is padding only
-//! when *none* of its points is valid (the code drops a segment when any point is missing),
-//! and invalid points never win the max-pool.
+//! one-hot input features (a one-hot into a linear layer is an embedding); the centre, left
+//! and right points and the speed limit share one linear layer instead of four plus a
+//! concat; a map segment is padding only when *none* of its points is valid (the code drops a
+//! segment when any point is missing), and invalid points never win the max-pool.
 
 use burn::module::Module;
 use burn::nn::transformer::{
     TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput,
 };
-use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig, Lstm, LstmConfig};
+use burn::nn::{
+    Dropout, DropoutConfig, Embedding, EmbeddingConfig, Linear, LinearConfig, Lstm, LstmConfig,
+};
 use burn::tensor::activation::relu;
-use burn::tensor::{Bool, Device, Tensor};
+use burn::tensor::{Bool, Device, Int, Tensor};
 
 use super::config::OpgpConfig;
 use super::input::ModelInput;
 use super::layers::{segment_max_pool, sinusoidal_encoding};
+use crate::features::vectors::{LANE_CATEGORIES, LANE_CONTINUOUS_FEATURES};
 
 /// Stacked LSTM returning the top layer's output at the last step.
 #[derive(Module, Debug)]
@@ -77,6 +87,62 @@ impl PolylineEncoder {
     }
 }
 
+/// Route-lane point encoder: `Linear(numbers) + Σ Embedding(codes)` → ReLU → Linear, plus
+/// the positional encoding over the point index.
+#[derive(Module, Debug)]
+pub struct LaneEncoder {
+    numbers: Linear,
+    /// One table per entry of [`LANE_CATEGORIES`], in its order.
+    categories: Vec<Embedding>,
+    out: Linear,
+    dropout: Dropout,
+}
+
+impl LaneEncoder {
+    fn new(hidden: usize, d: usize, dropout: f64, device: &Device) -> Self {
+        Self {
+            numbers: LinearConfig::new(LANE_CONTINUOUS_FEATURES, hidden).init(device),
+            categories: LANE_CATEGORIES
+                .iter()
+                .map(|&(_, codes)| EmbeddingConfig::new(codes, hidden).init(device))
+                .collect(),
+            out: LinearConfig::new(hidden, d).init(device),
+            dropout: DropoutConfig::new(dropout).init(),
+        }
+    }
+
+    /// The integer codes of categorical feature `f` (of `codes` values), clamped to the
+    /// table (a code the features never write, e.g. from newer WOMD data, reads as the last).
+    ///
+    /// # Shapes
+    /// - x: `[B, G, P, F]` → `[B·G, P]`
+    fn codes(x: &Tensor<4>, f: usize, codes: usize) -> Tensor<2, Int> {
+        let [b, g, p, _] = x.dims();
+        x.clone()
+            .narrow(3, f, 1)
+            .reshape([b * g, p])
+            .clamp(0.0, (codes - 1) as f32)
+            .add_scalar(0.5)
+            .int()
+    }
+
+    /// # Shapes
+    /// - x: `[B, G, P, LANE_FEATURES]` → `[B, G, P, d]`
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [b, g, p, _] = x.dims();
+        let mut h = self.numbers.forward(x.clone().narrow(3, 0, LANE_CONTINUOUS_FEATURES));
+        let hidden = h.dims()[3];
+        for (table, &(f, codes)) in self.categories.iter().zip(&LANE_CATEGORIES) {
+            let e: Tensor<3> = table.forward(Self::codes(&x, f, codes));
+            h = h + e.reshape([b, g, p, hidden]);
+        }
+        let h = self.out.forward(relu(h));
+        let d = h.dims()[3];
+        let pe = sinusoidal_encoding(p, d, &h.device()).unsqueeze_dim::<3>(0).unsqueeze_dim::<4>(0);
+        self.dropout.forward(h + pe)
+    }
+}
+
 /// Fused scene tokens and their padding mask.
 #[derive(Debug, Clone)]
 pub struct SceneEncoding {
@@ -91,7 +157,7 @@ pub struct SceneEncoding {
 pub struct VectorEncoder {
     ego: AgentEncoder,
     neighbours: AgentEncoder,
-    lanes: PolylineEncoder,
+    lanes: LaneEncoder,
     crosswalks: PolylineEncoder,
     fusion: TransformerEncoder,
     segment_points: usize,
@@ -108,7 +174,7 @@ impl VectorEncoder {
         Self {
             ego: AgentEncoder::new(i.agent_features, d, v.lstm_layers, device),
             neighbours: AgentEncoder::new(i.agent_features, d, v.lstm_layers, device),
-            lanes: PolylineEncoder::new(&[i.lane_features, v.lane_hidden, d], cfg.dropout, device),
+            lanes: LaneEncoder::new(v.lane_hidden, d, cfg.dropout, device),
             crosswalks: PolylineEncoder::new(&cw, cfg.dropout, device),
             fusion: TransformerEncoderConfig::new(d, v.ff_dim, v.heads, v.fusion_layers)
                 .with_dropout(cfg.dropout)

@@ -64,7 +64,10 @@ fn shard_write_read_random_access() {
     assert_eq!(r.len(), all.len());
     for i in (0..all.len()).rev() {
         assert_eq!(r.get(i).expect("get"), all[i]);
+        // The id alone, read from the head of the record.
+        assert_eq!(r.scenario_id(i).expect("id"), all[i].scenario_id);
     }
+    assert!(matches!(r.scenario_id(all.len()), Err(CacheError::OutOfRange { .. })));
     assert!(matches!(r.get(all.len()), Err(CacheError::OutOfRange { .. })));
 }
 

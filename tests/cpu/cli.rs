@@ -178,3 +178,25 @@ fn eval_with_a_missing_checkpoint_is_a_clear_error() {
     assert!(line.contains("no-such-run"), "{line}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// `preprocess --anchor-stride 10` writes a sample at steps 10, 20, 30 and 40 of every
+/// 91-step scene of the bundled shard (24 scenes), and records the stride in the cache's
+/// config, so a cache built without it is another config.
+#[test]
+fn preprocess_with_an_anchor_stride_writes_four_samples_per_scene() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    let c = cache.to_str().expect("utf-8");
+    let (ok, _, err) =
+        opgp(&["preprocess", "--input", &bundled_shard(), "--out", c, "--anchor-stride", "10"]);
+    assert!(ok, "preprocess: {err}");
+    assert!(err.contains("24 scenarios read, 96 samples in the cache"), "{err}");
+    let cfg = opgp::cache::folder_config(&cache).expect("manifest").expect("a config");
+    assert_eq!(cfg.anchor_stride, 10);
+    let r = opgp::cache::CacheReader::open(&cache, &cfg).expect("open");
+    let steps: Vec<u32> = (0..4).map(|i| r.get(i).expect("sample").anchor_step).collect();
+    assert_eq!(steps, vec![10, 20, 30, 40]);
+    // Into the same folder without the stride: refused, not mixed.
+    let (ok, _, err) = opgp(&["preprocess", "--input", &bundled_shard(), "--out", c]);
+    assert!(!ok && err.contains("feature config hash"), "{err}");
+}

@@ -7,8 +7,8 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use opgp::model::layers::upsample_bilinear_2x;
 use opgp::model::{
-    ModelError, Opgp, OpgpConfig, PlanConfig, focal_loss, integrate_unicycle, opgp_loss,
-    synthetic_batch, winner_take_all,
+    ModelError, Opgp, OpgpConfig, PlanConfig, focal_loss, integrate_unicycle, min_fde_mode,
+    opgp_loss, synthetic_batch, winner_take_all, wrap_angle,
 };
 
 use crate::common::rng as common_rng;
@@ -75,14 +75,18 @@ fn paper_output_shapes_and_parameter_count() {
     let device = Device::ndarray();
     let n = Opgp::new(&paper, &device).expect("paper config").num_params();
     println!("paper config parameters: {n}");
-    // Independent count from the layer formulas (see the report / model docs): 19,964,689.
+    // Independent count from the layer formulas (see the report / model docs): 19,978,897.
     assert_eq!(n, PAPER_PARAMS);
     // The full paper network on the 128 grid, B = 1 (about 2 s on 2 cores).
     check_shapes(&paper, 1);
 }
 
-/// Parameter count of `paper.toml`, derived by hand from the layer shapes.
-const PAPER_PARAMS: usize = 19_964_689;
+/// Parameter count of `paper.toml`, derived by hand from the layer shapes: 19,964,689 with
+/// 42 visual channels and one linear layer on all 17 lane features, plus 6 · 192 for the 6
+/// history-flow channels of the first pixel layer, plus (10 + 41 − 17) · 384 for the lane
+/// encoder (a linear layer on the 10 numbers and seven 384-wide embeddings with 4 + 11 + 11 +
+/// 9 + 2 + 2 + 2 = 41 rows instead of a linear layer on 17 features).
+const PAPER_PARAMS: usize = 19_964_689 + 6 * 192 + (10 + 41 - 17) * 384;
 
 #[test]
 fn padded_agents_and_map_points_do_not_change_outputs() {
@@ -334,4 +338,185 @@ fn conv_same_matches_burn_conv2d() {
     for (g, w) in got.iter().zip(&want) {
         assert!((g - w).abs() < 1e-5, "{g} vs {w}");
     }
+}
+
+#[test]
+fn wrap_angle_maps_differences_into_minus_pi_pi() {
+    use std::f32::consts::PI;
+    let device = Device::ndarray();
+    let d = [0.1f32, PI, -PI, 1.5 * PI, -1.5 * PI, 2.0 * PI + 0.25, -6.0];
+    let want = [0.1f32, PI, PI, -0.5 * PI, 0.5 * PI, 0.25, -6.0 + 2.0 * PI];
+    let got = values(wrap_angle(Tensor::<1>::from_data(TensorData::new(d.to_vec(), [7]), &device)));
+    for ((g, w), x) in got.iter().zip(want).zip(d) {
+        assert!((g - w).abs() < 1e-5, "wrap({x}) = {g}, want {w}");
+    }
+    // The gradient is 1: the multiple of 2π is a constant of the graph.
+    let ad = Device::ndarray().autodiff();
+    let x = Tensor::<1>::from_data(TensorData::new(d.to_vec(), [7]), &ad).require_grad();
+    let grads = wrap_angle(x.clone()).sum().backward();
+    let g = x.grad(&grads).expect("gradient");
+    assert_eq!(values(g), vec![1.0; 7]);
+}
+
+/// Ground truth along y = 0 at x = 1..4 and plans offset sideways by `offsets` (one row per
+/// mode), as `[1, K, 4, 3]` with heading `heading`.
+fn offset_plans(offsets: &[[f32; 4]], heading: f32, device: &Device) -> (Tensor<4>, Tensor<3>) {
+    let k = offsets.len();
+    let plans: Vec<f32> = offsets
+        .iter()
+        .flat_map(|o| (0..4).flat_map(move |i| [(i + 1) as f32, o[i], heading]))
+        .collect();
+    let gt: Vec<f32> = (1..=4).flat_map(|i| [i as f32, 0.0, 3.0, 0.0, 0.0]).collect();
+    (
+        Tensor::<4>::from_data(TensorData::new(plans, [1, k, 4, 3]), device),
+        Tensor::<3>::from_data(TensorData::new(gt, [1, 4, 5]), device),
+    )
+}
+
+#[test]
+fn min_fde_mode_is_the_last_valid_steps_argmin() {
+    let device = Device::ndarray();
+    // FDE at step 4: 3, 0, 1.2 → mode 1; at step 3 (step 4 not logged): 1, 2, 1.2 → mode 0.
+    let (plans, gt) = offset_plans(
+        &[[1.0, 1.0, 1.0, 3.0], [2.0, 2.0, 2.0, 0.0], [1.2, 1.2, 1.2, 1.2]],
+        0.0,
+        &device,
+    );
+    let pick = |valid: Vec<f32>| {
+        let v = Tensor::<2>::from_data(TensorData::new(valid, [1, 4]), &device);
+        min_fde_mode(plans.clone(), gt.clone(), v).into_data().try_to_vec::<i64>().expect("int")
+    };
+    assert_eq!(pick(vec![1.0; 4]), vec![1]);
+    assert_eq!(pick(vec![1.0, 1.0, 1.0, 0.0]), vec![0]);
+}
+
+/// A one-sample, 2 x 2-cell, one-frame output and targets: occupancy logits 0 (p = 1/2), the
+/// given occupancy targets per class, plans `plans` against `gt`, scores `scores`.
+fn tiny_case(
+    targets: [[f32; 4]; 4],
+    plans: Tensor<4>,
+    gt: Tensor<3>,
+    scores: Vec<f32>,
+) -> (opgp::model::OpgpOutput, opgp::model::ModelTargets) {
+    let device = plans.device();
+    let k = plans.dims()[1];
+    let out = opgp::model::OpgpOutput {
+        occupancy: Tensor::zeros([1, 4, 1, 2, 2], &device),
+        flow: None,
+        plans,
+        scores: Tensor::<2>::from_data(TensorData::new(scores, [1, k]), &device),
+    };
+    let t = opgp::model::ModelTargets {
+        occupancy: Tensor::<5>::from_data(
+            TensorData::new(targets.concat(), [1, 4, 1, 2, 2]),
+            &device,
+        ),
+        ego_mask: Tensor::zeros([1, 1, 2, 2], &device),
+        flow: None,
+        ego_future: gt,
+        ego_future_valid: Tensor::ones([1, 4], &device),
+    };
+    (out, t)
+}
+
+fn loss_config() -> opgp::model::LossConfig {
+    opgp::model::LossConfig {
+        focal_alpha: vec![0.25, 0.5, 0.75, 0.5],
+        keypoint_steps: Vec::new(),
+        label_smoothing: 0.0,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn occupancy_loss_normalised_by_positives_matches_hand_values() {
+    use opgp::model::OccupancyNormalisation;
+    let device = Device::ndarray();
+    let (plans, gt) = offset_plans(&[[0.0; 4]], 3.0, &device);
+    // Positives per class: vehicle 2, pedestrian 1, cyclist 0, occluded 1 (of 4 cells).
+    let targets = [[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0; 4], [0.0, 0.0, 0.0, 1.0]];
+    let (out, t) = tiny_case(targets, plans, gt, vec![0.0]);
+    // At p = 1/2 (γ = 1) a positive costs α·½·ln 2 and a negative (1 − α)·½·ln 2.
+    let half_ln2 = 0.5 * std::f32::consts::LN_2;
+    let alpha = [0.25f32, 0.5, 0.75, 0.5];
+    let pos = [2.0f32, 1.0, 0.0, 1.0];
+    let sum = |c: usize| (pos[c] * alpha[c] + (4.0 - pos[c]) * (1.0 - alpha[c])) * half_ln2;
+    let total = |per: [f32; 4]| 100.0 * ((per[0] + per[1] + per[2]) / 3.0 + per[3]);
+    for (norm, want) in [
+        (OccupancyNormalisation::Mean, total([0, 1, 2, 3].map(|c| sum(c) / 4.0))),
+        // The cyclist class has no positive: its sum is divided by 1.
+        (OccupancyNormalisation::Positives, total([0, 1, 2, 3].map(|c| sum(c) / pos[c].max(1.0)))),
+    ] {
+        let cfg = opgp::model::LossConfig { occupancy_normalisation: norm, ..loss_config() };
+        let got = opgp_loss(&out, &t, &cfg).occupancy.into_scalar::<f32>();
+        assert!((got - want).abs() < 1e-4 * want, "{norm:?}: {got} vs {want}");
+    }
+}
+
+#[test]
+fn score_cross_entropy_names_the_configured_mode() {
+    use opgp::model::ScoreTarget;
+    let device = Device::ndarray();
+    // Mode 0: ADE 1.1, FDE 1.4 → ADE + ½FDE = 1.8 (the winner); mode 1: ADE 1.825, FDE 1.3
+    // (the min-FDE mode) → 2.475.
+    let (plans, gt) = offset_plans(&[[1.0, 1.0, 1.0, 1.4], [2.0, 2.0, 2.0, 1.3]], 3.0, &device);
+    let (out, t) = tiny_case([[0.0; 4]; 4], plans, gt, vec![0.3, -0.2]);
+    let log_z = (0.3f32.exp() + (-0.2f32).exp()).ln();
+    for (target, right) in [(ScoreTarget::Winner, 0.3f32), (ScoreTarget::MinFde, -0.2)] {
+        let cfg = opgp::model::LossConfig { score_target: target, ..loss_config() };
+        let got = opgp_loss(&out, &t, &cfg).score.into_scalar::<f32>();
+        let want = 2.0 * (log_z - right);
+        assert!((got - want).abs() < 1e-5, "{target:?}: {got} vs {want}");
+    }
+}
+
+#[test]
+fn plan_loss_wraps_the_heading_error() {
+    let device = Device::ndarray();
+    // The logged heading is 3.0 rad; −3.0 is 2π − 6 = 0.283 rad away, not 6.
+    let near = 3.0 + (std::f32::consts::TAU - 6.0);
+    let plan_loss = |heading: f32| {
+        let (plans, gt) = offset_plans(&[[0.0; 4]], heading, &device);
+        let (out, t) = tiny_case([[0.0; 4]; 4], plans, gt, vec![0.0]);
+        opgp_loss(&out, &t, &loss_config()).plan.into_scalar::<f32>()
+    };
+    let (wrapped, direct) = (plan_loss(-3.0), plan_loss(near));
+    assert!((wrapped - direct).abs() < 1e-5, "{wrapped} vs {direct}");
+    // Smooth-L1 of 0.283 on one of three coordinates: ½·0.283² / 3.
+    let want = 0.5 * (near - 3.0).powi(2) / 3.0;
+    assert!((direct - want).abs() < 1e-5, "{direct} vs {want}");
+}
+
+#[test]
+fn lane_codes_are_embedded_and_clamped_to_their_table() {
+    let _g = rng_lock();
+    let cfg = with_grid(config("tiny.toml"), 32);
+    let device = Device::ndarray();
+    device.seed(5);
+    let model = Opgp::new(&cfg, &device).expect("valid");
+    let (mut hi, _) = synthetic_batch(&cfg, 1, 9);
+    hi.lanes_mask.fill(1.0);
+    let lf = cfg.input.lane_features;
+    let with_lane_type = |hi: &mut opgp::model::HostInput, code: f32| {
+        for p in hi.lanes.chunks_exact_mut(lf) {
+            p[10] = code;
+        }
+        values(model.forward(&hi.to_tensors(&cfg, &device).expect("shapes")).plans)
+    };
+    let (one, three, far) =
+        (with_lane_type(&mut hi, 1.0), with_lane_type(&mut hi, 3.0), with_lane_type(&mut hi, 99.0));
+    assert_ne!(one, three, "the lane type reaches the network");
+    assert_eq!(three, far, "codes past the table (4 lane types) read as the last");
+}
+
+#[test]
+fn visual_channels_follow_the_history_flow_switch() {
+    let mut cfg = config("tiny.toml");
+    assert!(cfg.input.history_flow);
+    assert_eq!(cfg.input.visual_channels, 11 * 3 + 9 + 6);
+    assert_eq!(cfg.expected_visual_channels(), 48);
+    cfg.input.history_flow = false;
+    assert!(matches!(cfg.validate(), Err(ModelError::Config(_))), "48 channels without flow");
+    cfg.input.visual_channels = 42;
+    cfg.validate().expect("42 channels without flow");
 }

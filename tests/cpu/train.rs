@@ -12,7 +12,9 @@ use burn::tensor::Tensor;
 use opgp::cache::ShardWriter;
 use opgp::features::{FeatureConfig, Sample, build_sample};
 use opgp::model::Opgp;
-use opgp::model::batching::{POSITION_SCALE, ego_state, host_batch};
+use opgp::model::batching::{
+    HISTORY_FLOW_SCALE, POSITION_SCALE, ego_state, host_batch, training_batch,
+};
 use opgp::model::{OpgpConfig, TrainConfig};
 use opgp::synth::{SynthConfig, generate};
 use opgp::train::{
@@ -95,6 +97,18 @@ fn samples_become_the_network_layout() {
         assert_eq!(veh.iter().filter(|&&v| v != 0.0).count(), s.observed.count(k * 3));
     }
     assert_eq!(ht.ego_future, s.ego_future);
+    // The last 6 visual channels are the history flow, (dx, dy) per class, scaled.
+    let dense = s.history_flow.to_dense();
+    assert!(dense.iter().any(|&v| v != 0.0), "the sample has some history flow");
+    let first = cfg.input.visual_channels - 6;
+    for c in 0..3 {
+        for cell in 0..n {
+            for j in 0..2 {
+                let got = hi.visual[(first + 2 * c + j) * n + cell];
+                assert_eq!(got, dense[(c * n + cell) * 2 + j] * HISTORY_FLOW_SCALE);
+            }
+        }
+    }
 }
 
 #[test]
@@ -171,7 +185,8 @@ fn data_parallel_gradients_equal_the_single_device_gradients() {
         all.iter().all(|s| s.ego_future_valid.iter().all(|&v| v != 0)),
         "equal plan normalisers"
     );
-    let batch: Vec<&Sample> = all.iter().collect();
+    let refs: Vec<&Sample> = all.iter().collect();
+    let batch = training_batch(&refs, &cfg.input).expect("batch");
     #[allow(
         deprecated,
         reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
@@ -286,4 +301,220 @@ fn shipped_tiny_model_beats_the_constant_velocity_baseline() {
     );
     assert!(auc(&n) > auc(&cv), "vehicle occupancy PR-AUC {} <= persistence {}", auc(&n), auc(&cv));
     assert!(l2(&n, "l2_3s") < l2(&cv, "l2_3s") && l2(&n, "l2_5s") < l2(&cv, "l2_5s"));
+}
+
+/// torch's `clip_grad_norm_` by hand: gradients (3, 4) and (12) have the global norm 13; with
+/// max norm 6.5 every gradient is scaled by 6.5 / (13 + 1e-6), the direction kept. (burn's
+/// per-parameter clip would leave (3, 4), norm 5, alone and cut (12) to 6.5.)
+#[test]
+fn global_norm_clipping_matches_torch_by_hand() {
+    use burn::nn::{Linear, LinearConfig};
+    use opgp::train::clip::{clip_grad_norm, global_grad_norm};
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let device = burn::tensor::Device::ndarray();
+    // Linear 2 → 1: weight [2, 1], bias [1].
+    let layer: Linear = LinearConfig::new(2, 1).init(&device);
+    let bias = layer.bias.as_ref().expect("bias");
+    let grads = || {
+        let mut g = GradientsParams::new();
+        g.register::<2>(
+            layer.weight.id,
+            Tensor::from_data(burn::tensor::TensorData::new(vec![3.0f32, 4.0], [2, 1]), &device),
+        );
+        g.register::<1>(
+            bias.id,
+            Tensor::from_data(burn::tensor::TensorData::new(vec![12.0f32], [1]), &device),
+        );
+        g
+    };
+    let read = |g: &GradientsParams| {
+        let w = g.get::<2>(layer.weight.id).expect("weight grad").into_data();
+        let b = g.get::<1>(bias.id).expect("bias grad").into_data();
+        (w.try_to_vec::<f32>().expect("f32"), b.try_to_vec::<f32>().expect("f32"))
+    };
+    let mut g = grads();
+    assert!((global_grad_norm(&layer, &g) - 13.0).abs() < 1e-12);
+    let norm = clip_grad_norm(&layer, &mut g, 6.5);
+    assert!((norm - 13.0).abs() < 1e-12, "the norm before clipping: {norm}");
+    let f = (6.5 / (13.0 + 1e-6)) as f32;
+    let (w, b) = read(&g);
+    assert_eq!(w, vec![3.0 * f, 4.0 * f]);
+    assert_eq!(b, vec![12.0 * f]);
+    assert!((global_grad_norm(&layer, &g) - 6.5).abs() < 1e-5);
+    // Below the limit (and with clipping off) nothing changes.
+    for max in [13.5, 0.0] {
+        let mut g = grads();
+        clip_grad_norm(&layer, &mut g, max);
+        assert_eq!(read(&g), (vec![3.0, 4.0], vec![12.0]), "max norm {max}");
+    }
+}
+
+/// The streaming loader gives batch i = samples order[i·B..], decoded by several threads with
+/// a shallow prefetch, exactly as building the batches in one thread does.
+#[test]
+fn streaming_loader_keeps_the_order_of_the_samples() {
+    use opgp::cache::CacheReader;
+    use opgp::train::loader::{Batches, LoaderOptions};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let all = samples(7);
+    write_cache(&dir.path().join("cache"), &all);
+    let reader = std::sync::Arc::new(
+        CacheReader::open(&dir.path().join("cache"), &FeatureConfig::opgp()).expect("open"),
+    );
+    let cfg = tiny();
+    let order = vec![5usize, 0, 3, 6, 1, 2, 4];
+    for (threads, prefetch) in [(1, 1), (3, 1), (2, 4)] {
+        let opts = LoaderOptions { batch_size: 2, threads, prefetch };
+        let got: Vec<_> = Batches::new(reader.clone(), order.clone(), &cfg.input, &opts)
+            .map(|b| b.expect("batch"))
+            .collect();
+        assert_eq!(got.len(), 4, "7 samples in batches of 2");
+        for (b, chunk) in got.iter().zip(order.chunks(2)) {
+            let refs: Vec<&Sample> = chunk.iter().map(|&i| &all[i]).collect();
+            assert_eq!(b, &training_batch(&refs, &cfg.input).expect("batch"));
+        }
+    }
+    // A bad index is an error from the stream, not a panic or a hang.
+    let opts = LoaderOptions { batch_size: 2, threads: 2, prefetch: 1 };
+    let mut it = Batches::new(reader, vec![0, 1, 99, 2], &cfg.input, &opts);
+    assert!(it.next().expect("first batch").is_ok());
+    assert!(it.next().expect("second batch").is_err());
+}
+
+/// A crash between the two renames of a checkpoint save leaves only `checkpoint.old/`:
+/// `--resume` takes it (and says so), reruns the lost epoch and ends on the uninterrupted
+/// curve. A half-written `checkpoint.tmp/` is ignored.
+#[test]
+fn resume_falls_back_to_the_previous_checkpoint() {
+    use opgp::train::checkpoint::{Slot, latest};
+    let _rng = rng_lock();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    write_cache(&cache, &samples(6));
+    let opts = |out: &str, epochs: usize, resume: bool| {
+        let mut config = tiny();
+        config.train.epochs = epochs;
+        config.train.seed = 5;
+        TrainOptions {
+            config,
+            cache: cache.clone(),
+            features: FeatureConfig::opgp(),
+            val_cache: None,
+            out: dir.path().join(out),
+            resume,
+            progress: false,
+        }
+    };
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let device = burn::tensor::Device::ndarray();
+    let losses =
+        |h: &[opgp::train::EpochMetrics]| h.iter().map(|m| m.train_loss).collect::<Vec<_>>();
+    let whole = train(&opts("whole", 3, false), &device).expect("uninterrupted");
+    let run = dir.path().join("crashed");
+    train(&opts("crashed", 2, false), &device).expect("two epochs");
+    assert_eq!(latest(&run).expect("read").expect("a checkpoint").slot, Slot::Current);
+    // The state of a crash after `checkpoint/ → checkpoint.old/` of epoch 3's save, with a
+    // stale staging folder beside it.
+    std::fs::rename(run.join("checkpoint"), run.join("checkpoint.old")).expect("rename");
+    std::fs::create_dir_all(run.join("checkpoint.tmp")).expect("staging");
+    std::fs::write(run.join("checkpoint.tmp/model.bpk"), b"half").expect("half a file");
+    let point = latest(&run).expect("read").expect("the previous checkpoint");
+    assert_eq!((point.slot, point.state.epochs_done), (Slot::Previous, 2));
+    // The weights of a run folder load from it too.
+    load_run(&run, &device).expect("load from checkpoint.old");
+    let resumed = train(&opts("crashed", 3, true), &device).expect("resume");
+    assert_eq!(losses(&resumed), losses(&whole));
+    let point = latest(&run).expect("read").expect("checkpoint");
+    assert_eq!((point.slot, point.state.epochs_done), (Slot::Current, 3));
+    assert!(!run.join("checkpoint.old").exists() && !run.join("checkpoint.tmp").exists());
+    // Nothing to resume from: a fresh start (reported), not an error.
+    assert!(latest(&dir.path().join("none")).expect("read").is_none());
+}
+
+/// The validation metrics of a run recounted from the network's outputs on the same samples:
+/// top-1 = the first maximal score, min-FDE mode = the first minimal final error, flow EPE
+/// over the cells with true flow.
+#[test]
+fn validation_metrics_match_a_recount_from_the_outputs() {
+    use opgp::train::validate_run;
+    let _rng = rng_lock();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = dir.path().join("cache");
+    let all = samples(5);
+    write_cache(&cache, &all);
+    let mut config = tiny();
+    config.train.epochs = 1;
+    let opts = TrainOptions {
+        config,
+        cache: cache.clone(),
+        features: FeatureConfig::opgp(),
+        val_cache: None,
+        out: dir.path().join("run"),
+        resume: false,
+        progress: false,
+    };
+    #[allow(
+        deprecated,
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    )]
+    let device = burn::tensor::Device::ndarray();
+    train(&opts, &device).expect("train");
+    let m = validate_run(&dir.path().join("run"), &cache, &FeatureConfig::opgp(), &device)
+        .expect("validate");
+    let (model, cfg) = load_run(&dir.path().join("run"), &device).expect("load");
+    let refs: Vec<&Sample> = all.iter().collect();
+    let (hi, ht) = host_batch(&refs, &cfg.input).expect("batch");
+    let out = model.forward(&hi.to_tensors(&cfg, &device).expect("tensors"));
+    let f = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().expect("f32");
+    let (plans, scores) = (f(out.plans), out.scores.into_data().try_to_vec::<f32>().expect("f32"));
+    let flow = out.flow.expect("flow head").into_data().try_to_vec::<f32>().expect("f32");
+    let (k, steps) = (cfg.plan.modes, cfg.input.future_steps);
+    let (mut top1_fde, mut hits, mut min_ade) = (0.0f64, 0usize, 0.0f64);
+    for (b, s) in all.iter().enumerate() {
+        let err = |mode: usize, t: usize| {
+            let p = &plans[((b * k + mode) * steps + t) * 3..];
+            f64::from(p[0] - s.ego_future[t * 5]).hypot(f64::from(p[1] - s.ego_future[t * 5 + 1]))
+        };
+        let last = (0..steps).rev().find(|&t| s.ego_future_valid[t] != 0).expect("a valid step");
+        let sc = &scores[b * k..(b + 1) * k];
+        let top = (0..k).fold(0, |m, i| if sc[i] > sc[m] { i } else { m });
+        let best = (0..k).fold(0, |m, i| if err(i, last) < err(m, last) { i } else { m });
+        top1_fde += err(top, last);
+        hits += usize::from(top == best);
+        let valid: Vec<usize> = (0..steps).filter(|&t| s.ego_future_valid[t] != 0).collect();
+        min_ade += (0..k)
+            .map(|i| valid.iter().map(|&t| err(i, t)).sum::<f64>() / valid.len() as f64)
+            .fold(f64::INFINITY, f64::min);
+    }
+    let n = all.len() as f64;
+    // Validation runs in batches of 3, the recount in one batch of 5: equal up to f32 rounding.
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * b.abs().max(1.0);
+    assert!(close(m.val_top1_fde, top1_fde / n), "{} vs {}", m.val_top1_fde, top1_fde / n);
+    assert!(close(m.val_min_ade, min_ade / n), "{} vs {}", m.val_min_ade, min_ade / n);
+    assert_eq!(m.val_score_accuracy, hits as f64 / n);
+    let (mut epe, mut cells) = (0.0f64, 0usize);
+    let half = ht.flow.len() / all.len() / 2;
+    for b in 0..all.len() {
+        for i in 0..half {
+            let o = b * 2 * half;
+            let (tx, ty) = (ht.flow[o + i], ht.flow[o + half + i]);
+            if tx != 0.0 || ty != 0.0 {
+                epe += f64::from(flow[o + i] - tx).hypot(f64::from(flow[o + half + i] - ty));
+                cells += 1;
+            }
+        }
+    }
+    assert!(cells > 0);
+    assert!(
+        close(m.val_flow_epe, epe / cells as f64),
+        "{} vs {}",
+        m.val_flow_epe,
+        epe / cells as f64
+    );
 }
