@@ -1,5 +1,5 @@
 //! `opgp eval` throughput on the bundled 24-scene shard, by stage, as the default main job runs
-//! it on a CPU: stage 1 (the bundled tiny network on burn-ndarray, and the constant-velocity
+//! it on a CPU: stage 1 (the bundled small network on burn-ndarray, and the constant-velocity
 //! baseline for scale), stage 2 (flow warp, refine batch and the refiner's CPU twins on the
 //! network's output), metrics, and the whole pipeline (reading and featurising included).
 //! Scenes per second = elements/s.
@@ -40,12 +40,12 @@ fn bench(c: &mut Criterion) {
         reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
     )]
     let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray())
-        .expect("the bundled tiny model loads");
+        .expect("the bundled model loads");
     let out = net.predict(&samples).expect("predict");
     let mut g = c.benchmark_group("eval");
     g.sample_size(10);
     g.throughput(Throughput::Elements(n));
-    g.bench_function("stage1_tiny_network_24_scenes", |b| {
+    g.bench_function("stage1_bundled_network_24_scenes", |b| {
         b.iter(|| net.predict(&samples).expect("predict"))
     });
     g.bench_function("stage1_cv_24_scenes", |b| {

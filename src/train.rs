@@ -656,6 +656,7 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
     }
 
     let loader = loader_options(tc);
+    let log_lines = opts.progress && !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let steps_per_epoch = split.train.len().div_ceil(loader.batch_size);
     for epoch in state.epochs_done..tc.epochs {
         let started = Instant::now();
@@ -695,6 +696,17 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             state.step += 1;
             bar.set_message(format!("loss {:.4}", values[0]));
             bar.inc(1);
+            // Without a terminal the bar is hidden: a line every tenth of an epoch instead.
+            if log_lines && (i + 1) % (steps_per_epoch / 10).max(1) == 0 {
+                eprintln!(
+                    "epoch {}/{}: step {}/{steps_per_epoch}, mean loss {:.4}, {:.0} s",
+                    epoch + 1,
+                    tc.epochs,
+                    i + 1,
+                    sums[0] / (i + 1) as f64,
+                    started.elapsed().as_secs_f64()
+                );
+            }
         }
         bar.finish_and_clear();
         let train_seconds = started.elapsed().as_secs_f64();

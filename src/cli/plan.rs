@@ -15,7 +15,7 @@ use opgp::refine::{Refiner, RefinerConfig};
 /// occupancy.
 #[derive(clap::Args, Debug)]
 pub struct PlanArgs {
-    /// Training run folder of the network (default: the bundled tiny model).
+    /// Training run folder of the network (default: the bundled small model).
     #[arg(long, value_name = "RUN", default_value = BUNDLED_MODEL)]
     pub checkpoint: PathBuf,
     /// WOMD TFRecord file (or glob).

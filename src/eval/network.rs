@@ -13,8 +13,9 @@ use crate::model::batching::host_input;
 use crate::model::{Opgp, OpgpConfig};
 use crate::train::{TrainError, load_run};
 
-/// The bundled tiny model (a run folder, relative to the project root).
-pub const BUNDLED_MODEL: &str = "assets/models/tiny";
+/// The bundled model (a run folder, relative to the project root): `assets/configs/small.toml`
+/// trained on 3,000 synthetic scenes (its README.md has the commands and the numbers).
+pub const BUNDLED_MODEL: &str = "assets/models/small";
 
 /// A trained [`Opgp`] on a burn device.
 pub struct NetworkStage1 {

@@ -183,11 +183,31 @@ pub struct OccupancyConfig {
     /// still mix neighbours): on burn-ndarray a 3 × 3 convolution's backward pass costs 9
     /// full-size zero fills and slice writes, which dominate training at patch 2.
     pub kernel: usize,
+    /// Initial probability of every class logit: the head's class biases start at
+    /// log(π / (1 − π)) (RetinaNet's prior initialisation). None (code): the default bias
+    /// init, p ≈ 1/2 everywhere, whose loss on the ~10⁵ negative cells of a sample swamps
+    /// the first steps when the loss is normalised by positives.
+    pub prior_probability: Option<f32>,
+    /// A full-resolution skip: a per-pixel linear map from the visual encoder's pixel MLP
+    /// features to every frame's logits and flow, added to the decoder's output. Not in the
+    /// paper or the code (false there). Why: behind a patch embedding of p × p cells the
+    /// decoder must rebuild each cell from a token of `embed_dim` numbers, and one-cell
+    /// pedestrians and cyclists are lost on the way (issue 18: their PR-AUC stayed under
+    /// "the current occupancy stays"); the skip hands the head the cell-exact history, the
+    /// decoder adds the motion.
+    pub pixel_skip: bool,
 }
 
 impl Default for OccupancyConfig {
     fn default() -> Self {
-        Self { heads: 8, ff_ratio: 4, flow: true, kernel: 3 }
+        Self {
+            heads: 8,
+            ff_ratio: 4,
+            flow: true,
+            kernel: 3,
+            prior_probability: None,
+            pixel_skip: false,
+        }
     }
 }
 
@@ -547,6 +567,9 @@ impl OpgpConfig {
         }
         if let Some(&k) = self.loss.keypoint_steps.iter().find(|&&k| k >= i.future_steps) {
             return bad(format!("loss.keypoint_steps entry {k} ≥ future_steps {}", i.future_steps));
+        }
+        if self.occupancy.prior_probability.is_some_and(|p| !(p > 0.0 && p < 1.0)) {
+            return bad("occupancy.prior_probability must be in (0, 1)".into());
         }
         if self.occupancy.kernel.is_multiple_of(2) {
             return bad(format!("occupancy.kernel = {} must be odd", self.occupancy.kernel));

@@ -168,6 +168,13 @@ impl ConvSame {
         Self { linear: LinearConfig::new(kernel * kernel * cin, cout).init(device), kernel }
     }
 
+    /// This convolution with its bias replaced by `bias` (`Cout` values; e.g. a prior
+    /// probability for logits).
+    pub fn with_bias(mut self, bias: Tensor<1>) -> Self {
+        self.linear.bias = Some(Param::from_tensor(bias));
+        self
+    }
+
     /// The same convolution from PyTorch/burn `Conv2d` weights `[Cout, Cin, k, k]` and bias
     /// `[Cout]` (imports, and the test against burn's own conv).
     pub fn from_conv2d_weights(weight: Tensor<4>, bias: Tensor<1>) -> Self {

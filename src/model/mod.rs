@@ -4,7 +4,7 @@
 //! ```text
 //! raster [B,C_vis,H,W] ──► VisualEncoder (pixel MLP, patch embed, Swin-V2 stages) ──► maps s=0..S-1
 //! agents/lanes/crosswalks ─► VectorEncoder (LSTMs, polyline MLPs, fusion transformer) ─► scene tokens
-//! maps + tokens ──► OccupancyDecoder ──► logits [B,4,5,128,128], flow [B,2,5,128,128]
+//! maps + tokens (+ pixel features) ──► OccupancyDecoder ──► logits [B,4,5,128,128], flow [B,2,5,128,128]
 //! coarsest map + tokens + ego state ──► PlanHead ──► plans [B,k,50,3], scores [B,k]
 //! ```
 //!
@@ -135,9 +135,9 @@ impl Opgp {
     /// # Shapes
     /// See [`ModelInput`] and [`OpgpOutput`].
     pub fn forward(&self, input: &ModelInput) -> OpgpOutput {
-        let maps = self.visual.forward(input.visual.clone());
+        let (pixels, maps) = self.visual.forward_with_pixels(input.visual.clone());
         let scene = self.vector.forward(input);
-        let occ = self.occupancy.forward(&maps, &scene);
+        let occ = self.occupancy.forward(&maps, &scene, pixels);
         let plan_cfg = PlanConfig {
             dt: self.dt,
             max_accel: self.max_accel,

@@ -10,7 +10,9 @@
 //! followed by depth-to-space: every output pixel of the original reads only a 3×3 low-res
 //! neighbourhood, so this represents it exactly (f² more head weights) at 1/f² of the cost.
 //! `occupancy.kernel` = 1 makes the pyramid and head convolutions 1 × 1 (a CPU-budget choice of
-//! `small.toml`, documented there); the paper's configs keep 3.
+//! `small.toml`, documented there); the paper's configs keep 3. With `occupancy.pixel_skip`
+//! (not in the paper) a per-pixel linear map of the visual encoder's pixel-MLP features adds
+//! to every frame's logits and flow at full resolution (`OccupancyConfig::pixel_skip`).
 //! Everything is channels-last.
 
 use burn::module::Module;
@@ -50,8 +52,11 @@ pub struct OccupancyDecoder {
     frames: Vec<CrossAttentionBlock>,
     temporal: Linear,
     levels: Vec<PyramidLevel>,
-    /// Low-res 3×3 conv to f² sub-pixels × (class logits, then the 2 flow channels).
+    /// Low-res k×k conv to f² sub-pixels × (class logits, then the 2 flow channels).
     head: ConvSame,
+    /// Full-resolution skip: a per-pixel linear map of the pixel MLP's features to every
+    /// frame's logits and flow, added to the head's output (`occupancy.pixel_skip`).
+    pixel_skip: Option<Linear>,
     classes: usize,
     flow: bool,
     final_up: usize,
@@ -73,6 +78,18 @@ impl OccupancyDecoder {
             .collect();
         let c0 = cfg.stage_channels(0);
         let final_up = cfg.input.output_grid / cfg.cropped_resolution(0);
+        let classes = cfg.input.occupancy_classes;
+        let per_cell = classes + if oc.flow { 2 } else { 0 };
+        let mut head = conv(c0, final_up * final_up * per_cell, k, device);
+        if let Some(p) = oc.prior_probability {
+            // Output channel i is sub-pixel i / per_cell, channel i % per_cell (see forward).
+            let logit = (p / (1.0 - p)).ln();
+            let bias: Vec<f32> = (0..final_up * final_up * per_cell)
+                .map(|i| if i % per_cell < classes { logit } else { 0.0 })
+                .collect();
+            let n = bias.len();
+            head = head.with_bias(Tensor::from_data(burn::tensor::TensorData::new(bias, [n]), device));
+        }
         Self {
             actor_proj: LinearConfig::new(cfg.vector.d_model, c).init(device),
             frames: (0..cfg.input.occupancy_frames)
@@ -82,12 +99,11 @@ impl OccupancyDecoder {
                 .collect(),
             temporal: LinearConfig::new(c, c).init(device),
             levels,
-            head: conv(
-                c0,
-                final_up * final_up * (cfg.input.occupancy_classes + if oc.flow { 2 } else { 0 }),
-                k,
-                device,
-            ),
+            head,
+            pixel_skip: oc.pixel_skip.then(|| {
+                LinearConfig::new(cfg.visual.embed_dim, cfg.input.occupancy_frames * per_cell)
+                    .init(device)
+            }),
             classes: cfg.input.occupancy_classes,
             flow: oc.flow,
             final_up,
@@ -97,8 +113,14 @@ impl OccupancyDecoder {
     /// # Shapes
     /// - features: the visual maps `[B, R_s, R_s, C_s]` (finest first)
     /// - scene: tokens `[B, N, d_vec]` + padding `[B, N]`
+    /// - pixels: the pixel MLP's features `[B, H, W, embed]` (used with `pixel_skip`)
     /// - output: logits `[B, K_cls, T_f, H, W]`, flow `[B, 2, T_f, H, W]`
-    pub fn forward(&self, features: &[Tensor<4>], scene: &SceneEncoding) -> OccupancyOutput {
+    pub fn forward(
+        &self,
+        features: &[Tensor<4>],
+        scene: &SceneEncoding,
+        pixels: Tensor<4>,
+    ) -> OccupancyOutput {
         let last = features.len() - 1;
         let [b, r, _, c] = features[last].dims();
         let t = self.frames.len();
@@ -127,8 +149,14 @@ impl OccupancyDecoder {
         // Depth to space, channels first: [B·T, h, w, fy, fx, K] → [B·T, K, h, fy, w, fx]
         // → [B, T, K, h·f, w·f] → [B, K, T, H, W] (ndarray tensors have at most 6 axes).
         let y: Tensor<6> = y.reshape([b * t, h, w, f, f, k]);
-        let y: Tensor<5> =
+        let mut y: Tensor<5> =
             y.permute([0, 5, 1, 3, 2, 4]).reshape([b, t, k, h * f, w * f]).swap_dims(1, 2);
+        if let Some(skip) = &self.pixel_skip {
+            // [B, H, W, T·K] (channel t·K + c) → [B, K, T, H, W].
+            let [_, hp, wp, _] = pixels.dims();
+            let s: Tensor<5> = skip.forward(pixels).reshape([b, hp, wp, t, k]);
+            y = y + s.permute([0, 4, 3, 1, 2]);
+        }
         OccupancyOutput {
             logits: y.clone().narrow(1, 0, self.classes),
             flow: self.flow.then(|| y.narrow(1, self.classes, 2)),

@@ -294,11 +294,18 @@ impl VisualEncoder {
     /// - output: one map per stage, channels last, cropped to the output area:
     ///   `[B, R_s, R_s, embed · 2^s]` with `R_s = output_grid / patch / 2^s`
     pub fn forward(&self, raster: Tensor<4>) -> Vec<Tensor<4>> {
+        self.forward_with_pixels(raster).1
+    }
+
+    /// [`VisualEncoder::forward`], also returning the per-pixel MLP's features (before the
+    /// patch embedding) cropped to the output area, `[B, output_grid, output_grid, embed]`.
+    pub fn forward_with_pixels(&self, raster: Tensor<4>) -> (Tensor<4>, Vec<Tensor<4>>) {
         let [_, _, h, w] = raster.dims();
         let device = raster.device();
         let coords = self.pixel1_coords.forward(self.coords(h, w, &device)).unsqueeze_dim::<4>(0);
         let x = self.pixel1.forward(raster.permute([0, 2, 3, 1])) + coords;
         let x = self.pixel2.forward(relu(x));
+        let pixels = self.crop(x.clone());
         let x = self.patch.forward(patchify(x, self.patch_size));
         let mut x = self.patch_norm.forward(x);
         let mut out = Vec::with_capacity(self.stages.len());
@@ -311,6 +318,6 @@ impl VisualEncoder {
             }
             out.push(self.crop(x.clone()));
         }
-        out
+        (pixels, out)
     }
 }

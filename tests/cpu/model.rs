@@ -520,3 +520,44 @@ fn visual_channels_follow_the_history_flow_switch() {
     cfg.input.visual_channels = 42;
     cfg.validate().expect("42 channels without flow");
 }
+
+/// small.toml's addition to the paper's structure adds exactly the weights of its layer: the
+/// pixel skip, a linear map embed → 5 frames × (4 classes + 2 flow).
+#[test]
+fn pixel_skip_adds_one_linear_map() {
+    let _g = rng_lock();
+    let device = Device::ndarray();
+    let base = with_grid(config("tiny.toml"), 32);
+    let count = |cfg: &OpgpConfig| Opgp::new(cfg, &device).expect("valid").num_params();
+    let n0 = count(&base);
+    let e = base.visual.embed_dim;
+    let mut skip = base.clone();
+    skip.occupancy.pixel_skip = true;
+    assert_eq!(count(&skip) - n0, e * 30 + 30);
+    check_shapes(&skip, 2);
+}
+
+/// `occupancy.prior_probability` starts every class near the prior (RetinaNet's bias init):
+/// at π = 0.01 the median initial probability is within a factor 3 of it; without it about 1/2.
+#[test]
+fn prior_probability_sets_the_initial_class_probabilities() {
+    let _g = rng_lock();
+    let device = Device::ndarray();
+    let median = |cfg: &OpgpConfig| {
+        device.seed(4);
+        let model = Opgp::new(cfg, &device).expect("valid");
+        let (hi, _) = synthetic_batch(cfg, 1, 2);
+        let out = model.forward(&hi.to_tensors(cfg, &device).expect("shapes"));
+        let mut p = values(burn::tensor::activation::sigmoid(out.occupancy));
+        p.sort_by(f32::total_cmp);
+        p[p.len() / 2]
+    };
+    let mut cfg = with_grid(config("tiny.toml"), 32);
+    let plain = median(&cfg);
+    assert!((0.3..0.7).contains(&plain), "default init: median p {plain}");
+    cfg.occupancy.prior_probability = Some(0.01);
+    let prior = median(&cfg);
+    assert!((0.0033..0.03).contains(&prior), "prior 0.01: median p {prior}");
+    cfg.occupancy.prior_probability = Some(1.5);
+    assert!(matches!(cfg.validate(), Err(ModelError::Config(_))));
+}
