@@ -84,7 +84,7 @@ fn bench(c: &mut Criterion) {
         reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
     )]
     let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray())
-        .expect("the bundled tiny model loads");
+        .expect("the bundled model loads");
     let few = &scenes[..8];
     let few_steps: u64 = few
         .iter()

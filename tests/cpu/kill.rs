@@ -161,7 +161,7 @@ fn eval_killed_and_rerun_gives_the_uninterrupted_report() {
     let dir = tempfile::tempdir().expect("tempdir");
     let data = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("assets/data/val/synth-00000-of-00001.tfrecord");
-    let model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/models/tiny");
+    let model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(opgp::eval::BUNDLED_MODEL);
     let run = |out: &Path| {
         let mut c = opgp();
         c.arg("eval").arg("--checkpoint").arg(&model).arg("--data").arg(&data);
