@@ -81,6 +81,34 @@ struct GnSummary {
     _pad2: u32,
 }
 
+// Keep in sync with Stage2Params in src/refine/layout.rs.
+struct Stage2Params {
+    n_problems: u32,
+    problem_offset: u32,
+    grid_size: u32,
+    n_channels: u32,
+    current_channel: u32,
+    flow_warp: u32,
+    phase: u32,
+    _pad0: u32,
+    threshold: f32,
+    vru_gain: f32,
+    floor: f32,
+    _pad1: f32,
+}
+
+// Keep in sync with Stage2Problem in src/refine/layout.rs.
+struct Stage2Problem {
+    sample: u32,
+    ego_row0: u32,
+    ego_col0: u32,
+    ego_rows: u32,
+    ego_cols: u32,
+    ego_bits: u32,
+    present: u32,
+    _pad: u32,
+}
+
 // Lateral offset of cell j in a corridor of `spacing`. Mirrors
 // refine::cpu::frenet_gather::lateral_offset.
 fn lateral_offset(p: FrenetParams, spacing: f32, j: u32) -> f32 {
@@ -90,4 +118,28 @@ fn lateral_offset(p: FrenetParams, spacing: f32, j: u32) -> f32 {
 // NaN or ±inf, tested on the bits so that no fast-math assumption can fold it away.
 fn is_nonfinite(x: f32) -> bool {
     return (bitcast<u32>(x) & 0x7f800000u) == 0x7f800000u;
+}
+
+// NaN, tested on the bits.
+fn is_nan(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7fffffffu) > 0x7f800000u;
+}
+
+// Rust's f32::min: the other operand where one is NaN.
+fn rust_min(a: f32, b: f32) -> f32 {
+    if (is_nan(a)) {
+        return b;
+    }
+    if (is_nan(b)) {
+        return a;
+    }
+    return min(a, b);
+}
+
+// Rust's f32::clamp(lo, hi): NaN stays NaN.
+fn rust_clamp(x: f32, lo: f32, hi: f32) -> f32 {
+    if (is_nan(x)) {
+        return x;
+    }
+    return min(max(x, lo), hi);
 }

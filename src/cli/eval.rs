@@ -220,7 +220,11 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
     let device = compute.burn_device()?;
     let net = NetworkStage1::load(&run, device)
         .with_context(|| format!("loading the network from {}", run.display()))?;
-    Ok(Box::new(net))
+    // On the GPU the outputs stay on the device for stage 2, and transfers are counted.
+    Ok(match compute.gpu() {
+        Some(g) => Box::new(net.on_gpu(g.transfers.clone())),
+        None => Box::new(net),
+    })
 }
 
 /// Runs the subcommand.
@@ -277,7 +281,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let p = &outcome.partial;
     let report = EvalReport::new(&p.accumulator, &p.device, &p.stage1)
-        .with_closed_loop(p.closed_loop.as_ref());
+        .with_closed_loop(p.closed_loop.as_ref())
+        .with_transfers(p.transfers.as_ref());
     let t = &p.timings;
     eprintln!(
         "shard {}/{}: {} scenes ({} resumed items); stage 1 {:.1} samples/s ({:.2} s), stage 2 {:.1} scenes/s ({:.2} s), features {:.2} s, metrics {:.2} s",

@@ -73,7 +73,8 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
         eprintln!("warning: {msg}: the numbers cover only the shards given");
     }
     let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
-        .with_closed_loop(merged.closed_loop.as_ref());
+        .with_closed_loop(merged.closed_loop.as_ref())
+        .with_transfers(merged.transfers.as_ref());
     if let Some(out) = &args.out {
         opgp::atomic_file::write(out, report.to_json().as_bytes())
             .with_context(|| format!("writing {}", out.display()))?;

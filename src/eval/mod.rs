@@ -4,7 +4,8 @@
 //! - [`stage1`]: the [`Stage1`] trait the network implements (occupancy, k plans, scores per
 //!   sample), and [`ConstantVelocity`], a network-free baseline used as reference and in tests.
 //! - [`stage2`]: samples + stage-1 output → [`crate::refine::RefineBatch`] (top-scoring plan,
-//!   reference route, ego state, predicted and current occupancy) → the refiner.
+//!   reference route, ego state, predicted and current occupancy) → the refiner;
+//!   [`stage2_device`]: the same on the GPU from the network's buffers in place.
 //! - [`accumulate`]: [`EvalAccumulator`], exact under merge (integer counts, fixed-point
 //!   moments from [`exact`], bucketed PR-AUC), so N merged shards give bit-identical numbers
 //!   to one run, intervals included.
@@ -32,6 +33,7 @@ pub mod run;
 pub mod shard;
 pub mod stage1;
 pub mod stage2;
+pub mod stage2_device;
 
 pub use accumulate::{EvalAccumulator, ExactPlanning, OccupancyTable};
 pub use config::EvalConfig;
@@ -64,6 +66,9 @@ pub enum EvalError {
     /// The refiner failed (GPU error, bad shapes).
     #[error(transparent)]
     Refine(#[from] crate::refine::RefineError),
+    /// The network's buffers could not be handed to stage 2 on the device.
+    #[error("stage 2 on the device")]
+    Device(#[from] crate::gpu::burn_interop::BurnInteropError),
     /// Reading TFRecord input failed beyond a skippable record.
     #[error(transparent)]
     Input(#[from] crate::womd::tfrecord::TfRecordError),

@@ -1,15 +1,24 @@
 //! The trained network as [`Stage1`]: samples → tensors → `Opgp::forward` → probabilities,
 //! plans and scores on the host.
+//!
+//! On the GPU ([`NetworkStage1::on_gpu`]) the outputs also stay on the device for stage 2
+//! ([`super::stage2_device`]): the probabilities are read back for Table II, the plans and
+//! scores for Table I, but the flow is not (stage 2 reads it in place), and every byte handed
+//! to burn or read back from it is counted on the GPU context's transfer counter.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
 
 use super::EvalError;
 use super::stage1::{Stage1, Stage1Output};
+use super::stage2_device::DeviceStage1;
 use crate::features::Sample;
+use crate::gpu::TransferCounter;
 use crate::model::batching::host_input;
+use crate::model::input::HostInput;
 use crate::model::{Opgp, OpgpConfig};
 use crate::train::{TrainError, load_run};
 
@@ -22,6 +31,8 @@ pub struct NetworkStage1 {
     config: OpgpConfig,
     device: Device,
     run: PathBuf,
+    /// Set on the GPU: where transfers are counted, and the outputs stay on the device.
+    transfers: Option<Arc<TransferCounter>>,
 }
 
 impl NetworkStage1 {
@@ -29,7 +40,14 @@ impl NetworkStage1 {
     /// `checkpoint/model.bpk`) onto `device`.
     pub fn load(run: &Path, device: Device) -> Result<Self, TrainError> {
         let (model, config) = load_run(run, &device)?;
-        Ok(Self { model, config, device, run: run.to_path_buf() })
+        Ok(Self { model, config, device, run: run.to_path_buf(), transfers: None })
+    }
+
+    /// Marks the device as the GPU context's burn-wgpu device (`Compute::burn_device`): the
+    /// outputs stay on it for stage 2 ([`Stage1Output::device`]) and the bytes moved are
+    /// counted on `transfers` (the context's counter).
+    pub fn on_gpu(self, transfers: Arc<TransferCounter>) -> Self {
+        Self { transfers: Some(transfers), ..self }
     }
 
     /// The network's config.
@@ -38,10 +56,32 @@ impl NetworkStage1 {
     }
 }
 
-fn host<const D: usize>(name: &str, t: Tensor<D>) -> Result<Vec<f32>, EvalError> {
-    t.into_data().try_to_vec::<f32>().map_err(|e| {
+/// A tensor read back to the host, its bytes counted on `transfers`.
+fn host<const D: usize>(
+    name: &str,
+    t: Tensor<D>,
+    transfers: Option<&TransferCounter>,
+) -> Result<Vec<f32>, EvalError> {
+    let v = t.into_data().try_to_vec::<f32>().map_err(|e| {
         EvalError::stage1(name.to_string(), format!("reading the network output: {e:?}"))
-    })
+    })?;
+    if let Some(c) = transfers {
+        c.from_device(4 * v.len() as u64);
+    }
+    Ok(v)
+}
+
+/// Bytes of a batch's network inputs as they are handed to burn (f32 each).
+fn input_bytes(hi: &HostInput) -> u64 {
+    let n = hi.visual.len()
+        + hi.agents.len()
+        + hi.agents_mask.len()
+        + hi.lanes.len()
+        + hi.lanes_mask.len()
+        + hi.crosswalks.len()
+        + hi.crosswalks_mask.len()
+        + hi.ego_state.len();
+    4 * n as u64
 }
 
 impl Stage1 for NetworkStage1 {
@@ -52,23 +92,39 @@ impl Stage1 for NetworkStage1 {
     fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
         let refs: Vec<&Sample> = samples.iter().collect();
         let name = self.name();
-        let input = host_input(&refs, &self.config.input)
-            .and_then(|hi| hi.to_tensors(&self.config, &self.device))
-            .map_err(|e| EvalError::stage1(name.clone(), e))?;
+        let counter = self.transfers.as_deref();
+        let hi = host_input(&refs, &self.config.input).map_err(|e| EvalError::stage1(&name, e))?;
+        if let Some(c) = counter {
+            c.to_device(input_bytes(&hi));
+        }
+        let input =
+            hi.to_tensors(&self.config, &self.device).map_err(|e| EvalError::stage1(&name, e))?;
         let out = self.model.forward(&input);
         let g = self.config.input.output_grid;
-        let flow = match out.flow {
-            Some(f) => host(&name, f)?,
-            None => Vec::new(),
+        let occupancy = sigmoid(out.occupancy);
+        // On the GPU the flow stays there: stage 2 reads it in place.
+        let flow = match (&out.flow, counter) {
+            (Some(f), None) => host(&name, f.clone(), None)?,
+            _ => Vec::new(),
         };
-        Stage1Output::from_flat(
+        let host_out = Stage1Output::from_flat(
             self.config.plan.modes,
             g,
             g,
-            host(&name, sigmoid(out.occupancy))?,
-            &host(&name, out.plans)?,
-            host(&name, out.scores)?,
-        )
-        .map(|o| o.with_flow(flow))
+            host(&name, occupancy.clone(), counter)?,
+            &host(&name, out.plans, counter)?,
+            host(&name, out.scores, counter)?,
+        )?
+        .with_flow(flow);
+        Ok(match &self.transfers {
+            Some(t) => host_out.with_device(DeviceStage1::new(
+                occupancy,
+                out.flow,
+                input.visual,
+                self.device.clone(),
+                t.clone(),
+            )),
+            None => host_out,
+        })
     }
 }

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::closed_loop::ClosedLoopPart;
 use super::{EvalAccumulator, EvalConfig, EvalError, ShardSpec};
+use crate::gpu::TransferBytes;
 use crate::refine::RefinerConfig;
 
 /// Version of the partial-result file format.
@@ -42,6 +43,36 @@ impl Timings {
     }
 }
 
+/// Bytes moved between host and device on a GPU run, counted where buffers are written and
+/// read (`gpu::TransferCounter`), summed over the open-loop batches; merged parts add up.
+/// Per-batch constants (uniforms, the solver's constant bands) make the totals depend a little
+/// on how scenes are batched.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Transfers {
+    /// Stage 1: the network's inputs handed to burn and the outputs read back (the
+    /// probabilities for Table II, plans and scores; the flow only where the host path of
+    /// stage 2 needed it).
+    pub stage1: TransferBytes,
+    /// Stage 2: what the refiner wrote (problems, reference-line samples, targets, uniforms;
+    /// on the host path the u8 occupancy too) and read back (positions, summaries,
+    /// timestamps).
+    pub stage2: TransferBytes,
+    /// Batches whose stage-2 occupancy was made on the device from the network's buffers.
+    pub stage2_device_batches: u64,
+    /// Batches whose stage-2 occupancy was made on the host and uploaded.
+    pub stage2_host_batches: u64,
+}
+
+impl Transfers {
+    /// Adds another part's counts.
+    pub fn merge(&mut self, o: &Self) {
+        self.stage1.add(o.stage1);
+        self.stage2.add(o.stage2);
+        self.stage2_device_batches += o.stage2_device_batches;
+        self.stage2_host_batches += o.stage2_host_batches;
+    }
+}
+
 /// A shard's partial result, as written to `OUT/part-IIIII-of-NNNNN.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Partial {
@@ -69,6 +100,9 @@ pub struct Partial {
     pub refiner_config: RefinerConfig,
     /// Timings (not part of the report).
     pub timings: Timings,
+    /// Host ↔ device bytes (GPU runs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transfers: Option<Transfers>,
     /// The sums.
     pub accumulator: EvalAccumulator,
     /// The closed-loop section (`--closed-loop` runs only).
@@ -128,6 +162,7 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
     merged.accumulator = EvalAccumulator::new(&first.eval_config);
     merged.closed_loop = first.closed_loop.as_ref().map(|c| ClosedLoopPart::new(&c.config));
     merged.timings = Timings::default();
+    merged.transfers = None;
     merged.items_done = 0;
     let mut devices: Vec<String> = Vec::new();
     let mut complete = true;
@@ -152,6 +187,9 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
             m.merge(c);
         }
         merged.timings.merge(&p.timings);
+        if let Some(t) = &p.transfers {
+            merged.transfers.get_or_insert_with(Transfers::default).merge(t);
+        }
         merged.items_done += p.items_done;
         complete &= p.complete;
         if !devices.contains(&p.device) {

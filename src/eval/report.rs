@@ -328,6 +328,39 @@ pub struct EvalReport {
     /// partial's closed-loop section).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub closed_loop: Option<super::closed_loop::ClosedLoopReport>,
+    /// Host ↔ device traffic of a GPU run (set by the caller from the partial's transfers).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gpu: Option<GpuReport>,
+}
+
+/// Host ↔ device bytes of a GPU run per evaluated scene, counted where buffers are written
+/// and read (`gpu::TransferCounter`; see [`super::partial::Transfers`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GpuReport {
+    /// Everything written to the device per scene: stage 1's inputs and stage 2.
+    pub bytes_to_device_per_scene: f64,
+    /// Everything read back per scene: stage 1's outputs and stage 2's results.
+    pub bytes_from_device_per_scene: f64,
+    /// Stage 2's share of `bytes_to_device_per_scene`.
+    pub stage2_bytes_to_device_per_scene: f64,
+    /// Stage 2's share of `bytes_from_device_per_scene`.
+    pub stage2_bytes_from_device_per_scene: f64,
+    /// The totals the means come from.
+    pub totals: super::partial::Transfers,
+}
+
+impl GpuReport {
+    /// Per-scene means of `t` over `scenes` evaluated scenes (0 when there are none).
+    pub fn new(t: &super::partial::Transfers, scenes: u64) -> Self {
+        let per = |b: u64| if scenes == 0 { 0.0 } else { b as f64 / scenes as f64 };
+        Self {
+            bytes_to_device_per_scene: per(t.stage1.to_device + t.stage2.to_device),
+            bytes_from_device_per_scene: per(t.stage1.from_device + t.stage2.from_device),
+            stage2_bytes_to_device_per_scene: per(t.stage2.to_device),
+            stage2_bytes_from_device_per_scene: per(t.stage2.from_device),
+            totals: *t,
+        }
+    }
 }
 
 impl EvalReport {
@@ -388,7 +421,14 @@ impl EvalReport {
                 .map(|c| (c.scenario_id.clone(), c.anchor_step, c.change_m))
                 .collect(),
             closed_loop: None,
+            gpu: None,
         }
+    }
+
+    /// The report with its GPU traffic section from a partial's transfers (GPU runs).
+    pub fn with_transfers(mut self, transfers: Option<&super::partial::Transfers>) -> Self {
+        self.gpu = transfers.map(|t| GpuReport::new(t, self.scenes));
+        self
     }
 
     /// One-line JSON.
@@ -436,6 +476,18 @@ impl EvalReport {
         }
         if let Some(c) = &self.closed_loop {
             s.push_str(&c.to_markdown());
+        }
+        if let Some(g) = &self.gpu {
+            let _ = writeln!(
+                s,
+                "\nGPU transfers per scene: {:.0} B to the device, {:.0} B back (stage 2: {:.0} B up, {:.0} B down; stage-2 occupancy made on the device in {} of {} batches).",
+                g.bytes_to_device_per_scene,
+                g.bytes_from_device_per_scene,
+                g.stage2_bytes_to_device_per_scene,
+                g.stage2_bytes_from_device_per_scene,
+                g.totals.stage2_device_batches,
+                g.totals.stage2_device_batches + g.totals.stage2_host_batches
+            );
         }
         s
     }

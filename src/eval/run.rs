@@ -30,10 +30,10 @@ use crate::womd::Scenario;
 use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
 use super::closed_loop::{ClosedLoopConfig, ClosedLoopPart, evaluate_scenarios};
-pub use super::partial::{PARTIAL_FORMAT, Partial, Timings, merge_partials};
+pub use super::partial::{PARTIAL_FORMAT, Partial, Timings, Transfers, merge_partials};
 pub use super::shard::ShardSpec;
 use super::stage1::predict_checked;
-use super::stage2::build_refine_batch;
+use super::stage2::{Stage2Run, run_stage2};
 use super::{EvalAccumulator, EvalConfig, EvalError, Stage1};
 
 /// What to evaluate.
@@ -170,6 +170,7 @@ pub fn evaluate_with_progress(
         eval_config: options.config.clone(),
         refiner_config: refiner.config().clone(),
         timings: Timings::default(),
+        transfers: refiner.gpu().map(|_| Transfers::default()),
         accumulator: EvalAccumulator::new(&options.config),
         closed_loop: options.closed_loop.as_ref().map(ClosedLoopPart::new),
     };
@@ -355,13 +356,23 @@ impl Run<'_> {
     fn samples_batch(&mut self, samples: &[Sample], items: u64) -> Result<(), EvalError> {
         let cfg = &self.options.config;
         if !samples.is_empty() {
-            let t0 = Instant::now();
+            let counter = self.refiner.gpu().map(|g| g.transfers.clone());
+            let snap = || counter.as_ref().map(|c| c.snapshot()).unwrap_or_default();
+            let (t0, b0) = (Instant::now(), snap());
             let out = predict_checked(self.stage1, samples)?;
-            let t1 = Instant::now();
-            let super::Stage2Batch { batch, scenes, skips } =
-                build_refine_batch(samples, &out, cfg)?;
-            let refined = if batch.is_empty() { None } else { Some(self.refiner.refine(&batch)?) };
-            let t2 = Instant::now();
+            let (t1, b1) = (Instant::now(), snap());
+            let Stage2Run { scenes, skips, refined, on_device } =
+                run_stage2(samples, &out, cfg, self.refiner)?;
+            let (t2, b2) = (Instant::now(), snap());
+            if let Some(tr) = &mut self.state.transfers {
+                tr.stage1.add(b1.since(b0));
+                tr.stage2.add(b2.since(b1));
+                if on_device {
+                    tr.stage2_device_batches += 1;
+                } else {
+                    tr.stage2_host_batches += 1;
+                }
+            }
             let acc = &mut self.state.accumulator;
             for (_, reason) in &skips {
                 acc.skip(reason, 1);

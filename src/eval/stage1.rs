@@ -37,8 +37,12 @@ pub struct Stage1Output {
     pub scores: Vec<f32>,
     /// Predicted backward flow, `[B][2][5][H][W]` in grid cells (dx along columns, dy along
     /// rows: where the occupant of a cell was one frame earlier), the class sum as the
-    /// network is trained on it; empty when the model has no flow head.
+    /// network is trained on it; empty when the model has no flow head, or when it stayed on
+    /// the device ([`Self::device`]; [`Self::host_flow`] reads it).
     pub flow: Vec<f32>,
+    /// The network's outputs still on the GPU (burn-wgpu), for stage 2 on the device
+    /// ([`super::stage2_device`]); `None` on the CPU and for network-free stage 1s.
+    pub device: Option<super::stage2_device::DeviceStage1>,
 }
 
 impl Stage1Output {
@@ -64,7 +68,23 @@ impl Stage1Output {
             .chunks_exact(PLAN)
             .map(|c| std::array::from_fn(|k| [c[3 * k], c[3 * k + 1], c[3 * k + 2]]))
             .collect();
-        Ok(Self { modes, height, width, occupancy, plans, scores, flow: Vec::new() })
+        Ok(Self { modes, height, width, occupancy, plans, scores, flow: Vec::new(), device: None })
+    }
+
+    /// The same output with its device tensors (see [`Self::device`]).
+    pub fn with_device(self, device: super::stage2_device::DeviceStage1) -> Self {
+        Self { device: Some(device), ..self }
+    }
+
+    /// The flow `[B][2][5][H][W]` on the host: [`Self::flow`], or read back from the device
+    /// where the network left it there (empty without a flow head).
+    pub fn host_flow(&self) -> Result<std::borrow::Cow<'_, [f32]>, EvalError> {
+        match &self.device {
+            Some(d) if self.flow.is_empty() && d.has_flow() => {
+                Ok(std::borrow::Cow::Owned(d.read_flow()?))
+            }
+            _ => Ok(std::borrow::Cow::Borrowed(&self.flow)),
+        }
     }
 
     /// The same output with predicted flow `[B][2][5][H][W]` (see [`Self::flow`]).

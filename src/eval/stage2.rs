@@ -120,19 +120,7 @@ pub fn refine_problem(
 /// `[4][5][H][W]` / `[2][5][H][W]` on the sample's grid are returned unwarped (stage 2
 /// refuses them anyway).
 pub fn flow_warped(sample: &Sample, occupancy: &[f32], flow: &[f32]) -> Vec<f32> {
-    warp_where(sample, &current_occupancy(sample), occupancy, flow, |_, _| true)
-}
-
-/// [`flow_warped`] at the cells where `wanted(plane, cell)` (plane = class·5 + frame); the
-/// others keep their value. `current` is the sample's [`current_occupancy`]. Stage 2 skips
-/// the cells its threshold zeroes anyway.
-fn warp_where(
-    sample: &Sample,
-    current: &[f32],
-    occupancy: &[f32],
-    flow: &[f32],
-    wanted: impl Fn(usize, usize) -> bool,
-) -> Vec<f32> {
+    let current = current_occupancy(sample);
     let (h, w) = (sample.history.height, sample.history.width);
     let n = h * w;
     let mut out = occupancy.to_vec();
@@ -151,7 +139,7 @@ fn warp_where(
                 &occupancy[(plane - 1) * n..plane * n]
             };
             for (i, p) in out[plane * n..(plane + 1) * n].iter_mut().enumerate() {
-                if *p != 0.0 && wanted(plane, i) {
+                if *p != 0.0 {
                     let d = [flow[t * n + i], flow[(N_PRED_FRAMES + t) * n + i]];
                     *p *= flow_warp_at(origin, h, w, i / w, i % w, d).clamp(0.0, 1.0);
                 }
@@ -185,10 +173,71 @@ fn current_frame(current: &[f32], n: usize, out: &mut [u8]) {
     }
 }
 
+/// One sample's stage-1 grids as [`predicted_cell`] reads them (all on the sample's H x W
+/// grid, `n = H·W`).
+#[derive(Clone, Copy, Debug)]
+pub struct CellInputs<'a> {
+    /// Occupancy probabilities `[4][5][n]` (vehicle, pedestrian, cyclist, occluded).
+    pub pred: &'a [f32],
+    /// Backward flow `[2][5][n]` to warp with, or `None` for no warp.
+    pub flow: Option<&'a [f32]>,
+    /// The current observed occupancy `[3][n]` ([`current_occupancy`]).
+    pub current: &'a [f32],
+    /// [`classes_present`] of `current`.
+    pub present: [bool; N_CURRENT_CLASSES],
+    /// Grid rows H.
+    pub height: usize,
+    /// Grid columns W.
+    pub width: usize,
+}
+
+/// Stage 2's u8 value of predicted frame `t` (0..5, i.e. t + 1 seconds) at `cell`, before the
+/// SDC's own cells are zeroed: the per-cell arithmetic of [`stage2_occupancy`], and the CPU
+/// twin of `predicted_cell` in `shaders/stage2_occupancy.wgsl` (same operations in the same
+/// order, Rust's NaN semantics included). A class plane is warped only where its threshold
+/// can keep it (warping only lowers a value, so the cells the thresholds drop need no warp;
+/// the pedestrian and cyclist terms below their floor enter unwarped, as before the
+/// refactoring into cells).
+pub fn predicted_cell(inp: &CellInputs<'_>, cfg: &EvalConfig, t: usize, cell: usize) -> u8 {
+    let (h, w) = (inp.height, inp.width);
+    let n = h * w;
+    let at = |c: usize| (c * N_PRED_FRAMES + t) * n + cell;
+    let warped = |c: usize, p: f32| -> f32 {
+        match inp.flow {
+            Some(f) if p != 0.0 => {
+                let origin = if t == 0 {
+                    &inp.current[c * n..(c + 1) * n]
+                } else {
+                    &inp.pred[(c * N_PRED_FRAMES + t - 1) * n..(c * N_PRED_FRAMES + t) * n]
+                };
+                let d = [f[t * n + cell], f[(N_PRED_FRAMES + t) * n + cell]];
+                p * flow_warp_at(origin, h, w, cell / w, cell % w, d).clamp(0.0, 1.0)
+            }
+            _ => p,
+        }
+    };
+    let (p0_raw, p3) = (inp.pred[at(0)], inp.pred[at(3)]);
+    let p0 =
+        if (p0_raw + p3).min(1.0) >= cfg.occupancy_threshold { warped(0, p0_raw) } else { p0_raw };
+    let v = (p0 + p3).clamp(0.0, 1.0);
+    let mut x = if v >= cfg.occupancy_threshold { v } else { 0.0 };
+    for c in 1..3 {
+        if inp.present[c] {
+            let raw = inp.pred[at(c)];
+            let pc =
+                if (cfg.vru_gain * raw).min(1.0) >= cfg.occupancy_floor { warped(c, raw) } else { raw };
+            x += cfg.vru_gain * pc;
+        }
+    }
+    let x = if x.is_nan() { x } else { x.clamp(0.0, 1.0) };
+    if x < cfg.occupancy_floor { 0 } else { to_u8(x) }
+}
+
 /// The network's occupancy as stage 2 sees it, `[6][H][W]` u8 (frame 0 the current observed
 /// occupancy, frames 1..5 the prediction), the published code's post-processing
-/// (OPGP-REFERENCE §6.1-6.2):
-/// 1. flow-warped ([`flow_warped`]) when [`EvalConfig::flow_warp`] is set and the model
+/// (OPGP-REFERENCE §6.1-6.2), cell by cell ([`predicted_cell`]; the GPU path runs the same
+/// arithmetic in `shaders/stage2_occupancy.wgsl`):
+/// 1. flow-warped (as [`flow_warped`]) when [`EvalConfig::flow_warp`] is set and the model
 ///    predicts flow;
 /// 2. per frame, vehicles and occluded merged, v = clamp(p_vehicle + p_occluded, 0, 1), kept
 ///    where v ≥ [`EvalConfig::occupancy_threshold`]; plus [`EvalConfig::vru_gain`]·p for
@@ -211,49 +260,27 @@ pub fn stage2_occupancy(
     }
     let t_last = sample.history_ego.planes.saturating_sub(1);
     let ego = sample.history_ego.plane_u8(t_last);
-    let present = classes_present(current, n);
     let free = |cell: usize| ego.get(cell).is_none_or(|&e| e == 0);
-    let at = |c: usize, t: usize, cell: usize| (c * N_PRED_FRAMES + t) * n + cell;
-    // Warping only lowers a value, so cells the thresholds drop anyway need no warp.
-    let wanted = |c: usize, t: usize, cell: usize| {
-        free(cell)
-            && match c {
-                0 => {
-                    (pred[at(0, t, cell)] + pred[at(3, t, cell)]).min(1.0)
-                        >= cfg.occupancy_threshold
-                }
-                _ => {
-                    present[c]
-                        && (cfg.vru_gain * pred[at(c, t, cell)]).min(1.0) >= cfg.occupancy_floor
-                }
-            }
-    };
-    let warped;
-    let p = match flow {
-        Some(f) if cfg.flow_warp => {
-            warped = warp_where(sample, current, pred, f, |pl, cell| {
-                wanted(pl / N_PRED_FRAMES, pl % N_PRED_FRAMES, cell)
-            });
-            &warped[..]
-        }
-        _ => pred,
+    let (h, w) = (sample.history.height, sample.history.width);
+    // Grids of another shape are left unwarped (stage 2 refuses them anyway).
+    let flow = flow.filter(|f| {
+        cfg.flow_warp && h * w == n && f.len() == 2 * N_PRED_FRAMES * n && current.len() == 3 * n
+    });
+    let inp = CellInputs {
+        pred,
+        flow,
+        current,
+        present: classes_present(current, n),
+        height: h,
+        width: w,
     };
     current_frame(current, n, &mut out);
     for t in 0..N_PRED_FRAMES {
         let dst = &mut out[(t + 1) * n..(t + 2) * n];
         for (cell, o) in dst.iter_mut().enumerate() {
-            if !free(cell) {
-                continue;
+            if free(cell) {
+                *o = predicted_cell(&inp, cfg, t, cell);
             }
-            let v = (p[at(0, t, cell)] + p[at(3, t, cell)]).clamp(0.0, 1.0);
-            let mut x = if v >= cfg.occupancy_threshold { v } else { 0.0 };
-            for c in 1..3 {
-                if present[c] {
-                    x += cfg.vru_gain * p[at(c, t, cell)];
-                }
-            }
-            let x = if x.is_nan() { x } else { x.clamp(0.0, 1.0) };
-            *o = if x < cfg.occupancy_floor { 0 } else { to_u8(x) };
         }
     }
     out
@@ -287,6 +314,12 @@ pub fn build_refine_batch(
             out.height, out.width
         )));
     }
+    // The flow, read back where the network left it on the device (network occupancy only).
+    let flow = match cfg.occupancy_source {
+        OccupancySource::Network => out.host_flow()?,
+        OccupancySource::Oracle => std::borrow::Cow::Borrowed(&[][..]),
+    };
+    let fl = out.flow_len();
     // Per-sample grids (the flow warp is most of the work) in parallel, then in batch order.
     let prepared: Vec<_> = samples
         .par_iter()
@@ -296,7 +329,8 @@ pub fn build_refine_batch(
                 let current = current_occupancy(s);
                 let occupancy = match cfg.occupancy_source {
                     OccupancySource::Network => {
-                        stage2_occupancy(s, out.occupancy_of(b), out.flow_of(b), &current, cfg)
+                        let f = flow.get(b * fl..(b + 1) * fl);
+                        stage2_occupancy(s, out.occupancy_of(b), f, &current, cfg)
                     }
                     OccupancySource::Oracle => oracle_occupancy(s, &current),
                 };
@@ -318,4 +352,36 @@ pub fn build_refine_batch(
         }
     }
     Ok(Stage2Batch { batch, scenes, skips })
+}
+
+/// Stage 2 of one evaluated batch: what was refined and what was skipped.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stage2Run {
+    /// The samples refined, in batch order (`refined.plans[i]` belongs to `scenes[i]`).
+    pub scenes: Vec<Stage2Scene>,
+    /// Samples left out: (index in the evaluated batch, reason).
+    pub skips: Vec<(usize, &'static str)>,
+    /// The refined plans; `None` when no sample had a problem.
+    pub refined: Option<crate::refine::RefinedBatch>,
+    /// Whether the occupancy was made on the device from the network's buffers
+    /// ([`super::stage2_device`]) rather than on the host.
+    pub on_device: bool,
+}
+
+/// Builds and refines stage 2 of `samples`: on the device from the network's buffers where
+/// [`super::stage2_device::DeviceStage2::build`] says that path applies, else on the host
+/// ([`build_refine_batch`], then [`crate::refine::Refiner::refine`]).
+pub fn run_stage2(
+    samples: &[Sample],
+    out: &Stage1Output,
+    cfg: &EvalConfig,
+    refiner: &crate::refine::Refiner<'_>,
+) -> Result<Stage2Run, EvalError> {
+    if let Some(d) = super::stage2_device::DeviceStage2::build(samples, out, cfg, refiner)? {
+        let refined = d.refine(refiner)?;
+        return Ok(Stage2Run { scenes: d.scenes, skips: d.skips, refined, on_device: true });
+    }
+    let Stage2Batch { batch, scenes, skips } = build_refine_batch(samples, out, cfg)?;
+    let refined = if batch.is_empty() { None } else { Some(refiner.refine(&batch)?) };
+    Ok(Stage2Run { scenes, skips, refined, on_device: false })
 }

@@ -4,6 +4,9 @@
 //!
 //! Every storage binding is `read_write`: burn packs tensors into shared buffers, and wgpu
 //! refuses a buffer bound read-only and read-write in one dispatch.
+//!
+//! Every byte written from the host ([`upload`], [`uniform`], [`Reusable::write`]) and read
+//! back ([`submit_and_read`]) is counted on the context's [`super::TransferCounter`].
 
 use wgpu::util::DeviceExt;
 
@@ -80,7 +83,7 @@ const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
     .union(wgpu::BufferUsages::COPY_DST);
 
 /// A storage buffer initialised with `data` (at least 16 bytes, so empty inputs still bind).
-pub fn upload<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, data: &[T]) -> wgpu::Buffer {
+pub fn upload<T: bytemuck::Pod>(ctx: &GpuContext, label: &str, data: &[T]) -> wgpu::Buffer {
     let bytes: &[u8] = bytemuck::cast_slice(data);
     let mut padded;
     let contents = if bytes.len() < 16 || !bytes.len().is_multiple_of(4) {
@@ -90,7 +93,8 @@ pub fn upload<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, data: &[T]) 
     } else {
         bytes
     };
-    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+    ctx.transfers.to_device(contents.len() as u64);
+    ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
         contents,
         usage: STORAGE,
@@ -98,8 +102,9 @@ pub fn upload<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, data: &[T]) 
 }
 
 /// A uniform buffer holding `value`.
-pub fn uniform<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, value: &T) -> wgpu::Buffer {
-    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+pub fn uniform<T: bytemuck::Pod>(ctx: &GpuContext, label: &str, value: &T) -> wgpu::Buffer {
+    ctx.transfers.to_device(std::mem::size_of::<T>() as u64);
+    ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
         contents: bytemuck::bytes_of(value),
         usage: wgpu::BufferUsages::UNIFORM,
@@ -161,6 +166,7 @@ impl Reusable {
     ) -> &wgpu::Buffer {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let buf = self.get(&ctx.device, label, bytes.len() as u64);
+        ctx.transfers.to_device(bytes.len().next_multiple_of(4) as u64);
         if bytes.len().is_multiple_of(4) {
             ctx.queue.write_buffer(buf, 0, bytes);
         } else {
@@ -194,6 +200,7 @@ pub fn submit_and_read(
         offset += n.next_multiple_of(4);
     }
     ctx.queue.submit([encoder.finish()]);
+    ctx.transfers.from_device(total);
     let slice = staging.slice(..);
     let (tx, rx) = std::sync::mpsc::channel();
     slice.map_async(wgpu::MapMode::Read, move |r| {

@@ -11,7 +11,7 @@
 
 use std::num::NonZeroU64;
 
-use burn::backend::wgpu::{WgpuResource, WgpuSetup};
+use burn::backend::wgpu::{CubeTensor, WgpuResource, WgpuSetup};
 use burn::tensor::{Device, Tensor};
 
 use super::context::GpuContext;
@@ -31,6 +31,9 @@ pub enum BurnInteropError {
     /// cubecl could not resolve the tensor's storage.
     #[error("cannot resolve the tensor's wgpu buffer: {0}")]
     Resource(String),
+    /// Waiting for burn's pending work failed.
+    #[error("burn's device did not finish its work: {0}")]
+    Sync(String),
 }
 
 /// A burn device running on the same `wgpu::Device` and queue as `ctx`. Call once per
@@ -50,8 +53,22 @@ pub fn burn_device(ctx: &GpuContext) -> Result<Device, BurnInteropError> {
 /// binds it is in flight: it holds cubecl's handle, so the pool cannot reuse the memory.
 pub struct TensorBuffer {
     resource: cubecl_runtime::storage::ManagedResource<WgpuResource>,
+    /// The (dense) tensor whose storage `resource` is: a copy where the original was strided.
+    _tensor: CubeTensor,
     /// Bytes of the tensor's elements (the resource may be larger).
     bytes: u64,
+}
+
+/// The cubecl tensor behind a burn-wgpu tensor (with `gpu-fast`, fusion's pending work is
+/// flushed to get it).
+fn cube_tensor<const D: usize>(tensor: &Tensor<D>) -> Result<CubeTensor, BurnInteropError> {
+    let prim = tensor
+        .clone()
+        .try_into_primitive::<burn::backend::Wgpu>()
+        .map_err(|e| BurnInteropError::NotWgpu(format!("{e:?}")))?;
+    #[cfg(feature = "gpu-fast")]
+    let prim = prim.client.clone().resolve_tensor_float::<burn::backend::wgpu::CubeBackend>(prim);
+    Ok(prim)
 }
 
 impl TensorBuffer {
@@ -75,19 +92,25 @@ impl TensorBuffer {
     }
 }
 
-/// The wgpu buffer behind a contiguous f32 tensor on burn's wgpu backend.
-///
-/// The tensor must be contiguous (freshly computed tensors are; call `.contiguous()`-like ops
-/// such as `+ 0.0` after transposes) so that its elements are one dense range.
+/// The wgpu buffer behind an f32 tensor on burn's wgpu backend, its elements as one dense
+/// row-major range. A strided tensor (a `narrow`, a permutation) is first copied into a dense
+/// one on the device (`into_contiguous`, no host transfer), which the returned buffer keeps
+/// alive.
 pub fn tensor_buffer<const D: usize>(tensor: &Tensor<D>) -> Result<TensorBuffer, BurnInteropError> {
     let elements = tensor.shape().num_elements() as u64;
-    let prim = tensor
-        .clone()
-        .try_into_primitive::<burn::backend::Wgpu>()
-        .map_err(|e| BurnInteropError::NotWgpu(format!("{e:?}")))?;
+    let mut prim = cube_tensor(tensor)?;
+    if prim.dtype != burn::tensor::DType::F32 {
+        return Err(BurnInteropError::NotWgpu(format!("{:?} tensor, expected f32", prim.dtype)));
+    }
+    if !(prim.is_contiguous() && prim.is_contiguous_buffer()) {
+        prim = burn_cubecl::kernel::into_contiguous(prim);
+    }
     let resource = prim
         .client
         .get_resource::<Server>(prim.handle.clone())
         .map_err(|e| BurnInteropError::Resource(format!("{e:?}")))?;
-    Ok(TensorBuffer { resource, bytes: elements * 4 })
+    Ok(TensorBuffer { resource, _tensor: prim, bytes: elements * 4 })
 }
+
+/// Whether burn's kernel fusion and autotuning are compiled in (the `gpu-fast` feature).
+pub const FUSION_AND_AUTOTUNE: bool = cfg!(feature = "gpu-fast");

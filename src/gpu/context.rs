@@ -11,6 +11,9 @@
 //! feed our kernels without a copy through the CPU.
 
 use std::fmt;
+use std::sync::Arc;
+
+use super::transfers::TransferCounter;
 
 /// How to pick an adapter. `Default` reads nothing from the environment; use
 /// [`GpuOptions::from_env`] for the documented overrides.
@@ -142,6 +145,8 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     /// What the adapter reports about itself.
     pub info: wgpu::AdapterInfo,
+    /// Bytes moved between host and device through this context (shared by its clones).
+    pub transfers: Arc<TransferCounter>,
 }
 
 /// Rank of an adapter type: lower is better. Software adapters come last.
@@ -220,7 +225,7 @@ impl GpuContext {
         }))
         .map_err(|source| GpuError::RequestDevice { adapter: info.name.clone(), source })?;
         log::info!("gpu: using {}", AdapterSummary::of(&info));
-        Ok(Self { instance, adapter, device, queue, info })
+        Ok(Self { instance, adapter, device, queue, info, transfers: Arc::default() })
     }
 
     /// The software adapter for tests, or `None` (with a note on stderr) where there is none.

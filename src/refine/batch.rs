@@ -15,7 +15,7 @@ use crate::gpu::GpuContext;
 use crate::refine::cpu;
 use crate::refine::cpu::frenet_gather::{GatherScratch, frenet_gather_with};
 use crate::refine::cpu::gauss_newton::ConstBand;
-use crate::refine::gpu::{GpuInputs, RefineKernels};
+use crate::refine::gpu::{DeviceOccupancy, GpuInputs, OccupancyInput, RefineKernels};
 use crate::refine::layout::{GnProblem, GnSummary};
 use crate::refine::problem::ProblemView;
 use crate::refine::{N_BLOCKS, N_VARS, ReferenceLine, RefineError, RefinerConfig, Termination};
@@ -123,9 +123,10 @@ pub struct RefineTimings {
     pub finish_s: f64,
     /// Whole call.
     pub total_s: f64,
-    /// GPU time of (frenet_gather, occupancy_cost, gauss_newton) from timestamp queries, when
-    /// the device has `TIMESTAMP_QUERY`.
-    pub gpu_kernel_s: Option<[f64; 3]>,
+    /// GPU time of each kernel ([`crate::refine::gpu::KERNEL_NAMES`] order: frenet_gather,
+    /// occupancy_cost, gauss_newton, reference_line, stage2_occupancy) from timestamp queries,
+    /// when the device has `TIMESTAMP_QUERY`.
+    pub gpu_kernel_s: Option<[f64; 5]>,
 }
 
 /// Result of [`Refiner::refine`].
@@ -276,13 +277,39 @@ impl<'g> Refiner<'g> {
         self.gpu.as_mut().map(|(_, k)| k)
     }
 
+    /// The GPU context, when the refiner has one.
+    pub fn gpu(&self) -> Option<&'g GpuContext> {
+        self.gpu.as_ref().map(|(ctx, _)| *ctx)
+    }
+
     /// Refines every problem of `batch`.
     pub fn refine(&self, batch: &RefineBatch) -> Result<RefinedBatch, RefineError> {
         batch.check_shapes()?;
         match &self.gpu {
-            Some((ctx, kernels)) => self.refine_gpu(ctx, kernels, batch),
+            Some((ctx, kernels)) => {
+                self.refine_gpu(ctx, kernels, &batch.problems, OccupancyInput::Host(&batch.occupancy))
+            }
             None => Ok(self.refine_cpu(batch)),
         }
+    }
+
+    /// Refines `problems` against occupancy that `stage2_occupancy` makes on the device from
+    /// the network's buffers (`occupancy.problems[b]` belongs to `problems[b]`): nothing of the
+    /// occupancy crosses the bus. Needs a refiner with a GPU ([`RefineError::NoGpu`]).
+    pub fn refine_on_device(
+        &self,
+        problems: &[RefineProblem],
+        occupancy: &DeviceOccupancy<'_>,
+    ) -> Result<RefinedBatch, RefineError> {
+        if occupancy.problems.len() != problems.len() {
+            return Err(RefineError::Shape {
+                what: "stage-2 problems",
+                expected: problems.len(),
+                got: occupancy.problems.len(),
+            });
+        }
+        let Some((ctx, kernels)) = &self.gpu else { return Err(RefineError::NoGpu) };
+        self.refine_gpu(ctx, kernels, problems, OccupancyInput::Device(occupancy))
     }
 
     fn refine_cpu(&self, batch: &RefineBatch) -> RefinedBatch {
@@ -350,16 +377,18 @@ impl<'g> Refiner<'g> {
         &self,
         ctx: &GpuContext,
         kernels: &RefineKernels,
-        batch: &RefineBatch,
+        problems_in: &[RefineProblem],
+        occupancy: OccupancyInput<'_>,
     ) -> Result<RefinedBatch, RefineError> {
         let t0 = Instant::now();
         let cfg = &self.config;
         let s_n = cfg.n_stations as usize;
-        let prepared: Vec<Prepared> = batch.problems.par_iter().map(|p| prepare(cfg, p)).collect();
-        let mut geometry = vec![[0.0f32, 0.0, 1.0, 0.0]; prepared.len() * s_n];
-        for (g, prep) in geometry.chunks_mut(s_n).zip(&prepared) {
+        let prepared: Vec<Prepared> = problems_in.par_iter().map(|p| prepare(cfg, p)).collect();
+        // A rejected problem's placeholder samples (all zero) give the geometry (0, 0, 1, 0).
+        let mut points = vec![[0.0f32; 2]; prepared.len() * (s_n + 2)];
+        for (g, prep) in points.chunks_mut(s_n + 2).zip(&prepared) {
             if let Some(line) = &prep.line {
-                for (dst, src) in g.iter_mut().zip(line.geometry()) {
+                for (dst, src) in g.iter_mut().zip(line.samples()) {
                     *dst = src;
                 }
             }
@@ -369,8 +398,8 @@ impl<'g> Refiner<'g> {
         let x_init: Vec<f32> = prepared.iter().flat_map(|p| p.x_init).collect();
         let t1 = Instant::now();
         let inputs = GpuInputs {
-            geometry: &geometry,
-            occupancy: &batch.occupancy,
+            points: &points,
+            occupancy,
             problems: &problems,
             targets: &targets,
             x_init: &x_init,
@@ -379,7 +408,7 @@ impl<'g> Refiner<'g> {
         let t2 = Instant::now();
         let plans: Vec<RefinedPlan> = prepared
             .par_iter()
-            .zip(&batch.problems)
+            .zip(problems_in)
             .enumerate()
             .map(|(b, (prep, p))| {
                 finish(cfg, prep, p, &out.x[b * N_VARS..(b + 1) * N_VARS], &out.summary[b])

@@ -11,7 +11,7 @@ use std::time::Instant;
 use crate::gpu::GpuContext;
 use crate::refine::batch::{Prepared, RefineTimings, prepare};
 use crate::refine::cpu;
-use crate::refine::gpu::GpuInputs;
+use crate::refine::gpu::{GpuInputs, OccupancyInput};
 use crate::refine::layout::GnProblem;
 use crate::refine::{RefineBatch, RefineError, RefineProblem, Refiner, RefinerConfig, Termination};
 use crate::rng::SplitMix64;
@@ -182,6 +182,9 @@ pub struct KernelInputs {
     pub batch: RefineBatch,
     /// `[B][S]` station geometry (x, y, t_x, t_y); rejected problems get a placeholder.
     pub geometry: Vec<[f32; 4]>,
+    /// `[B][S+2]` reference-line samples, what the GPU path uploads (zeros for a rejected
+    /// problem, whose geometry follows as the placeholder).
+    pub points: Vec<[f32; 2]>,
     /// `[B]`.
     pub problems: Vec<GnProblem>,
     /// `[B][50]` (ŝ, d̂).
@@ -203,9 +206,13 @@ impl KernelInputs {
         let s_n = cfg.n_stations as usize;
         let prepared: Vec<Prepared> = batch.problems.iter().map(|p| prepare(cfg, p)).collect();
         let mut geometry = vec![[0.0f32, 0.0, 1.0, 0.0]; n * s_n];
-        for (g, p) in geometry.chunks_mut(s_n).zip(&prepared) {
+        let mut points = vec![[0.0f32; 2]; n * (s_n + 2)];
+        for ((g, pts), p) in geometry.chunks_mut(s_n).zip(points.chunks_mut(s_n + 2)).zip(&prepared) {
             if let Some(line) = &p.line {
                 for (dst, src) in g.iter_mut().zip(line.geometry()) {
+                    *dst = src;
+                }
+                for (dst, src) in pts.iter_mut().zip(line.samples()) {
                     *dst = src;
                 }
             }
@@ -223,6 +230,7 @@ impl KernelInputs {
             problems,
             batch,
             geometry,
+            points,
             mass,
             pq,
             next,
@@ -232,8 +240,8 @@ impl KernelInputs {
     /// The inputs of the GPU pipeline.
     pub fn gpu(&self) -> GpuInputs<'_> {
         GpuInputs {
-            geometry: &self.geometry,
-            occupancy: &self.batch.occupancy,
+            points: &self.points,
+            occupancy: OccupancyInput::Host(&self.batch.occupancy),
             problems: &self.problems,
             targets: &self.targets,
             x_init: &self.x_init,

@@ -24,8 +24,22 @@ pub struct ReferenceLine {
     pub ds: f32,
     /// Station positions r_i (ego frame, metres).
     pub points: Vec<[f32; 2]>,
-    /// Unit tangents t_i.
+    /// Unit tangents t_i: [`station_tangent`] of the neighbouring stations.
     pub tangents: Vec<[f32; 2]>,
+    /// The samples one station before the first and one after the last: the neighbours the
+    /// end tangents are computed from (the GPU path uploads the points with these and
+    /// computes the tangents on the device, `shaders/reference_line.wgsl`).
+    pub ends: [[f32; 2]; 2],
+}
+
+/// The unit tangent at a station from its two neighbouring samples, `(next − prev) / |…|`, or
+/// (1, 0) where they coincide. Mirrored in `shaders/reference_line.wgsl` (same f32 operations
+/// in the same order).
+#[inline]
+pub fn station_tangent(prev: [f32; 2], next: [f32; 2]) -> [f32; 2] {
+    let v = sub(next, prev);
+    let n = dot(v, v).sqrt();
+    if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] }
 }
 
 /// Half-window of the local search of [`ReferenceLine::project_plan`] around where a plan
@@ -113,15 +127,10 @@ impl ReferenceLine {
         let samples: Vec<[f32; 2]> =
             (0..n_stations + 2).map(|j| at(s_origin + (j as f64 - 1.0) * step)).collect();
         let points: Vec<[f32; 2]> = samples[1..=n_stations].to_vec();
-        let tangents: Vec<[f32; 2]> = samples
-            .windows(3)
-            .map(|w| {
-                let v = sub(w[2], w[0]);
-                let n = dot(v, v).sqrt();
-                if n > 0.0 { [v[0] / n, v[1] / n] } else { [1.0, 0.0] }
-            })
-            .collect();
-        Ok(Self { ds, points, tangents })
+        let tangents: Vec<[f32; 2]> =
+            samples.windows(3).map(|w| station_tangent(w[0], w[2])).collect();
+        let ends = [samples[0], samples[n_stations + 1]];
+        Ok(Self { ds, points, tangents, ends })
     }
 
     /// Signed curvature κ at station `i` (1/m, left turn positive), from the heading change
@@ -148,6 +157,12 @@ impl ReferenceLine {
     /// Never true (a reference line has at least two stations); for clippy's `len` rule.
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
+    }
+
+    /// The S + 2 samples the line is made of: [`Self::ends`]`[0]`, the stations, `ends[1]`
+    /// (what the GPU path uploads; the tangents follow from them).
+    pub fn samples(&self) -> impl Iterator<Item = [f32; 2]> + '_ {
+        std::iter::once(self.ends[0]).chain(self.points.iter().copied()).chain([self.ends[1]])
     }
 
     /// Per station (x, y, t_x, t_y): the layout of the `frenet_gather` geometry buffer.

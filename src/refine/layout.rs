@@ -137,5 +137,67 @@ pub struct GnSummary {
 }
 const _: () = assert!(core::mem::size_of::<GnSummary>() == 64);
 
+/// Parameters of `stage2_occupancy` (a uniform): the published post-processing of the
+/// network's outputs into the refiner's u8 grid (`eval::stage2::stage2_occupancy` is the CPU
+/// twin; the thresholds are [`crate::eval::EvalConfig`]'s). Keep in sync with
+/// `struct Stage2Params` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct Stage2Params {
+    /// Problems in this dispatch.
+    pub n_problems: u32,
+    /// Index of the dispatch's first problem in the [`Stage2Problem`] array; the output is
+    /// indexed by the local problem.
+    pub problem_offset: u32,
+    /// Grid side H = W (128).
+    pub grid_size: u32,
+    /// Channels C of the network's visual input `[B][C][H][W]`.
+    pub n_channels: u32,
+    /// Channel of the current step's vehicle plane in the visual input (pedestrian and
+    /// cyclist follow): `3·(T − 1)`.
+    pub current_channel: u32,
+    /// 1: flow-warp the prediction (the model has a flow head and the config asks for it).
+    pub flow_warp: u32,
+    /// 0: the per-problem class-presence flags; 1: the grid (set by the host kernel).
+    pub phase: u32,
+    /// Padding to 16 bytes.
+    pub _pad0: u32,
+    /// Vehicle + occluded kept where at least this.
+    pub threshold: f32,
+    /// Pedestrian and cyclist gain where the class is present now.
+    pub vru_gain: f32,
+    /// Values below this (after gain and clamp) dropped.
+    pub floor: f32,
+    /// Padding to 16 bytes.
+    pub _pad1: f32,
+}
+const _: () = assert!(core::mem::size_of::<Stage2Params>() == 48);
+
+/// One refine problem's view of the network batch for `stage2_occupancy`. Keep in sync with
+/// `struct Stage2Problem` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Pod, Zeroable)]
+pub struct Stage2Problem {
+    /// Index of the problem's sample in the network batch (skipped samples have none).
+    pub sample: u32,
+    /// First row of the bounding box of the SDC's own cells at the current step.
+    pub ego_row0: u32,
+    /// First column of that box.
+    pub ego_col0: u32,
+    /// Rows of the box (0: no SDC cells).
+    pub ego_rows: u32,
+    /// Columns of the box.
+    pub ego_cols: u32,
+    /// Index of the box's first word in the ego-bits array: bit `r·cols + c` (row-major in
+    /// the box, 32 per word, least significant first) is set where the SDC is.
+    pub ego_bits: u32,
+    /// Written by the kernel's phase 0: bit c set where class c (vehicle, pedestrian,
+    /// cyclist) is present now.
+    pub present: u32,
+    /// Padding to 16 bytes.
+    pub _pad: u32,
+}
+const _: () = assert!(core::mem::size_of::<Stage2Problem>() == 32);
+
 /// Workgroup size of every refiner kernel; mirrors `const WG_SIZE` in `shaders/common.wgsl`.
 pub const WG_SIZE: u32 = 64;

@@ -178,6 +178,19 @@ pub enum RefineError {
         /// The limit.
         limit: u32,
     },
+    /// A binding would exceed the device's `max_storage_buffer_binding_size`.
+    #[error("refiner gpu: {what} needs a {bytes}-byte binding, the device allows {limit}")]
+    BindingTooLarge {
+        /// Which buffer.
+        what: &'static str,
+        /// Bytes asked for.
+        bytes: u64,
+        /// The limit.
+        limit: u64,
+    },
+    /// Device-resident occupancy was given to a refiner without a GPU.
+    #[error("refiner: occupancy on the device needs a refiner with a GPU")]
+    NoGpu,
     /// The GPU path failed (validation error, lost device, failed readback).
     #[error("refiner on the gpu")]
     Gpu(#[from] crate::gpu::GpuRunError),

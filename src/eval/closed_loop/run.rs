@@ -46,22 +46,24 @@ pub struct SceneRollouts<'a> {
     pub stage2_fallbacks: u64,
 }
 
-/// The part of `out` for samples `range`.
-fn slice_output(out: &Stage1Output, range: Range<usize>) -> Stage1Output {
+/// The part of `out` for samples `range` (the flow read back if it stayed on the device).
+fn slice_output(out: &Stage1Output, range: Range<usize>) -> Result<Stage1Output, EvalError> {
     let (k, occ, fl) = (out.modes, out.occupancy_len(), out.flow_len());
-    Stage1Output {
+    let flow = out.host_flow()?;
+    Ok(Stage1Output {
         modes: k,
         height: out.height,
         width: out.width,
         occupancy: out.occupancy[range.start * occ..range.end * occ].to_vec(),
         plans: out.plans[range.start * k..range.end * k].to_vec(),
         scores: out.scores[range.start * k..range.end * k].to_vec(),
-        flow: if out.flow.is_empty() {
+        flow: if flow.is_empty() {
             Vec::new()
         } else {
-            out.flow[range.start * fl..range.end * fl].to_vec()
+            flow[range.start * fl..range.end * fl].to_vec()
         },
-    }
+        device: None,
+    })
 }
 
 /// An ego-frame plan of `r`'s current step as scene-local points, vertex 0 the ego.
@@ -198,7 +200,7 @@ pub fn simulate_batch<'a>(
             let t2 = Instant::now();
             let mut refined: Vec<Option<Plan>> = vec![None; n_opgp];
             if n_opgp > 0 {
-                let sub = slice_output(&out, 0..n_opgp);
+                let sub = slice_output(&out, 0..n_opgp)?;
                 let stage2 = build_refine_batch(&samples[..n_opgp], &sub, eval_cfg)?;
                 if !stage2.batch.is_empty() {
                     let r = refiner.refine(&stage2.batch)?;

@@ -46,7 +46,7 @@ impl FrenetGatherKernel {
                 limit: MAX_WORKGROUPS_PER_DIM,
             });
         };
-        let ub = uniform(&ctx.device, "opgp.frenet_gather.params", params);
+        let ub = uniform(ctx, "opgp.frenet_gather.params", params);
         let bg = bind_group(
             &ctx.device,
             ShaderId::FrenetGather.label(),

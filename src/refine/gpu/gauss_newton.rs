@@ -62,7 +62,7 @@ impl GaussNewtonKernel {
             .iter()
             .map(|&phase| {
                 let ub = uniform(
-                    &ctx.device,
+                    ctx,
                     "opgp.gauss_newton.params",
                     &GnParams { phase, ..*params },
                 );

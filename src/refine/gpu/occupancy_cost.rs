@@ -41,7 +41,7 @@ impl OccupancyCostKernel {
             groups: n.div_ceil(u64::from(WG_SIZE)),
             limit: MAX_WORKGROUPS_PER_DIM,
         })?;
-        let ub = uniform(&ctx.device, "opgp.occupancy_cost.params", params);
+        let ub = uniform(ctx, "opgp.occupancy_cost.params", params);
         let bg = bind_group(
             &ctx.device,
             ShaderId::OccupancyCost.label(),

@@ -1,4 +1,5 @@
-//! WGSL sources of the refiner kernels, each assembled as `common.wgsl` + the kernel's file
+//! WGSL sources of the refiner kernels (and of `stage2_occupancy`, which feeds them from the
+//! network's buffers), each assembled as `common.wgsl` + the kernel's file
 //! (one entry point `main` per kernel). The same strings are parsed and validated by naga in
 //! `tests/gpu/gpu_refine.rs`, so a shader error fails on CPU-only CI too.
 
@@ -11,6 +12,10 @@ pub enum ShaderId {
     OccupancyCost,
     /// `shaders/gauss_newton.wgsl`.
     GaussNewton,
+    /// `shaders/reference_line.wgsl`.
+    ReferenceLine,
+    /// `shaders/stage2_occupancy.wgsl`.
+    Stage2Occupancy,
 }
 
 /// Shared structs and helpers (`shaders/common.wgsl`).
@@ -31,10 +36,26 @@ pub const GAUSS_NEWTON: &str = concat!(
     include_str!("../../../shaders/gauss_newton.wgsl")
 );
 
+/// `common.wgsl` + `reference_line.wgsl`.
+pub const REFERENCE_LINE: &str = concat!(
+    include_str!("../../../shaders/common.wgsl"),
+    include_str!("../../../shaders/reference_line.wgsl")
+);
+/// `common.wgsl` + `stage2_occupancy.wgsl`.
+pub const STAGE2_OCCUPANCY: &str = concat!(
+    include_str!("../../../shaders/common.wgsl"),
+    include_str!("../../../shaders/stage2_occupancy.wgsl")
+);
+
 impl ShaderId {
     /// Every kernel.
-    pub const ALL: [ShaderId; 3] =
-        [ShaderId::FrenetGather, ShaderId::OccupancyCost, ShaderId::GaussNewton];
+    pub const ALL: [ShaderId; 5] = [
+        ShaderId::FrenetGather,
+        ShaderId::OccupancyCost,
+        ShaderId::GaussNewton,
+        ShaderId::ReferenceLine,
+        ShaderId::Stage2Occupancy,
+    ];
 
     /// The assembled WGSL source.
     pub fn source(self) -> &'static str {
@@ -42,6 +63,8 @@ impl ShaderId {
             ShaderId::FrenetGather => FRENET_GATHER,
             ShaderId::OccupancyCost => OCCUPANCY_COST,
             ShaderId::GaussNewton => GAUSS_NEWTON,
+            ShaderId::ReferenceLine => REFERENCE_LINE,
+            ShaderId::Stage2Occupancy => STAGE2_OCCUPANCY,
         }
     }
 
@@ -51,6 +74,8 @@ impl ShaderId {
             ShaderId::FrenetGather => "opgp.frenet_gather",
             ShaderId::OccupancyCost => "opgp.occupancy_cost",
             ShaderId::GaussNewton => "opgp.gauss_newton",
+            ShaderId::ReferenceLine => "opgp.reference_line",
+            ShaderId::Stage2Occupancy => "opgp.stage2_occupancy",
         }
     }
 
