@@ -20,6 +20,7 @@ use crate::gpu::TransferCounter;
 use crate::model::batching::host_input;
 use crate::model::input::HostInput;
 use crate::model::{Opgp, OpgpConfig};
+use crate::shapes::N_CURRENT_CLASSES;
 use crate::train::{TrainError, load_run};
 
 /// The bundled tiny model (a run folder, relative to the project root).
@@ -116,15 +117,19 @@ impl Stage1 for NetworkStage1 {
             host(&name, out.scores, counter)?,
         )?
         .with_flow(flow);
+        // The visual input starts with the history's class planes, step by step (SDC
+        // removed): the current step's three are stage 2's current occupancy.
+        let current_channel = N_CURRENT_CLASSES * self.config.input.history_steps.saturating_sub(1);
         Ok(match &self.transfers {
-            Some(t) => host_out.with_device(DeviceStage1::new(
-                occupancy,
-                out.flow,
-                input.visual,
-                self.device.clone(),
-                t.clone(),
-            )),
-            None => host_out,
+            Some(t) if current_channel + N_CURRENT_CLASSES <= input.visual.dims()[1] => host_out
+                .with_device(DeviceStage1::new(
+                    occupancy,
+                    out.flow,
+                    input.visual.narrow(1, current_channel, N_CURRENT_CLASSES),
+                    self.device.clone(),
+                    t.clone(),
+                )),
+            _ => host_out,
         })
     }
 }

@@ -224,8 +224,11 @@ pub fn predicted_cell(inp: &CellInputs<'_>, cfg: &EvalConfig, t: usize, cell: us
     for c in 1..3 {
         if inp.present[c] {
             let raw = inp.pred[at(c)];
-            let pc =
-                if (cfg.vru_gain * raw).min(1.0) >= cfg.occupancy_floor { warped(c, raw) } else { raw };
+            let pc = if (cfg.vru_gain * raw).min(1.0) >= cfg.occupancy_floor {
+                warped(c, raw)
+            } else {
+                raw
+            };
             x += cfg.vru_gain * pc;
         }
     }

@@ -7,8 +7,8 @@
 //! crosses the bus for stage 2.
 //!
 //! [`DeviceStage1`] is what the network leaves on the device for this ([`super::Stage1Output::device`]):
-//! the sigmoid probabilities, the flow and the visual input (whose current-step planes are
-//! stage 2's frame 0 and the origin of the first warp). [`DeviceStage2::build`] decides
+//! the sigmoid probabilities, the flow and the current step's three class planes of the
+//! network's visual input (stage 2's frame 0 and the origin of the first warp). [`DeviceStage2::build`] decides
 //! whether the device path applies to a batch (a refiner with a GPU, the network's outputs on
 //! it, network occupancy, the 128 grid, bindings within the device's limits) and otherwise
 //! returns `None`, so the caller takes the host path ([`super::stage2::build_refine_batch`],
@@ -27,8 +27,8 @@ use super::stage2::{Stage2Scene, refine_problem};
 use super::{EvalConfig, EvalError};
 use crate::features::Sample;
 use crate::gpu::TransferCounter;
-use crate::gpu::burn_interop::{BurnInteropError, tensor_buffer};
 use crate::gpu::buffers::max_binding;
+use crate::gpu::burn_interop::{BurnInteropError, tensor_buffer};
 use crate::refine::gpu::DeviceOccupancy;
 use crate::refine::layout::{Stage2Params, Stage2Problem};
 use crate::refine::{RefineProblem, RefinedBatch, Refiner};
@@ -46,8 +46,9 @@ struct DeviceTensors {
     occupancy: Tensor<5>,
     /// `[B, 2, 5, H, W]` backward flow, when the model has a flow head.
     flow: Option<Tensor<5>>,
-    /// `[B, C, H, W]` the network's visual input.
-    visual: Tensor<4>,
+    /// `[B, 3, H, W]` the current observed occupancy: the current step's vehicle,
+    /// pedestrian and cyclist planes of the network's visual input (SDC removed).
+    current: Tensor<4>,
     /// The burn device they live on.
     device: Device,
     /// Where reads back to the host are counted.
@@ -59,7 +60,7 @@ impl fmt::Debug for DeviceStage1 {
         f.debug_struct("DeviceStage1")
             .field("occupancy", &self.inner.occupancy.shape())
             .field("flow", &self.inner.flow.as_ref().map(Tensor::shape))
-            .field("visual", &self.inner.visual.shape())
+            .field("current", &self.inner.current.shape())
             .finish()
     }
 }
@@ -73,16 +74,17 @@ impl PartialEq for DeviceStage1 {
 
 impl DeviceStage1 {
     /// Wraps stage 1's device tensors: `occupancy` `[B, 4, 5, H, W]` probabilities, `flow`
-    /// `[B, 2, 5, H, W]`, `visual` `[B, C, H, W]`, all on `device` (burn-wgpu); host reads of
+    /// `[B, 2, 5, H, W]`, `current` `[B, 3, H, W]` (the current step's class planes of the
+    /// network's visual input, `eval::stage1::current_occupancy` of each sample), all on `device` (burn-wgpu); host reads of
     /// them are counted on `transfers`.
     pub fn new(
         occupancy: Tensor<5>,
         flow: Option<Tensor<5>>,
-        visual: Tensor<4>,
+        current: Tensor<4>,
         device: Device,
         transfers: Arc<TransferCounter>,
     ) -> Self {
-        Self { inner: Arc::new(DeviceTensors { occupancy, flow, visual, device, transfers }) }
+        Self { inner: Arc::new(DeviceTensors { occupancy, flow, current, device, transfers }) }
     }
 
     /// Whether the model predicted flow.
@@ -172,25 +174,20 @@ impl DeviceStage2 {
                     && s.history_ego.plane_len() == GRID_PIXELS
             });
         let t = &tensors.inner;
-        let visual = t.visual.dims();
+        let current = t.current.dims();
         let occ = t.occupancy.dims();
-        let shapes_ok = visual[0] == samples.len()
-            && visual[2] * visual[3] == GRID_PIXELS
-            && visual[1] >= hist.planes
+        let shapes_ok = current == [samples.len(), N_CURRENT_CLASSES, out.height, out.width]
             && occ == [samples.len(), N_CLASSES, N_PRED_FRAMES, out.height, out.width];
         let limit = max_binding(ctx);
         let fits = |elements: usize| (elements as u64) * 4 <= limit;
         let sizes_ok = fits(t.occupancy.shape().num_elements())
-            && fits(t.visual.shape().num_elements())
+            && fits(t.current.shape().num_elements())
             && t.flow.as_ref().is_none_or(|f| fits(f.shape().num_elements()));
         if !(layout_ok && shapes_ok && sizes_ok) {
             return Ok(None);
         }
-        let built: Vec<_> = samples
-            .par_iter()
-            .enumerate()
-            .map(|(b, s)| refine_problem(s, out, b, cfg))
-            .collect();
+        let built: Vec<_> =
+            samples.par_iter().enumerate().map(|(b, s)| refine_problem(s, out, b, cfg)).collect();
         let mut me = Self {
             scenes: Vec::new(),
             skips: Vec::new(),
@@ -199,8 +196,8 @@ impl DeviceStage2 {
             ego_bits: Vec::new(),
             params: Stage2Params {
                 grid_size: GRID_SIZE,
-                n_channels: visual[1] as u32,
-                current_channel: (hist.planes - N_CURRENT_CLASSES) as u32,
+                n_channels: N_CURRENT_CLASSES as u32,
+                current_channel: 0,
                 flow_warp: u32::from(cfg.flow_warp && t.flow.is_some()),
                 threshold: cfg.occupancy_threshold,
                 vru_gain: cfg.vru_gain,
@@ -239,15 +236,34 @@ impl DeviceStage2 {
         if self.problems.is_empty() {
             return Ok(None);
         }
+        self.on_device(|d| Ok(refiner.refine_on_device(&self.problems, d)?)).map(Some)
+    }
+
+    /// The u8 occupancy grids `[n][6][H][W]` the device path refines against, one per
+    /// [`Self::scenes`] entry, read back: for comparing with the CPU twin
+    /// ([`super::stage2::stage2_occupancy`]).
+    pub fn grids(&self, refiner: &Refiner<'_>) -> Result<Vec<u8>, EvalError> {
+        if self.problems.is_empty() {
+            return Ok(Vec::new());
+        }
+        self.on_device(|d| Ok(refiner.stage2_grids(d)?))
+    }
+
+    /// Binds the network's buffers in place and hands them to `f`.
+    fn on_device<T>(
+        &self,
+        f: impl FnOnce(&DeviceOccupancy<'_>) -> Result<T, EvalError>,
+    ) -> Result<T, EvalError> {
         let t = &self.tensors.inner;
         let occupancy = tensor_buffer(&t.occupancy)?;
-        let visual = tensor_buffer(&t.visual)?;
+        // A view of the visual input: made dense on the device here.
+        let current = tensor_buffer(&t.current)?;
         // The flow is a view of the head's output: made dense on the device here.
         let flow = match &t.flow {
             Some(f) if self.params.flow_warp == 1 => Some(tensor_buffer(f)?),
             _ => None,
         };
-        // burn's pending work (the forward pass, that copy) lands on the shared queue first.
+        // burn's pending work (the forward pass, those copies) lands on the shared queue first.
         t.device.sync().map_err(|e| BurnInteropError::Sync(format!("{e:?}")))?;
         let device = DeviceOccupancy {
             params: self.params,
@@ -255,8 +271,8 @@ impl DeviceStage2 {
             ego_bits: &self.ego_bits,
             occupancy: occupancy.binding(),
             flow: flow.as_ref().map(|f| f.binding()),
-            visual: visual.binding(),
+            visual: current.binding(),
         };
-        Ok(Some(refiner.refine_on_device(&self.problems, &device)?))
+        f(&device)
     }
 }

@@ -286,9 +286,12 @@ impl<'g> Refiner<'g> {
     pub fn refine(&self, batch: &RefineBatch) -> Result<RefinedBatch, RefineError> {
         batch.check_shapes()?;
         match &self.gpu {
-            Some((ctx, kernels)) => {
-                self.refine_gpu(ctx, kernels, &batch.problems, OccupancyInput::Host(&batch.occupancy))
-            }
+            Some((ctx, kernels)) => self.refine_gpu(
+                ctx,
+                kernels,
+                &batch.problems,
+                OccupancyInput::Host(&batch.occupancy),
+            ),
             None => Ok(self.refine_cpu(batch)),
         }
     }
@@ -310,6 +313,13 @@ impl<'g> Refiner<'g> {
         }
         let Some((ctx, kernels)) = &self.gpu else { return Err(RefineError::NoGpu) };
         self.refine_gpu(ctx, kernels, problems, OccupancyInput::Device(occupancy))
+    }
+
+    /// The u8 grids `[n][6][128][128]` that [`Self::refine_on_device`] refines against, read
+    /// back (tests compare them with `eval::stage2::stage2_occupancy`). Needs a GPU.
+    pub fn stage2_grids(&self, occupancy: &DeviceOccupancy<'_>) -> Result<Vec<u8>, RefineError> {
+        let Some((ctx, kernels)) = &self.gpu else { return Err(RefineError::NoGpu) };
+        kernels.stage2_grids(ctx, occupancy)
     }
 
     fn refine_cpu(&self, batch: &RefineBatch) -> RefinedBatch {

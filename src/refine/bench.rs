@@ -207,7 +207,8 @@ impl KernelInputs {
         let prepared: Vec<Prepared> = batch.problems.iter().map(|p| prepare(cfg, p)).collect();
         let mut geometry = vec![[0.0f32, 0.0, 1.0, 0.0]; n * s_n];
         let mut points = vec![[0.0f32; 2]; n * (s_n + 2)];
-        for ((g, pts), p) in geometry.chunks_mut(s_n).zip(points.chunks_mut(s_n + 2)).zip(&prepared) {
+        for ((g, pts), p) in geometry.chunks_mut(s_n).zip(points.chunks_mut(s_n + 2)).zip(&prepared)
+        {
             if let Some(line) = &p.line {
                 for (dst, src) in g.iter_mut().zip(line.geometry()) {
                     *dst = src;

@@ -15,7 +15,7 @@ static SHARED: LazyLock<Option<(GpuContext, Device)>> = LazyLock::new(|| {
     Some((ctx, device))
 });
 
-fn shared(test: &str) -> Option<&'static (GpuContext, Device)> {
+pub(crate) fn shared(test: &str) -> Option<&'static (GpuContext, Device)> {
     let s = SHARED.as_ref();
     if s.is_none() {
         eprintln!("{test}: skipped (no software adapter)");

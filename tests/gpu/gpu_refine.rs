@@ -24,7 +24,9 @@ use opgp::gpu::GpuContext;
 use opgp::refine::bench::{KernelInputs, synthetic_batch};
 use opgp::refine::gpu::shaders::ShaderId;
 use opgp::refine::gpu::{GpuOutputs, RefineKernels};
-use opgp::refine::layout::{FrenetParams, GnParams, GnProblem, GnSummary};
+use opgp::refine::layout::{
+    FrenetParams, GnParams, GnProblem, GnSummary, Stage2Params, Stage2Problem,
+};
 use opgp::refine::{N_VARS, RefineBatch, RefineError, Refiner, RefinerConfig, Termination, cpu};
 use opgp::shapes::N_FRAMES;
 
@@ -62,6 +64,8 @@ fn shaders_validate_and_layout_sizes_match_naga() {
         ("GnParams", std::mem::size_of::<GnParams>()),
         ("GnProblem", std::mem::size_of::<GnProblem>()),
         ("GnSummary", std::mem::size_of::<GnSummary>()),
+        ("Stage2Params", std::mem::size_of::<Stage2Params>()),
+        ("Stage2Problem", std::mem::size_of::<Stage2Problem>()),
     ];
     for id in ShaderId::ALL {
         let module = wgpu::naga::front::wgsl::parse_str(id.source())

@@ -7,3 +7,4 @@ mod common;
 
 mod gpu;
 mod gpu_refine;
+mod gpu_stage2;

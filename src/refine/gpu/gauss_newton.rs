@@ -61,11 +61,7 @@ impl GaussNewtonKernel {
         let groups: Vec<wgpu::BindGroup> = [0u32, 1, 2]
             .iter()
             .map(|&phase| {
-                let ub = uniform(
-                    ctx,
-                    "opgp.gauss_newton.params",
-                    &GnParams { phase, ..*params },
-                );
+                let ub = uniform(ctx, "opgp.gauss_newton.params", &GnParams { phase, ..*params });
                 let mut resources = vec![ub.as_entire_binding()];
                 resources.extend(buffers.iter().map(|b| b.as_entire_binding()));
                 bind_group(&ctx.device, ShaderId::GaussNewton.label(), &self.layout, &resources)

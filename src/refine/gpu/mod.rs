@@ -33,7 +33,7 @@ pub use stage2_occupancy::{Stage2Bindings, Stage2OccupancyKernel};
 
 use crate::gpu::GpuContext;
 use crate::gpu::buffers::{
-    MAX_WORKGROUPS_PER_DIM, Reusable, max_binding, submit_and_read, validated,
+    MAX_WORKGROUPS_PER_DIM, Reusable, max_binding, output, submit_and_read, upload, validated,
 };
 use crate::refine::cpu::gauss_newton::ConstBand;
 use crate::refine::layout::{GnProblem, GnSummary, Stage2Params, Stage2Problem, WG_SIZE};
@@ -328,7 +328,8 @@ impl RefineKernels {
                     &bytes[start * REFINE_OCCUPANCY_LEN..end * REFINE_OCCUPANCY_LEN],
                 ),
                 OccupancyInput::Device(d) => {
-                    device_part = DeviceOccupancy { problems: &d.problems[start..end], ..d.clone() };
+                    device_part =
+                        DeviceOccupancy { problems: &d.problems[start..end], ..d.clone() };
                     OccupancyInput::Device(&device_part)
                 }
             };
@@ -360,6 +361,74 @@ impl RefineKernels {
         Ok(out)
     }
 
+    /// Records `stage2_occupancy` for problems `range` of `d` into `grid` (`[range][6][H][W]`
+    /// u8); `uploaded` holds `d`'s problems, its ego bits and a stand-in for a missing flow.
+    #[allow(clippy::too_many_arguments, reason = "one dispatch's buffers, named")]
+    fn encode_stage2(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        d: &DeviceOccupancy<'_>,
+        [problems, ego_bits, no_flow]: [&wgpu::Buffer; 3],
+        range: std::ops::Range<usize>,
+        grid: &wgpu::Buffer,
+        timestamps: Option<wgpu::ComputePassTimestampWrites<'_>>,
+    ) -> Result<(), RefineError> {
+        let params = Stage2Params {
+            n_problems: range.len() as u32,
+            problem_offset: range.start as u32,
+            ..d.params
+        };
+        let bindings = Stage2Bindings {
+            problems: problems.as_entire_buffer_binding(),
+            ego_bits: ego_bits.as_entire_buffer_binding(),
+            occupancy: d.occupancy.clone(),
+            flow: d.flow.clone().unwrap_or_else(|| no_flow.as_entire_buffer_binding()),
+            visual: d.visual.clone(),
+            grid: wgpu::BufferBinding {
+                buffer: grid,
+                offset: 0,
+                size: std::num::NonZeroU64::new((range.len() * REFINE_OCCUPANCY_LEN) as u64),
+            },
+        };
+        self.stage2.encode(ctx, enc, &params, &bindings, timestamps)
+    }
+
+    /// `stage2_occupancy` alone on every problem of `d`, its u8 grids `[n][6][H][W]` read
+    /// back (one submission and readback per chunk). What [`Self::run`] feeds the gather
+    /// kernel with on the device path; tests compare it with the CPU twin
+    /// (`eval::stage2::stage2_occupancy`).
+    pub fn stage2_grids(
+        &self,
+        ctx: &GpuContext,
+        d: &DeviceOccupancy<'_>,
+    ) -> Result<Vec<u8>, RefineError> {
+        check_device_bindings(ctx, d)?;
+        let n = d.problems.len();
+        let chunk = self.chunk(ctx);
+        validated(ctx, "stage2_occupancy", || {
+            let problems = upload(ctx, "opgp.stage2_problems", d.problems);
+            let ego_bits = upload(ctx, "opgp.ego_bits", d.ego_bits);
+            let no_flow = output(&ctx.device, "opgp.no_flow", 16);
+            let mut out = Vec::with_capacity(n * REFINE_OCCUPANCY_LEN);
+            let mut lo = 0;
+            while lo < n {
+                let hi = (lo + chunk).min(n);
+                let bytes = ((hi - lo) * REFINE_OCCUPANCY_LEN) as u64;
+                let grid = output(&ctx.device, "opgp.occupancy", bytes);
+                let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("opgp.stage2_grids"),
+                });
+                let uploaded = [&problems, &ego_bits, &no_flow];
+                self.encode_stage2(ctx, &mut enc, d, uploaded, lo..hi, &grid, None)?;
+                let read = submit_and_read(ctx, enc, &[(&grid, bytes)])?;
+                out.extend_from_slice(&read[0]);
+                lo = hi;
+            }
+            Ok(out)
+        })
+    }
+
     fn run_one(
         &self,
         ctx: &GpuContext,
@@ -385,7 +454,10 @@ impl RefineKernels {
             OccupancyInput::Host(all) => ChunkSource::Host(all),
             OccupancyInput::Device(d) => ChunkSource::Device {
                 d,
-                problems: bufs.stage2_problems.write(ctx, "opgp.stage2_problems", d.problems).clone(),
+                problems: bufs
+                    .stage2_problems
+                    .write(ctx, "opgp.stage2_problems", d.problems)
+                    .clone(),
                 ego_bits: bufs.ego_bits.write(ctx, "opgp.ego_bits", d.ego_bits).clone(),
                 no_flow: bufs.dummy.get(dev, "opgp.no_flow", 16).clone(),
             },
@@ -417,25 +489,9 @@ impl RefineKernels {
                 }
                 ChunkSource::Device { d, problems: s2_problems, ego_bits, no_flow } => {
                     let grid = bufs.occupancy[c].get(dev, "opgp.occupancy", n_bytes).clone();
-                    let params = Stage2Params {
-                        n_problems: (hi - lo) as u32,
-                        problem_offset: lo as u32,
-                        ..d.params
-                    };
-                    let bindings = Stage2Bindings {
-                        problems: s2_problems.as_entire_buffer_binding(),
-                        ego_bits: ego_bits.as_entire_buffer_binding(),
-                        occupancy: d.occupancy.clone(),
-                        flow: d.flow.clone().unwrap_or_else(|| no_flow.as_entire_buffer_binding()),
-                        visual: d.visual.clone(),
-                        grid: wgpu::BufferBinding {
-                            buffer: &grid,
-                            offset: 0,
-                            size: std::num::NonZeroU64::new(n_bytes),
-                        },
-                    };
+                    let uploaded = [s2_problems, ego_bits, no_flow];
                     let t = ts.as_mut().map(|t| t.next(4));
-                    self.stage2.encode(ctx, &mut enc, &params, &bindings, t)?;
+                    self.encode_stage2(ctx, &mut enc, d, uploaded, lo..hi, &grid, t)?;
                     grid
                 }
             };

@@ -83,20 +83,26 @@ impl Stage2OccupancyKernel {
         let groups: Vec<wgpu::BindGroup> = [0u32, 1]
             .iter()
             .map(|&phase| {
-                let ub = uniform(ctx, "opgp.stage2_occupancy.params", &Stage2Params {
-                    phase,
-                    ..*params
-                });
+                let ub = uniform(
+                    ctx,
+                    "opgp.stage2_occupancy.params",
+                    &Stage2Params { phase, ..*params },
+                );
                 let b = bindings.clone();
-                bind_group(&ctx.device, ShaderId::Stage2Occupancy.label(), &self.layout, &[
-                    ub.as_entire_binding(),
-                    wgpu::BindingResource::Buffer(b.problems),
-                    wgpu::BindingResource::Buffer(b.ego_bits),
-                    wgpu::BindingResource::Buffer(b.occupancy),
-                    wgpu::BindingResource::Buffer(b.flow),
-                    wgpu::BindingResource::Buffer(b.visual),
-                    wgpu::BindingResource::Buffer(b.grid),
-                ])
+                bind_group(
+                    &ctx.device,
+                    ShaderId::Stage2Occupancy.label(),
+                    &self.layout,
+                    &[
+                        ub.as_entire_binding(),
+                        wgpu::BindingResource::Buffer(b.problems),
+                        wgpu::BindingResource::Buffer(b.ego_bits),
+                        wgpu::BindingResource::Buffer(b.occupancy),
+                        wgpu::BindingResource::Buffer(b.flow),
+                        wgpu::BindingResource::Buffer(b.visual),
+                        wgpu::BindingResource::Buffer(b.grid),
+                    ],
+                )
             })
             .collect();
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
