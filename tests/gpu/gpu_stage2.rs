@@ -14,19 +14,21 @@
 //! `gpu_refine` tolerances (0.1 m per step, equal terminations).
 
 use burn::tensor::{Device, Tensor, TensorData};
+use opgp::eval::run::{Transfers, merge_partials};
 use opgp::eval::stage2::{Stage2Batch, build_refine_batch, run_stage2};
 use opgp::eval::stage2_device::{DeviceStage1, DeviceStage2};
 use opgp::eval::{
-    BUNDLED_MODEL, ConstantVelocity, EvalConfig, NetworkStage1, Stage1, Stage1Output,
-    predict_checked,
+    BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1,
+    Partial, ShardSpec, Stage1, Stage1Output, evaluate, predict_checked,
 };
 use opgp::features::{FeatureConfig, Sample, build_sample};
 use opgp::gpu::GpuContext;
 use opgp::model::batching::host_input;
 use opgp::model::config::InputConfig;
-use opgp::refine::{RefinedBatch, Refiner, RefinerConfig};
+use opgp::refine::layout::{GnProblem, Stage2Problem};
+use opgp::refine::{N_VARS, RefinedBatch, Refiner, RefinerConfig};
 use opgp::rng::SplitMix64;
-use opgp::shapes::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES, REFINE_OCCUPANCY_LEN};
+use opgp::shapes::{GRID_PIXELS, N_CLASSES, N_PRED_FRAMES, N_STEPS, REFINE_OCCUPANCY_LEN};
 use opgp::womd::tfrecord::{ReaderOptions, read_scenarios};
 
 use crate::gpu::shared;
@@ -231,4 +233,110 @@ fn bundled_network_stage2_on_the_device_equals_the_host_path() {
     assert!(out.device.is_some(), "the network's outputs stay on the device");
     assert!(out.flow.is_empty(), "the flow is not read back for the device path");
     compare_paths("bundled network, B=9", ctx, samples, &out);
+    assert_stage2_transfers(ctx, samples, &out);
+}
+
+/// Stage 2's transfers of one device-path batch, counted on the context's counter: the
+/// readback is exactly the refined positions and summaries (plus the timestamps where the
+/// device has them), and what goes up is the problems' own numbers, no occupancy.
+fn assert_stage2_transfers(ctx: &GpuContext, samples: &[Sample], out: &Stage1Output) {
+    let cfg = EvalConfig::default();
+    let rcfg = RefinerConfig::default();
+    let refiner = Refiner::new(rcfg.clone(), Some(ctx)).expect("refiner");
+    let before = ctx.transfers.snapshot();
+    let run = run_stage2(samples, out, &cfg, &refiner).expect("run_stage2");
+    let moved = ctx.transfers.snapshot().since(before);
+    assert!(run.on_device);
+    let b = run.scenes.len() as u64;
+    // Timestamps: 4 passes per chunk (one chunk here) and Gauss-Newton, two u64 each.
+    let ts =
+        if ctx.device.features().contains(wgpu::Features::TIMESTAMP_QUERY) { 5 * 16 } else { 0 };
+    assert_eq!(moved.from_device, b * (4 * N_VARS as u64 + 64) + ts, "stage-2 readback");
+    // Up: per problem its GnProblem, S + 2 reference-line samples, 50 targets, the initial
+    // iterate and its Stage2Problem; per batch the constant band, the SDC boxes' bits and the
+    // uniforms (a few hundred bytes).
+    let per_problem = (std::mem::size_of::<GnProblem>()
+        + 8 * (rcfg.n_stations as usize + 2)
+        + 8 * N_STEPS
+        + 4 * N_VARS
+        + std::mem::size_of::<Stage2Problem>()) as u64;
+    let lower = b * per_problem;
+    assert!(
+        moved.to_device >= lower && moved.to_device <= lower + 16 * 1024,
+        "stage-2 upload {} B for {b} problems (problem data {lower} B)",
+        moved.to_device
+    );
+    assert!(moved.to_device < b * REFINE_OCCUPANCY_LEN as u64 / 8, "no occupancy goes up");
+    eprintln!(
+        "stage 2 on the device, {b} problems: {} B up, {} B down",
+        moved.to_device, moved.from_device
+    );
+}
+
+#[test]
+fn gpu_eval_counts_transfers_and_shards_carry_them_exactly() {
+    let Some((ctx, _)) = shared("gpu_eval_counts_transfers_and_shards_carry_them_exactly") else {
+        return;
+    };
+    let refiner = Refiner::new(RefinerConfig::default(), Some(ctx)).expect("refiner");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = EvalInput::TfRecord {
+        files: vec![
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("assets/data/val/synth-00000-of-00001.tfrecord"),
+        ],
+        features: FeatureConfig::opgp(),
+    };
+    // Constant velocity leaves nothing on the device: stage 2 takes the host path and
+    // uploads each problem's u8 occupancy.
+    let parts: Vec<Partial> = (0..3)
+        .map(|i| {
+            let o = EvalOptions {
+                shard: ShardSpec::new(i, 3).expect("shard"),
+                batch_items: 5,
+                out_dir: Some(dir.path().to_path_buf()),
+                ..EvalOptions::default()
+            };
+            let run = evaluate(&data, &ConstantVelocity, &refiner, &o).expect("shard run");
+            let on_disk = Partial::read(&run.path.expect("written")).expect("partial reads");
+            assert_eq!(on_disk.transfers, run.partial.transfers, "the partial file keeps them");
+            run.partial
+        })
+        .collect();
+    let mut sum = Transfers::default();
+    for p in &parts {
+        let t = p.transfers.expect("a GPU run counts transfers");
+        assert!(t.stage2_host_batches > 0 && t.stage2_device_batches == 0);
+        assert!(t.stage2.to_device >= p.accumulator.scenes * REFINE_OCCUPANCY_LEN as u64);
+        sum.merge(&t);
+    }
+    let (merged, _) = merge_partials(&parts).expect("merge");
+    assert_eq!(merged.transfers, Some(sum), "merged totals are the parts' sums");
+    let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
+        .with_transfers(merged.transfers.as_ref());
+    let g = report.gpu.as_ref().expect("gpu section");
+    let scenes = report.scenes as f64;
+    assert!(scenes > 0.0);
+    assert_eq!(g.stage2_bytes_to_device_per_scene, sum.stage2.to_device as f64 / scenes);
+    assert_eq!(g.stage2_bytes_from_device_per_scene, sum.stage2.from_device as f64 / scenes);
+    assert_eq!(
+        g.bytes_to_device_per_scene,
+        (sum.stage1.to_device + sum.stage2.to_device) as f64 / scenes
+    );
+    assert_eq!(
+        g.bytes_from_device_per_scene,
+        (sum.stage1.from_device + sum.stage2.from_device) as f64 / scenes
+    );
+    let json: serde_json::Value = serde_json::from_str(&report.to_json()).expect("json");
+    assert_eq!(
+        json["gpu"]["stage2_bytes_to_device_per_scene"].as_f64(),
+        Some(g.stage2_bytes_to_device_per_scene)
+    );
+    // A CPU run has no such section.
+    let cpu = Refiner::new(RefinerConfig::default(), None).expect("refiner");
+    let o = EvalOptions { batch_items: 8, ..EvalOptions::default() };
+    assert_eq!(
+        evaluate(&data, &ConstantVelocity, &cpu, &o).expect("cpu run").partial.transfers,
+        None
+    );
 }
