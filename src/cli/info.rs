@@ -1,7 +1,8 @@
-//! `opgp info`: adapters, the chosen one, its limits, and which backends would run.
+//! `opgp info`: adapters, the chosen one, its limits, whether burn's fusion and autotune are
+//! compiled in (the `gpu-fast` feature), and which backends would run.
 
 use opgp::compute::{Compute, DeviceChoice};
-use opgp::gpu::{GpuContext, GpuOptions, context};
+use opgp::gpu::{GpuContext, GpuOptions, burn_interop, context};
 
 /// Show the wgpu adapters, the one opgp would use, its limits, and the network backend.
 #[derive(clap::Args, Debug)]
@@ -55,6 +56,14 @@ pub fn run(args: InfoArgs) -> anyhow::Result<()> {
         }
         Err(e) => println!("chosen adapter: none ({e})"),
     }
+    println!(
+        "burn fusion + autotune: {}",
+        if burn_interop::FUSION_AND_AUTOTUNE {
+            "on (built with --features gpu-fast, for hardware GPUs)"
+        } else {
+            "off (the default, right for the software adapter; --features gpu-fast turns them on)"
+        }
+    );
     let compute = Compute::resolve(args.device)?;
     println!("--device {}: {}", args.device, compute.describe());
     Ok(())

@@ -75,6 +75,9 @@ fn info_reports_adapters_and_backend() {
         stdout.contains("adapters found:") && stdout.contains("--device auto: network: burn-"),
         "{stdout}"
     );
+    // Built without the `gpu-fast` feature (the default): no fusion, no autotune.
+    let want = if cfg!(feature = "gpu-fast") { "on" } else { "off" };
+    assert!(stdout.contains(&format!("burn fusion + autotune: {want}")), "{stdout}");
 }
 
 /// The bundled synthetic validation shard.
