@@ -80,6 +80,51 @@ fn info_reports_adapters_and_backend() {
     assert!(stdout.contains(&format!("burn fusion + autotune: {want}")), "{stdout}");
 }
 
+#[test]
+fn bench_forward_reports_one_json_object() {
+    let cfg = format!("{}/assets/configs/tiny.toml", env!("CARGO_MANIFEST_DIR"));
+    let (ok, stdout, stderr) = opgp(&[
+        "bench",
+        "forward",
+        "--config",
+        &cfg,
+        "--device",
+        "cpu",
+        "--batch",
+        "2",
+        "--warmup",
+        "0",
+        "--repeats",
+        "3",
+        "--json",
+    ]);
+    assert!(ok, "{stderr}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    assert_eq!(v["device"], "cpu");
+    assert_eq!(v["batch"], 2);
+    assert_eq!(v["grid"], 128);
+    let mut runs: Vec<f64> =
+        v["runs_s"].as_array().expect("runs").iter().filter_map(|x| x.as_f64()).collect();
+    assert_eq!(runs.len(), 3);
+    runs.sort_by(f64::total_cmp);
+    assert_eq!(v["seconds_per_batch"].as_f64(), Some(runs[1]), "the median pass");
+    assert_eq!(v["samples_per_s"].as_f64(), Some(2.0 / runs[1]));
+    let (ok, _, stderr) = opgp(&["bench", "forward", "--batch", "0", "--device", "cpu"]);
+    assert!(!ok && stderr.contains("--batch must be at least 1"), "{stderr}");
+}
+
+/// The device script parses and refuses unknown arguments (it runs for real only on a GPU
+/// machine; `--dry-run` exercises it on the software adapter, see docs/DEVELOPMENT.md).
+#[test]
+fn gpu_bench_script_parses() {
+    let script = format!("{}/scripts/gpu-bench.sh", env!("CARGO_MANIFEST_DIR"));
+    let syntax = Command::new("bash").args(["-n", &script]).output().expect("bash");
+    assert!(syntax.status.success(), "{}", String::from_utf8_lossy(&syntax.stderr));
+    let bad = Command::new("bash").args([&script, "--bogus"]).output().expect("bash");
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("usage:"));
+}
+
 /// The bundled synthetic validation shard.
 fn bundled_shard() -> String {
     format!("{}/assets/data/val/synth-00000-of-00001.tfrecord", env!("CARGO_MANIFEST_DIR"))
