@@ -153,7 +153,7 @@ impl Partial {
 /// Merges complete or partial shard results (any order): the accumulator equals one run over
 /// the union. Errors when parts disagree on settings or repeat a shard. Returns the merged
 /// partial (shard = 0/N, `complete` only when all N shards are present and complete) and the
-/// missing shard indices.
+/// missing shard indices. GPU transfers are summed when every part has them (else `None`).
 pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalError> {
     let first = parts.first().ok_or_else(|| EvalError::Merge("no partial results given".into()))?;
     let n = first.shard.count;
@@ -162,7 +162,6 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
     merged.accumulator = EvalAccumulator::new(&first.eval_config);
     merged.closed_loop = first.closed_loop.as_ref().map(|c| ClosedLoopPart::new(&c.config));
     merged.timings = Timings::default();
-    merged.transfers = None;
     merged.items_done = 0;
     let mut devices: Vec<String> = Vec::new();
     let mut complete = true;
@@ -187,15 +186,17 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
             m.merge(c);
         }
         merged.timings.merge(&p.timings);
-        if let Some(t) = &p.transfers {
-            merged.transfers.get_or_insert_with(Transfers::default).merge(t);
-        }
         merged.items_done += p.items_done;
         complete &= p.complete;
         if !devices.contains(&p.device) {
             devices.push(p.device.clone());
         }
     }
+    // Per-scene figures need every part's bytes: with a CPU part among them there are none.
+    merged.transfers = parts.iter().try_fold(Transfers::default(), |mut sum, p| {
+        sum.merge(p.transfers.as_ref()?);
+        Some(sum)
+    });
     devices.sort();
     merged.device = devices.join(" + ");
     let missing: Vec<usize> = (0..n).filter(|&i| !seen[i]).collect();

@@ -312,6 +312,10 @@ fn gpu_eval_counts_transfers_and_shards_carry_them_exactly() {
     }
     let (merged, _) = merge_partials(&parts).expect("merge");
     assert_eq!(merged.transfers, Some(sum), "merged totals are the parts' sums");
+    // With a part that has none (a CPU shard), per-scene figures cannot be made.
+    let mut mixed = parts.clone();
+    mixed[1].transfers = None;
+    assert_eq!(merge_partials(&mixed).expect("merge").0.transfers, None);
     let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
         .with_transfers(merged.transfers.as_ref());
     let g = report.gpu.as_ref().expect("gpu section");
