@@ -12,8 +12,9 @@
 #   --dry-run  tiny sizes (refine B = 64 / 130, the tiny config at B = 1 / 2, 10 scenes), to
 #              check the script end to end on the software adapter (lavapipe).
 # Environment:
-#   OPGP_BIN       a prebuilt opgp binary (otherwise `cargo build --release` here, with
-#                  `--features gpu-fast` unless --dry-run or OPGP_NO_FAST=1);
+#   OPGP_BIN       a prebuilt opgp binary, or one gzipped (`.gz`), for machines that cannot
+#                  build (no crates.io); otherwise `cargo build --release` here, with
+#                  `--features gpu-fast` unless --dry-run or OPGP_NO_FAST=1;
 #   OPGP_NO_FAST=1 build without burn's fusion + autotune;
 #   EVAL_BATCH     samples per batch of the eval step (default 64; 8 with --dry-run).
 set -euo pipefail
@@ -40,6 +41,12 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$WORK}"
 
 if [ -n "${OPGP_BIN:-}" ]; then
   OPGP="$OPGP_BIN"
+  # A gzipped binary (a stripped release binary is ~17 MB gzipped): unpacked into $WORK.
+  if [ "${OPGP_BIN%.gz}" != "$OPGP_BIN" ]; then
+    OPGP="$WORK/opgp"
+    gunzip -c "$OPGP_BIN" >"$OPGP"
+    chmod +x "$OPGP"
+  fi
 else
   FEATURES=()
   if [ "$DRY" = 0 ] && [ "${OPGP_NO_FAST:-0}" != 1 ]; then FEATURES=(--features gpu-fast); fi

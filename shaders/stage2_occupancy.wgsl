@@ -17,7 +17,7 @@
 @group(0) @binding(2) var<storage, read_write> ego_bits: array<u32>;
 @group(0) @binding(3) var<storage, read_write> occupancy: array<f32>;
 @group(0) @binding(4) var<storage, read_write> flow: array<f32>;
-@group(0) @binding(5) var<storage, read_write> visual: array<f32>;
+@group(0) @binding(5) var<storage, read_write> current: array<f32>;
 @group(0) @binding(6) var<storage, read_write> grid: array<u32>;
 
 const N_PRED: u32 = 5u;
@@ -25,10 +25,10 @@ const N_OUT_FRAMES: u32 = 6u;
 
 var<workgroup> present_bits: atomic<u32>;
 
-// Class c of the current frame at `cell`: the visual input's channel current_channel + c.
+// Class c of the current frame at `cell`: channel current_channel + c of the bound planes.
 fn current_at(sample: u32, c: u32, cell: u32) -> f32 {
     let n = params.grid_size * params.grid_size;
-    return visual[(sample * params.n_channels + params.current_channel + c) * n + cell];
+    return current[(sample * params.n_channels + params.current_channel + c) * n + cell];
 }
 
 // Whether the cell is outside the SDC's own box at the current step.

@@ -271,7 +271,7 @@ impl DeviceStage2 {
             ego_bits: &self.ego_bits,
             occupancy: occupancy.binding(),
             flow: flow.as_ref().map(|f| f.binding()),
-            visual: current.binding(),
+            current: current.binding(),
         };
         f(&device)
     }

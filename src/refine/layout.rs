@@ -151,10 +151,11 @@ pub struct Stage2Params {
     pub problem_offset: u32,
     /// Grid side H = W (128).
     pub grid_size: u32,
-    /// Channels C of the network's visual input `[B][C][H][W]`.
+    /// Channels C of the bound current-occupancy planes `[B][C][H][W]` (3 where
+    /// `eval::stage2_device` binds the current step's class planes alone).
     pub n_channels: u32,
-    /// Channel of the current step's vehicle plane in the visual input (pedestrian and
-    /// cyclist follow): `3·(T − 1)`.
+    /// Channel of the current step's vehicle plane in them (pedestrian and cyclist follow):
+    /// 0 for those three planes, `3·(T − 1)` for the whole visual input.
     pub current_channel: u32,
     /// 1: flow-warp the prediction (the model has a flow head and the config asks for it).
     pub flow_warp: u32,

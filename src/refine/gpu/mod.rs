@@ -60,8 +60,9 @@ pub struct DeviceOccupancy<'a> {
     pub occupancy: wgpu::BufferBinding<'a>,
     /// `[B_net][2][5][H][W]` flow; read only where `params.flow_warp` is 1.
     pub flow: Option<wgpu::BufferBinding<'a>>,
-    /// `[B_net][C][H][W]` visual input of the network.
-    pub visual: wgpu::BufferBinding<'a>,
+    /// `[B_net][C][H][W]` the current observed occupancy (the current step's class planes
+    /// of the network's visual input).
+    pub current: wgpu::BufferBinding<'a>,
 }
 
 /// Where the refiner's u8 occupancy `[B][6][128][128]` comes from.
@@ -236,7 +237,8 @@ fn binding_bytes(b: &wgpu::BufferBinding<'_>) -> u64 {
 /// Checks the network's buffers against the device's binding limit.
 fn check_device_bindings(ctx: &GpuContext, d: &DeviceOccupancy<'_>) -> Result<(), RefineError> {
     let limit = max_binding(ctx);
-    let mut all = vec![("occupancy probabilities", &d.occupancy), ("visual input", &d.visual)];
+    let mut all =
+        vec![("occupancy probabilities", &d.occupancy), ("current occupancy", &d.current)];
     if let Some(f) = &d.flow {
         all.push(("flow", f));
     }
@@ -384,7 +386,7 @@ impl RefineKernels {
             ego_bits: ego_bits.as_entire_buffer_binding(),
             occupancy: d.occupancy.clone(),
             flow: d.flow.clone().unwrap_or_else(|| no_flow.as_entire_buffer_binding()),
-            visual: d.visual.clone(),
+            current: d.current.clone(),
             grid: wgpu::BufferBinding {
                 buffer: grid,
                 offset: 0,

@@ -9,7 +9,8 @@
 //! 0 uniform [`Stage2Params`]; 1 problems `[n]` [`Stage2Problem`] (indexed by
 //! `problem_offset + b`; phase 0 writes `present`); 2 ego bits; 3 occupancy probabilities
 //! `[B_net][4][5][H][W]` f32; 4 flow `[B_net][2][5][H][W]` f32 (any buffer when
-//! `flow_warp` is 0); 5 visual input `[B_net][C][H][W]` f32; 6 grid `[n][6][H][W]` u8 packed
+//! `flow_warp` is 0); 5 current observed occupancy `[B_net][C][H][W]` f32 (the current step's
+//! class planes of the network's visual input, from channel `current_channel`); 6 grid `[n][6][H][W]` u8 packed
 //! four per u32 (local problem index). Dispatch: phase 0 (n, 1, 1), phase 1
 //! (⌈6·H·W/4/64⌉, n, 1), in one compute pass.
 
@@ -37,8 +38,8 @@ pub struct Stage2Bindings<'a> {
     pub occupancy: wgpu::BufferBinding<'a>,
     /// The network's flow (or any buffer without warp).
     pub flow: wgpu::BufferBinding<'a>,
-    /// The network's visual input.
-    pub visual: wgpu::BufferBinding<'a>,
+    /// The current observed occupancy planes.
+    pub current: wgpu::BufferBinding<'a>,
     /// The output grid.
     pub grid: wgpu::BufferBinding<'a>,
 }
@@ -99,7 +100,7 @@ impl Stage2OccupancyKernel {
                         wgpu::BindingResource::Buffer(b.ego_bits),
                         wgpu::BindingResource::Buffer(b.occupancy),
                         wgpu::BindingResource::Buffer(b.flow),
-                        wgpu::BindingResource::Buffer(b.visual),
+                        wgpu::BindingResource::Buffer(b.current),
                         wgpu::BindingResource::Buffer(b.grid),
                     ],
                 )
