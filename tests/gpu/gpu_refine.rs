@@ -5,6 +5,8 @@
 //!
 //! Each kernel is compared on its own inputs: the GPU's tables of one stage feed the CPU twin
 //! of the next, so a difference is attributed to the kernel that made it. Tolerances (and why):
+//! - `reference_line`: positions equal (copied); tangents to 1e-6 (the GPU may fuse the
+//!   multiply-add of the squared length).
 //! - `frenet_gather`: column masses are integer sums over u8 pixels, so they are equal; a
 //!   sample point r_i + d_j·n_i within an ulp of a pixel border may round to the neighbouring
 //!   pixel when the GPU fuses the multiply-add, so up to 1e-4 of the masses (and at least 4)
@@ -23,7 +25,7 @@ use common_refine::{edge, edge_case_batch};
 use opgp::gpu::GpuContext;
 use opgp::refine::bench::{KernelInputs, synthetic_batch};
 use opgp::refine::gpu::shaders::ShaderId;
-use opgp::refine::gpu::{GpuOutputs, RefineKernels};
+use opgp::refine::gpu::{GpuOutputs, RefineKernels, Tables};
 use opgp::refine::layout::{
     FrenetParams, GnParams, GnProblem, GnSummary, Stage2Params, Stage2Problem,
 };
@@ -88,7 +90,8 @@ fn shaders_validate_and_layout_sizes_match_naga() {
     }
 }
 
-/// `frenet_gather_matches_cpu` and `occupancy_cost_matches_cpu` in one pass over the sizes.
+/// `reference_line_matches_cpu`, `frenet_gather_matches_cpu` and `occupancy_cost_matches_cpu`
+/// in one pass over the sizes.
 #[test]
 fn frenet_gather_and_occupancy_cost_match_cpu() {
     let Some((gpu, k)) = gpu_or_skip("frenet_gather_and_occupancy_cost_match_cpu") else {
@@ -99,7 +102,17 @@ fn frenet_gather_and_occupancy_cost_match_cpu() {
     for n in SIZES {
         let inp = inputs(synthetic_batch(n, 11 + n as u64));
         let out = run_gpu(k, gpu, &inp);
-        let (mass, pq, next) = out.tables.expect("tables");
+        let Tables { geometry, mass, pq, next } = out.tables.expect("tables");
+        // reference_line: positions copied, tangents as the host's station_tangent but for
+        // a fused multiply-add in the squared length (a few ulps).
+        assert_eq!(geometry.len(), inp.geometry.len());
+        for (i, (g, w)) in geometry.iter().zip(&inp.geometry).enumerate() {
+            assert_eq!([g[0], g[1]], [w[0], w[1]], "reference_line B={n}: station {i} position");
+            assert!(
+                (g[2] - w[2]).abs() <= 1e-6 && (g[3] - w[3]).abs() <= 1e-6,
+                "reference_line B={n}: station {i} tangent {g:?} vs {w:?}"
+            );
+        }
         // frenet_gather on the same inputs.
         let fp = cfg.frenet_params(n as u32, 0);
         let want = &inp.mass;
@@ -163,7 +176,7 @@ fn gauss_newton_matches_cpu() {
         // A host-rejected problem passes through with its reason.
         inp.problems[n / 2].status = Termination::NonFiniteInput.code();
         let out = run_gpu(k, gpu, &inp);
-        let (_, pq, next) = out.tables.as_ref().expect("tables");
+        let Tables { pq, next, .. } = out.tables.as_ref().expect("tables");
         let gp = cfg.gn_params(n as u32);
         let mut x = vec![0.0f32; n * N_VARS];
         let mut s = vec![GnSummary::default(); n];

@@ -90,8 +90,19 @@ pub struct GpuInputs<'a> {
     pub x_init: &'a [f32],
 }
 
-/// The intermediate tables of a run: column masses `[B][6][S]`, (P, Q) and N `[B][6][S+1]`.
-pub type Tables = (Vec<f32>, Vec<[f32; 2]>, Vec<u32>);
+/// The intermediate tables of a run, each kernel's output (tests compare them with the CPU
+/// twins).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Tables {
+    /// `[B][S]` station geometry (x, y, t_x, t_y) from `reference_line`.
+    pub geometry: Vec<[f32; 4]>,
+    /// `[B][6][S]` column masses from `frenet_gather`.
+    pub mass: Vec<f32>,
+    /// `[B][6][S+1]` (P, Q) from `occupancy_cost`.
+    pub pq: Vec<[f32; 2]>,
+    /// `[B][6][S+1]` N (next confident station) from `occupancy_cost`.
+    pub next: Vec<u32>,
+}
 
 /// Results of one batch.
 #[derive(Clone, Debug, Default)]
@@ -103,8 +114,7 @@ pub struct GpuOutputs {
     /// GPU time of each kernel ([`KERNEL_NAMES`] order) in seconds, summed over chunks, when
     /// the device has `TIMESTAMP_QUERY`.
     pub kernel_s: Option<[f64; 5]>,
-    /// The intermediate tables, when asked for (tests compare them with the CPU twins):
-    /// column masses `[B][6][S]`, (P, Q) and N `[B][6][S+1]`.
+    /// The intermediate tables, when asked for (tests compare them with the CPU twins).
     pub tables: Option<Tables>,
 }
 
@@ -314,7 +324,7 @@ impl RefineKernels {
             x: Vec::with_capacity(b * N_VARS),
             summary: Vec::with_capacity(b),
             kernel_s: None,
-            tables: tables.then(|| (Vec::new(), Vec::new(), Vec::new())),
+            tables: tables.then(Tables::default),
         };
         check_inputs(inputs, s_n)?;
         if let OccupancyInput::Device(d) = inputs.occupancy {
@@ -354,9 +364,10 @@ impl RefineKernels {
                 }
             }
             if let (Some(all), Some(t)) = (out.tables.as_mut(), r.tables) {
-                all.0.extend(t.0);
-                all.1.extend(t.1);
-                all.2.extend(t.2);
+                all.geometry.extend(t.geometry);
+                all.mass.extend(t.mass);
+                all.pq.extend(t.pq);
+                all.next.extend(t.next);
             }
             start = end;
         }
@@ -544,7 +555,12 @@ impl RefineKernels {
             sources.push((&t.resolve, (16 * t.kinds.len()) as u64));
         }
         if tables {
-            sources.extend([(&mass, mass_bytes), (&pq, table_len * 8), (&next, table_len * 4)]);
+            sources.extend([
+                (&geometry, (b * s_n * 16) as u64),
+                (&mass, mass_bytes),
+                (&pq, table_len * 8),
+                (&next, table_len * 4),
+            ]);
         }
         let bytes = submit_and_read(ctx, enc, &sources)?;
         let t0 = if ts.is_some() { 3 } else { 2 };
@@ -552,12 +568,11 @@ impl RefineKernels {
             x: bytemuck::pod_collect_to_vec(&bytes[0]),
             summary: bytemuck::pod_collect_to_vec(&bytes[1]),
             kernel_s: ts.as_ref().map(|t| t.seconds(ctx, &bytes[2])),
-            tables: tables.then(|| {
-                (
-                    bytemuck::pod_collect_to_vec(&bytes[t0]),
-                    bytemuck::pod_collect_to_vec(&bytes[t0 + 1]),
-                    bytemuck::pod_collect_to_vec(&bytes[t0 + 2]),
-                )
+            tables: tables.then(|| Tables {
+                geometry: bytemuck::pod_collect_to_vec(&bytes[t0]),
+                mass: bytemuck::pod_collect_to_vec(&bytes[t0 + 1]),
+                pq: bytemuck::pod_collect_to_vec(&bytes[t0 + 2]),
+                next: bytemuck::pod_collect_to_vec(&bytes[t0 + 3]),
             }),
         })
     }
