@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use opgp::cache::build_shard;
 use opgp::eval::accumulate::{ExactPlanning, FrameScore, OccupancyTable, scene_metrics};
 use opgp::eval::report::{OccupancyRow, PlanningRow};
-use opgp::eval::run::merge_partials;
+use opgp::eval::run::{Transfers, merge_partials};
 use opgp::eval::stage1::current_occupancy;
 use opgp::eval::stage2::{NO_ROUTE, build_refine_batch, flow_warped};
 use opgp::eval::{
@@ -16,6 +16,7 @@ use opgp::eval::{
     NetworkStage1, Partial, ShardSpec, Stage1, Stage1Output, evaluate, predict_checked,
 };
 use opgp::features::{BitPlanes, FeatureConfig, Sample, build_sample};
+use opgp::gpu::TransferBytes;
 use opgp::metrics::occupancy::{PrAuc, SoftIou};
 use opgp::metrics::planning::{Comfort, PlanningMetrics};
 use opgp::refine::{Refiner, RefinerConfig};
@@ -265,6 +266,56 @@ fn corrupt_record_and_scene_without_route_are_counted_skips() {
         build_refine_batch(std::slice::from_ref(&s), &out, &EvalConfig::default()).expect("batch");
     assert!(b.batch.is_empty() && b.scenes.is_empty());
     assert_eq!(b.skips, vec![(0, NO_ROUTE)]);
+}
+
+/// GPU transfer totals (set by hand here: no GPU in this binary) survive the partial file,
+/// add up under merge, vanish when a part has none, and become per-scene figures in the
+/// report's `gpu` section; a CPU run has no such section.
+#[test]
+fn transfers_survive_partial_files_and_merge_into_per_scene_figures() {
+    let r = refiner();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let bytes = |to_device, from_device| TransferBytes { to_device, from_device };
+    let mut parts = Vec::new();
+    for i in 0..2u64 {
+        let o = options(ShardSpec::new(i as usize, 2).expect("shard"), 8, None);
+        let mut p =
+            evaluate(&input(vec![bundled()]), &ConstantVelocity, &r, &o).expect("run").partial;
+        assert_eq!(p.transfers, None, "a CPU run counts no transfers");
+        assert!(!report_json(&p).contains("\"gpu\""), "and reports none");
+        p.transfers = Some(Transfers {
+            stage1: bytes(1_000_003 + i, 500_001),
+            stage2: bytes(9_000 + 7 * i, 480),
+            stage2_device_batches: 2,
+            stage2_host_batches: i,
+        });
+        let path = dir.path().join(format!("part-{i}.json"));
+        p.write(&path).expect("write");
+        let back = Partial::read(&path).expect("read");
+        assert_eq!(back.transfers, p.transfers, "the partial file keeps them exactly");
+        parts.push(back);
+    }
+    let (merged, _) = merge_partials(&parts).expect("merge");
+    let want = Transfers {
+        stage1: bytes(2_000_007, 1_000_002),
+        stage2: bytes(18_007, 960),
+        stage2_device_batches: 4,
+        stage2_host_batches: 1,
+    };
+    assert_eq!(merged.transfers, Some(want));
+    let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
+        .with_transfers(merged.transfers.as_ref());
+    assert_eq!(report.scenes, 24);
+    let v: serde_json::Value = serde_json::from_str(&report.to_json()).expect("json");
+    let g = &v["gpu"];
+    assert_eq!(g["bytes_to_device_per_scene"].as_f64(), Some(2_018_014.0 / 24.0));
+    assert_eq!(g["bytes_from_device_per_scene"].as_f64(), Some(1_000_962.0 / 24.0));
+    assert_eq!(g["stage2_bytes_to_device_per_scene"].as_f64(), Some(18_007.0 / 24.0));
+    assert_eq!(g["stage2_bytes_from_device_per_scene"].as_f64(), Some(40.0));
+    assert_eq!(g["totals"]["stage2_device_batches"].as_u64(), Some(4));
+    assert!(report.to_markdown().contains("GPU transfers per scene"));
+    parts[0].transfers = None;
+    assert_eq!(merge_partials(&parts).expect("merge").0.transfers, None, "a CPU part among them");
 }
 
 /// Constant velocity that fails on its `fail_on`-th batch (a crash mid-run).
