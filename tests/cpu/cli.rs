@@ -107,8 +107,13 @@ fn bench_forward_reports_one_json_object() {
         v["runs_s"].as_array().expect("runs").iter().filter_map(|x| x.as_f64()).collect();
     assert_eq!(runs.len(), 3);
     runs.sort_by(f64::total_cmp);
-    assert_eq!(v["seconds_per_batch"].as_f64(), Some(runs[1]), "the median pass");
-    assert_eq!(v["samples_per_s"].as_f64(), Some(2.0 / runs[1]));
+    // serde_json's default float parsing may be one ulp off what was printed.
+    let close = |key: &str, want: f64| {
+        let got = v[key].as_f64().expect("a number");
+        assert!((got - want).abs() <= 1e-12 * want.abs(), "{key}: {got} vs {want}");
+    };
+    close("seconds_per_batch", runs[1]); // the median pass
+    close("samples_per_s", 2.0 / runs[1]);
     let (ok, _, stderr) = opgp(&["bench", "forward", "--batch", "0", "--device", "cpu"]);
     assert!(!ok && stderr.contains("--batch must be at least 1"), "{stderr}");
 }

@@ -307,12 +307,19 @@ fn transfers_survive_partial_files_and_merge_into_per_scene_figures() {
         .with_transfers(merged.transfers.as_ref());
     assert_eq!(report.scenes, 24);
     let v: serde_json::Value = serde_json::from_str(&report.to_json()).expect("json");
-    let g = &v["gpu"];
-    assert_eq!(g["bytes_to_device_per_scene"].as_f64(), Some(2_018_014.0 / 24.0));
-    assert_eq!(g["bytes_from_device_per_scene"].as_f64(), Some(1_000_962.0 / 24.0));
-    assert_eq!(g["stage2_bytes_to_device_per_scene"].as_f64(), Some(18_007.0 / 24.0));
-    assert_eq!(g["stage2_bytes_from_device_per_scene"].as_f64(), Some(40.0));
-    assert_eq!(g["totals"]["stage2_device_batches"].as_u64(), Some(4));
+    for (key, want) in [
+        ("bytes_to_device_per_scene", 2_018_014.0 / 24.0),
+        ("bytes_from_device_per_scene", 1_000_962.0 / 24.0),
+        ("stage2_bytes_to_device_per_scene", 18_007.0 / 24.0),
+        ("stage2_bytes_from_device_per_scene", 40.0),
+    ] {
+        // serde_json's default float parsing may be one ulp off what was printed.
+        let got = v["gpu"][key].as_f64().unwrap_or_else(|| panic!("gpu.{key} missing"));
+        assert!((got - want).abs() <= 1e-12 * want, "gpu.{key}: {got} vs {want}");
+    }
+    let g = report.gpu.as_ref().expect("gpu section");
+    assert_eq!(g.stage2_bytes_to_device_per_scene, 18_007.0 / 24.0);
+    assert_eq!(v["gpu"]["totals"]["stage2_device_batches"].as_u64(), Some(4));
     assert!(report.to_markdown().contains("GPU transfers per scene"));
     parts[0].transfers = None;
     assert_eq!(merge_partials(&parts).expect("merge").0.transfers, None, "a CPU part among them");

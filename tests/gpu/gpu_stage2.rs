@@ -332,10 +332,8 @@ fn gpu_eval_counts_transfers_and_shards_carry_them_exactly() {
         (sum.stage1.from_device + sum.stage2.from_device) as f64 / scenes
     );
     let json: serde_json::Value = serde_json::from_str(&report.to_json()).expect("json");
-    assert_eq!(
-        json["gpu"]["stage2_bytes_to_device_per_scene"].as_f64(),
-        Some(g.stage2_bytes_to_device_per_scene)
-    );
+    let printed = json["gpu"]["stage2_bytes_to_device_per_scene"].as_f64().expect("in the JSON");
+    assert!((printed - g.stage2_bytes_to_device_per_scene).abs() <= 1e-9 * printed);
     // A CPU run has no such section.
     let cpu = Refiner::new(RefinerConfig::default(), None).expect("refiner");
     let o = EvalOptions { batch_items: 8, ..EvalOptions::default() };
