@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::closed_loop::ClosedLoopPart;
 use super::{EvalAccumulator, EvalConfig, EvalError, ShardSpec};
+use crate::gpu::TransferBytes;
 use crate::refine::RefinerConfig;
 
 /// Version of the partial-result file format.
@@ -42,6 +43,36 @@ impl Timings {
     }
 }
 
+/// Bytes moved between host and device on a GPU run, counted where buffers are written and
+/// read (`gpu::TransferCounter`), summed over the open-loop batches; merged parts add up.
+/// Per-batch constants (uniforms, the solver's constant bands) make the totals depend a little
+/// on how scenes are batched.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Transfers {
+    /// Stage 1: the network's inputs handed to burn and the outputs read back (the
+    /// probabilities for Table II, plans and scores; the flow only where the host path of
+    /// stage 2 needed it).
+    pub stage1: TransferBytes,
+    /// Stage 2: what the refiner wrote (problems, reference-line samples, targets, uniforms;
+    /// on the host path the u8 occupancy too) and read back (positions, summaries,
+    /// timestamps).
+    pub stage2: TransferBytes,
+    /// Batches whose stage-2 occupancy was made on the device from the network's buffers.
+    pub stage2_device_batches: u64,
+    /// Batches whose stage-2 occupancy was made on the host and uploaded.
+    pub stage2_host_batches: u64,
+}
+
+impl Transfers {
+    /// Adds another part's counts.
+    pub fn merge(&mut self, o: &Self) {
+        self.stage1.add(o.stage1);
+        self.stage2.add(o.stage2);
+        self.stage2_device_batches += o.stage2_device_batches;
+        self.stage2_host_batches += o.stage2_host_batches;
+    }
+}
+
 /// A shard's partial result, as written to `OUT/part-IIIII-of-NNNNN.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Partial {
@@ -69,6 +100,9 @@ pub struct Partial {
     pub refiner_config: RefinerConfig,
     /// Timings (not part of the report).
     pub timings: Timings,
+    /// Host ↔ device bytes (GPU runs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transfers: Option<Transfers>,
     /// The sums.
     pub accumulator: EvalAccumulator,
     /// The closed-loop section (`--closed-loop` runs only).
@@ -119,7 +153,7 @@ impl Partial {
 /// Merges complete or partial shard results (any order): the accumulator equals one run over
 /// the union. Errors when parts disagree on settings or repeat a shard. Returns the merged
 /// partial (shard = 0/N, `complete` only when all N shards are present and complete) and the
-/// missing shard indices.
+/// missing shard indices. GPU transfers are summed when every part has them (else `None`).
 pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalError> {
     let first = parts.first().ok_or_else(|| EvalError::Merge("no partial results given".into()))?;
     let n = first.shard.count;
@@ -158,6 +192,11 @@ pub fn merge_partials(parts: &[Partial]) -> Result<(Partial, Vec<usize>), EvalEr
             devices.push(p.device.clone());
         }
     }
+    // Per-scene figures need every part's bytes: with a CPU part among them there are none.
+    merged.transfers = parts.iter().try_fold(Transfers::default(), |mut sum, p| {
+        sum.merge(p.transfers.as_ref()?);
+        Some(sum)
+    });
     devices.sort();
     merged.device = devices.join(" + ");
     let missing: Vec<usize> = (0..n).filter(|&i| !seen[i]).collect();
