@@ -29,7 +29,7 @@ use std::sync::Arc;
 
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams};
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
@@ -347,6 +347,24 @@ fn read_back<const D: usize>(
         .map_err(|e| TrainError::Invalid(format!("reading {what}: {e:?}")))
 }
 
+/// The one readback of a training step: its loss terms (total, occupancy, flow, plan,
+/// score) and the global norm of its gradients ([`clip::squared_grad_norm`]) in one tensor.
+fn read_step(
+    model: &Opgp,
+    grads: &GradientsParams,
+    terms: Tensor<1>,
+) -> Result<([f32; 5], f64), TrainError> {
+    // Gradients live on the inner (non-autodiff) device; the terms are detached.
+    let terms = terms.without_autodiff();
+    let squared = clip::squared_grad_norm(model, grads)
+        .unwrap_or_else(|| Tensor::zeros([1], &terms.device()));
+    let v = read_back(Tensor::cat(vec![terms, squared], 0), "the loss terms and gradient norm")?;
+    if v.len() != 6 {
+        return Err(TrainError::Invalid(format!("{} step values read back, want 6", v.len())));
+    }
+    Ok((std::array::from_fn(|i| v[i]), f64::from(v[5]).sqrt()))
+}
+
 /// Sums behind the validation metrics, filled batch by batch.
 #[derive(Default)]
 struct Validation {
@@ -517,6 +535,21 @@ pub fn batch_gradients(
     devices: &[Device],
     step_seed: u64,
 ) -> Result<(GradientsParams, [f32; 5]), TrainError> {
+    let (grads, terms) = batch_gradients_on_device(model, cfg, batch, devices, step_seed)?;
+    let v = read_back(terms, "the loss terms")?;
+    Ok((grads, std::array::from_fn(|i| v.get(i).copied().unwrap_or(f32::NAN))))
+}
+
+/// [`batch_gradients`] with the loss terms (total, occupancy, flow, plan, score) left on the
+/// first device as one `[5]` tensor (detached, not read back), so that the training step
+/// reads them with the gradient norm in one transfer.
+pub fn batch_gradients_on_device(
+    model: &Opgp,
+    cfg: &OpgpConfig,
+    batch: &HostBatch,
+    devices: &[Device],
+    step_seed: u64,
+) -> Result<(GradientsParams, Tensor<1>), TrainError> {
     let Some(main) = devices.first() else {
         return Err(TrainError::Invalid("no training device".into()));
     };
@@ -526,7 +559,7 @@ pub fn batch_gradients(
                 device: &Device,
                 share: f32,
                 reseed: Option<u64>|
-     -> Result<(GradientsParams, [f32; 5]), TrainError> {
+     -> Result<(GradientsParams, Tensor<1>), TrainError> {
         let input = part.input.to_tensors(cfg, device)?;
         let targets = part.targets.to_tensors(cfg, device)?;
         let terms = {
@@ -536,7 +569,8 @@ pub fn batch_gradients(
             }
             opgp_loss(&replica.forward(&input), &targets, &cfg.loss)
         };
-        let values = terms.values().map(|v| v * share);
+        let stacked = terms.stacked();
+        let values = if share == 1.0 { stacked } else { stacked.mul_scalar(share) };
         let total = if share == 1.0 { terms.total } else { terms.total.mul_scalar(share) };
         Ok((GradientsParams::from_grads(total.backward(), replica), values))
     };
@@ -548,7 +582,7 @@ pub fn batch_gradients(
     let per = n.div_ceil(parts);
     let pieces: Vec<HostBatch> =
         (0..n).step_by(per).map(|a| batch.slice(a..(a + per).min(n))).collect();
-    let results: Vec<Result<(GradientsParams, [f32; 5]), TrainError>> =
+    let results: Vec<Result<(GradientsParams, Tensor<1>), TrainError>> =
         std::thread::scope(|scope| {
             let handles: Vec<_> = pieces
                 .iter()
@@ -572,14 +606,17 @@ pub fn batch_gradients(
                 .collect()
         });
     let mut sum = GradientsAccumulator::<Opgp>::new();
-    let mut values = [0.0f32; 5];
+    let mut values: Option<Tensor<1>> = None;
     for r in results {
         let (grads, v) = r?;
         sum.accumulate(model, grads.to_device(main, model));
-        for (a, b) in values.iter_mut().zip(v) {
-            *a += b;
-        }
+        let v = v.to_device(main);
+        values = Some(match values {
+            Some(a) => a + v,
+            None => v,
+        });
     }
+    let values = values.ok_or_else(|| TrainError::Invalid("an empty batch".into()))?;
     Ok((sum.grads(), values))
 }
 
@@ -678,7 +715,9 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
                 .wrapping_add(epoch as u64 + 1)
                 .wrapping_mul(0x9E37_79B9_7F4A_7C15)
                 .wrapping_add(state.step);
-            let (mut grads, values) = batch_gradients(&model, cfg, &batch, &replicas, step_seed)?;
+            let (mut grads, terms) =
+                batch_gradients_on_device(&model, cfg, &batch, &replicas, step_seed)?;
+            let (values, norm) = read_step(&model, &grads, terms)?;
             if !values[0].is_finite() {
                 return Err(TrainError::Invalid(format!(
                     "training loss is {} at epoch {} step {}; lower the learning rate",
@@ -690,7 +729,8 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             for (s, v) in sums.iter_mut().zip(values) {
                 *s += f64::from(v);
             }
-            norm_sum += clip::clip_grad_norm(&model, &mut grads, tc.grad_clip_norm);
+            norm_sum += norm;
+            clip::clip_to_norm(&model, &mut grads, norm, tc.grad_clip_norm);
             lr = learning_rate(tc, epoch as f64 + i as f64 / steps_per_epoch as f64);
             model = opt.step(lr, model, grads);
             state.step += 1;

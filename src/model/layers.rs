@@ -111,6 +111,13 @@ fn linear_2x_matrix(n: usize) -> Vec<f32> {
     w
 }
 
+/// The transposed interpolation matrix `[n, 2n]` of a ×2 linear resize (`align_corners =
+/// true`) along an axis of length `n`: what [`upsample_bilinear_2x_with`] multiplies by. A
+/// constant of the layer; modules build it once ([`crate::model::occupancy_head`]).
+pub fn linear_2x_resize(n: usize, device: &Device) -> Tensor<2> {
+    Tensor::<2>::from_data(TensorData::new(linear_2x_matrix(n), [2 * n, n]), device).transpose()
+}
+
 /// Bilinear ×2 upsampling with `align_corners = true` (PyTorch semantics), as two matrix
 /// products so it has a backward pass on every backend (burn-ndarray has no bilinear
 /// backward).
@@ -118,14 +125,19 @@ fn linear_2x_matrix(n: usize) -> Vec<f32> {
 /// # Shapes
 /// - x: `[N, C, H, W]` → `[N, C, 2H, 2W]`
 pub fn upsample_bilinear_2x(x: Tensor<4>) -> Tensor<4> {
-    let [n, c, h, w] = x.dims();
+    let [_, _, h, w] = x.dims();
     let device = x.device();
+    upsample_bilinear_2x_with(x, linear_2x_resize(w, &device), linear_2x_resize(h, &device))
+}
+
+/// [`upsample_bilinear_2x`] with its matrices given (built once by [`linear_2x_resize`]).
+///
+/// # Shapes
+/// - x: `[N, C, H, W]`, mw: `[W, 2W]`, mh: `[H, 2H]` → `[N, C, 2H, 2W]`
+pub fn upsample_bilinear_2x_with(x: Tensor<4>, mw: Tensor<2>, mh: Tensor<2>) -> Tensor<4> {
+    let [n, c, h, w] = x.dims();
     // [2W, W]ᵀ applied along W.
-    let mw = Tensor::<2>::from_data(TensorData::new(linear_2x_matrix(w), [2 * w, w]), &device)
-        .transpose();
     let x = x.reshape([n * c * h, w]).matmul(mw).reshape([n, c, h, 2 * w]);
-    let mh = Tensor::<2>::from_data(TensorData::new(linear_2x_matrix(h), [2 * h, h]), &device)
-        .transpose();
     let x = x.swap_dims(2, 3).reshape([n * c * 2 * w, h]).matmul(mh);
     x.reshape([n, c, 2 * w, 2 * h]).swap_dims(2, 3)
 }
@@ -247,6 +259,26 @@ pub fn patchify(x: Tensor<4>, p: usize) -> Tensor<4> {
 /// - x: `[N, H, W, C]` → `[N, 2H, 2W, C]`
 pub fn upsample_bilinear_2x_nhwc(x: Tensor<4>) -> Tensor<4> {
     upsample_bilinear_2x(x.permute([0, 3, 1, 2])).permute([0, 2, 3, 1])
+}
+
+/// [`upsample_bilinear_2x_nhwc`] with its matrices given (built once by [`linear_2x_resize`]).
+///
+/// # Shapes
+/// - x: `[N, H, W, C]`, mw: `[W, 2W]`, mh: `[H, 2H]` → `[N, 2H, 2W, C]`
+pub fn upsample_bilinear_2x_nhwc_with(x: Tensor<4>, mw: Tensor<2>, mh: Tensor<2>) -> Tensor<4> {
+    upsample_bilinear_2x_with(x.permute([0, 3, 1, 2]), mw, mh).permute([0, 2, 3, 1])
+}
+
+/// A constant of the forward pass that a module built once (at init, for the sizes its config
+/// gives; it moves with the module between devices and is no parameter, so checkpoints do
+/// not hold it): `cached` when its shape is `dims`, else a fresh one from `build` (a caller
+/// that feeds other sizes still gets the right values).
+pub fn constant_or<const D: usize, K: burn::tensor::kind::Basic>(
+    cached: &Tensor<D, K>,
+    dims: [usize; D],
+    build: impl FnOnce() -> Tensor<D, K>,
+) -> Tensor<D, K> {
+    if cached.dims() == dims { cached.clone() } else { build() }
 }
 
 /// Nearest-neighbour upsampling of a channels-last map by an integer factor.

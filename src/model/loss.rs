@@ -113,10 +113,19 @@ pub struct LossTerms {
 }
 
 impl LossTerms {
-    /// (total, occupancy, flow, plan, score) read back as f32.
+    /// (total, occupancy, flow, plan, score) as one `[5]` tensor, detached from the graph,
+    /// so that they travel to the host in one readback (with more scalars if the caller
+    /// concatenates them).
+    pub fn stacked(&self) -> Tensor<1> {
+        let terms = [&self.total, &self.occupancy, &self.flow, &self.plan, &self.score];
+        Tensor::cat(terms.iter().map(|t| (*t).clone().detach()).collect(), 0)
+    }
+
+    /// (total, occupancy, flow, plan, score) read back as f32, in one readback (NaN where
+    /// they cannot be read as f32).
     pub fn values(&self) -> [f32; 5] {
-        [&self.total, &self.occupancy, &self.flow, &self.plan, &self.score]
-            .map(|t| t.clone().into_scalar::<f32>())
+        let v = self.stacked().into_data().try_to_vec::<f32>().unwrap_or_default();
+        std::array::from_fn(|i| v.get(i).copied().unwrap_or(f32::NAN))
     }
 }
 

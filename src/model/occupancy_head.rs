@@ -21,7 +21,9 @@ use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
 
 use super::config::OpgpConfig;
-use super::layers::{ConvSame, CrossAttentionBlock, upsample_bilinear_2x_nhwc};
+use super::layers::{
+    ConvSame, CrossAttentionBlock, constant_or, linear_2x_resize, upsample_bilinear_2x_nhwc_with,
+};
 use super::vector::SceneEncoding;
 
 fn conv(cin: usize, cout: usize, k: usize, device: &Device) -> ConvSame {
@@ -34,6 +36,9 @@ fn conv(cin: usize, cout: usize, k: usize, device: &Device) -> ConvSame {
 pub struct PyramidLevel {
     up_conv: ConvSame,
     skip_conv: ConvSame,
+    /// The ×2 resize matrix of this level's (square) input, `[r, 2r]` ([`linear_2x_resize`];
+    /// a constant, no parameter: not in the checkpoint).
+    resize: Tensor<2>,
 }
 
 /// Raw decoder outputs.
@@ -74,6 +79,7 @@ impl OccupancyDecoder {
             .map(|s| PyramidLevel {
                 up_conv: conv(cfg.stage_channels(s), cfg.stage_channels(s - 1), k, device),
                 skip_conv: conv(cfg.stage_channels(s - 1), cfg.stage_channels(s - 1), 1, device),
+                resize: linear_2x_resize(cfg.cropped_resolution(s), device),
             })
             .collect();
         let c0 = cfg.stage_channels(0);
@@ -137,7 +143,12 @@ impl OccupancyDecoder {
         // Frames folded into the batch for the per-frame convolutions: [B·T, r, r, C].
         let mut x = x.reshape([b * t, r, r, c]);
         for (level, skip) in self.levels.iter().zip(features[..last].iter().rev()) {
-            let up = gelu(level.up_conv.forward(upsample_bilinear_2x_nhwc(x)));
+            let [_, h, w, _] = x.dims();
+            let resize = |n: usize| {
+                constant_or(&level.resize, [n, 2 * n], || linear_2x_resize(n, &x.device()))
+            };
+            let (mw, mh) = (resize(w), resize(h));
+            let up = gelu(level.up_conv.forward(upsample_bilinear_2x_nhwc_with(x, mw, mh)));
             let s = gelu(level.skip_conv.forward(skip.clone()));
             let [_, hs, ws, cs] = s.dims();
             let s: Tensor<5> = s.unsqueeze_dim::<5>(1).expand([b, t, hs, ws, cs]);

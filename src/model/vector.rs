@@ -27,7 +27,7 @@ use burn::tensor::{Bool, Device, Int, Tensor};
 
 use super::config::OpgpConfig;
 use super::input::ModelInput;
-use super::layers::{segment_max_pool, sinusoidal_encoding};
+use super::layers::{constant_or, segment_max_pool, sinusoidal_encoding};
 use crate::features::vectors::{LANE_CATEGORIES, LANE_CONTINUOUS_FEATURES};
 
 /// Stacked LSTM returning the top layer's output at the last step.
@@ -61,13 +61,21 @@ impl AgentEncoder {
 pub struct PolylineEncoder {
     layers: Vec<Linear>,
     dropout: Dropout,
+    /// [`sinusoidal_encoding`] of the config's points per polyline, `[1, 1, P, d]` (a
+    /// constant, no parameter: not in the checkpoint).
+    encoding: Tensor<4>,
 }
 
 impl PolylineEncoder {
-    fn new(widths: &[usize], dropout: f64, device: &Device) -> Self {
+    fn new(widths: &[usize], points: usize, dropout: f64, device: &Device) -> Self {
         let layers =
             widths.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
-        Self { layers, dropout: DropoutConfig::new(dropout).init() }
+        let d = widths[widths.len() - 1];
+        Self {
+            layers,
+            dropout: DropoutConfig::new(dropout).init(),
+            encoding: point_encoding(points, d, device),
+        }
     }
 
     /// # Shapes
@@ -82,9 +90,15 @@ impl PolylineEncoder {
             }
         }
         let [_, _, p, d] = h.dims();
-        let pe = sinusoidal_encoding(p, d, &h.device()).unsqueeze_dim::<3>(0).unsqueeze_dim::<4>(0);
+        let pe = constant_or(&self.encoding, [1, 1, p, d], || point_encoding(p, d, &h.device()));
         self.dropout.forward(h + pe)
     }
+}
+
+/// [`sinusoidal_encoding`] over `points` point indices, `[1, 1, points, d]` (broadcast over
+/// batch and polylines).
+fn point_encoding(points: usize, d: usize, device: &Device) -> Tensor<4> {
+    sinusoidal_encoding(points, d, device).unsqueeze_dim::<3>(0).unsqueeze_dim::<4>(0)
 }
 
 /// Route-lane point encoder: `Linear(numbers) + Σ Embedding(codes)` → ReLU → Linear, plus
@@ -96,10 +110,13 @@ pub struct LaneEncoder {
     categories: Vec<Embedding>,
     out: Linear,
     dropout: Dropout,
+    /// [`sinusoidal_encoding`] of the config's points per lane, `[1, 1, P, d]` (a constant,
+    /// no parameter: not in the checkpoint).
+    encoding: Tensor<4>,
 }
 
 impl LaneEncoder {
-    fn new(hidden: usize, d: usize, dropout: f64, device: &Device) -> Self {
+    fn new(hidden: usize, d: usize, points: usize, dropout: f64, device: &Device) -> Self {
         Self {
             numbers: LinearConfig::new(LANE_CONTINUOUS_FEATURES, hidden).init(device),
             categories: LANE_CATEGORIES
@@ -108,6 +125,7 @@ impl LaneEncoder {
                 .collect(),
             out: LinearConfig::new(hidden, d).init(device),
             dropout: DropoutConfig::new(dropout).init(),
+            encoding: point_encoding(points, d, device),
         }
     }
 
@@ -138,7 +156,7 @@ impl LaneEncoder {
         }
         let h = self.out.forward(relu(h));
         let d = h.dims()[3];
-        let pe = sinusoidal_encoding(p, d, &h.device()).unsqueeze_dim::<3>(0).unsqueeze_dim::<4>(0);
+        let pe = constant_or(&self.encoding, [1, 1, p, d], || point_encoding(p, d, &h.device()));
         self.dropout.forward(h + pe)
     }
 }
@@ -174,8 +192,8 @@ impl VectorEncoder {
         Self {
             ego: AgentEncoder::new(i.agent_features, d, v.lstm_layers, device),
             neighbours: AgentEncoder::new(i.agent_features, d, v.lstm_layers, device),
-            lanes: LaneEncoder::new(v.lane_hidden, d, cfg.dropout, device),
-            crosswalks: PolylineEncoder::new(&cw, cfg.dropout, device),
+            lanes: LaneEncoder::new(v.lane_hidden, d, i.lane_points, cfg.dropout, device),
+            crosswalks: PolylineEncoder::new(&cw, i.crosswalk_points, cfg.dropout, device),
             fusion: TransformerEncoderConfig::new(d, v.ff_dim, v.heads, v.fusion_layers)
                 .with_dropout(cfg.dropout)
                 .init(device),

@@ -13,7 +13,7 @@ use burn::tensor::activation::{gelu, relu, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::config::OpgpConfig;
-use super::layers::patchify;
+use super::layers::{constant_or, patchify};
 
 /// Metres that map to 1.0 in the coordinate channels (half the output grid's width).
 const COORD_SCALE_M: f32 = 40.0;
@@ -28,10 +28,16 @@ pub struct WindowAttention {
     /// Per-head temperature τ of the cosine attention (clamped at ≥ 0.01).
     tau: Param<Tensor<1>>,
     heads: usize,
+    /// Log-spaced relative offsets `[(2w−1)², 2]`, the meta-MLP's input (a constant, no
+    /// parameter: not in the checkpoint).
+    bias_coords: Tensor<2>,
+    /// Row of `bias_coords` for each (query, key) pair of a window, `[w⁴]` (a constant).
+    bias_index: Tensor<1, Int>,
 }
 
 impl WindowAttention {
-    fn new(c: usize, heads: usize, cpb_hidden: usize, device: &Device) -> Self {
+    fn new(c: usize, heads: usize, cpb_hidden: usize, window: usize, device: &Device) -> Self {
+        let (bias_coords, bias_index) = Self::bias_tables(window, device);
         Self {
             qkv: LinearConfig::new(c, 3 * c).init(device),
             proj: LinearConfig::new(c, c).init(device),
@@ -39,11 +45,14 @@ impl WindowAttention {
             cpb2: LinearConfig::new(cpb_hidden, heads).with_bias(false).init(device),
             tau: Param::from_tensor(Tensor::ones([heads], device)),
             heads,
+            bias_coords,
+            bias_index,
         }
     }
 
-    /// Relative position bias `[1, heads, w², w²]` from the meta-MLP on log-spaced offsets.
-    fn position_bias(&self, w: usize, device: &Device) -> Tensor<4> {
+    /// The constant inputs of [`WindowAttention::position_bias`] for window `w`: the offset
+    /// table `[(2w−1)², 2]` and the table row of each (query, key) pair `[w⁴]`.
+    fn bias_tables(w: usize, device: &Device) -> (Tensor<2>, Tensor<1, Int>) {
         let side = 2 * w - 1;
         let mut coords = Vec::with_capacity(side * side * 2);
         for dy in 0..side {
@@ -54,7 +63,6 @@ impl WindowAttention {
             }
         }
         let table = Tensor::<2>::from_data(TensorData::new(coords, [side * side, 2]), device);
-        let table = self.cpb2.forward(relu(self.cpb1.forward(table))); // [side², heads]
         let n = w * w;
         let mut index = Vec::with_capacity(n * n);
         for i in 0..n {
@@ -64,6 +72,17 @@ impl WindowAttention {
             }
         }
         let index = Tensor::<1, Int>::from_data(TensorData::new(index, [n * n]), device);
+        (table, index)
+    }
+
+    /// Relative position bias `[1, heads, w², w²]` from the meta-MLP on log-spaced offsets.
+    fn position_bias(&self, w: usize) -> Tensor<4> {
+        let (side, n) = (2 * w - 1, w * w);
+        let device = self.bias_coords.device();
+        let coords =
+            constant_or(&self.bias_coords, [side * side, 2], || Self::bias_tables(w, &device).0);
+        let index = constant_or(&self.bias_index, [n * n], || Self::bias_tables(w, &device).1);
+        let table = self.cpb2.forward(relu(self.cpb1.forward(coords))); // [side², heads]
         table.select(0, index).reshape([n, n, self.heads]).permute([2, 0, 1]).unsqueeze_dim(0)
     }
 
@@ -83,7 +102,7 @@ impl WindowAttention {
         };
         let tau = self.tau.val().clamp_min(0.01).reshape([1, h, 1, 1]);
         let mut attn = norm(q).matmul(norm(k).transpose()) / tau;
-        attn = attn + self.position_bias(w, &v.device());
+        attn = attn + self.position_bias(w);
         if let Some(mask) = mask {
             let nw = mask.dims()[1];
             let a: Tensor<5> = attn.reshape([bw / nw, nw, h, n, n]) + mask;
@@ -104,6 +123,9 @@ pub struct SwinBlock {
     norm2: LayerNorm,
     window: usize,
     shift: usize,
+    /// The additive mask of a shifted block at the config's resolution (a constant, no
+    /// parameter: not in the checkpoint); `None` without a shift.
+    mask: Option<Tensor<5>>,
 }
 
 /// Additive mask `[1, nW, 1, w², w²]` (-100 between different regions) of a shifted block.
@@ -149,13 +171,14 @@ impl SwinBlock {
         let shift = if odd && window < res { window / 2 } else { 0 };
         let hidden = c * cfg.visual.mlp_ratio;
         Self {
-            attn: WindowAttention::new(c, heads, cfg.visual.cpb_hidden, device),
+            attn: WindowAttention::new(c, heads, cfg.visual.cpb_hidden, window, device),
             norm1: LayerNormConfig::new(c).init(device),
             fc1: LinearConfig::new(c, hidden).init(device),
             fc2: LinearConfig::new(hidden, c).init(device),
             norm2: LayerNormConfig::new(c).init(device),
             window,
             shift,
+            mask: (shift > 0).then(|| shift_mask(res, window, shift, device)),
         }
     }
 
@@ -170,7 +193,11 @@ impl SwinBlock {
         let (nh, nw) = (hh / w, ww / w);
         let win: Tensor<6> = shifted.reshape([b, nh, w, nw, w, c]);
         let win = win.permute([0, 1, 3, 2, 4, 5]).reshape([b * nh * nw, w * w, c]);
-        let mask = (s > 0).then(|| shift_mask(hh, w, s, &device));
+        let n = w * w;
+        let mask = (s > 0).then(|| match &self.mask {
+            Some(m) => constant_or(m, [1, nh * nw, 1, n, n], || shift_mask(hh, w, s, &device)),
+            None => shift_mask(hh, w, s, &device),
+        });
         let out = self.attn.forward(win, w, mask);
         let out: Tensor<6> = out.reshape([b, nh, nw, w, w, c]);
         let mut out: Tensor<4> = out.permute([0, 1, 3, 2, 4, 5]).reshape([b, hh, ww, c]);
@@ -233,6 +260,9 @@ pub struct VisualEncoder {
     sdc_row: f32,
     sdc_col: f32,
     crop_ratio: usize,
+    /// [`VisualEncoder::coordinate_plane`] of the config's grid (a constant, no parameter:
+    /// not in the checkpoint).
+    coords: Tensor<3>,
 }
 
 impl VisualEncoder {
@@ -264,16 +294,28 @@ impl VisualEncoder {
             sdc_row: cfg.input.sdc_row,
             sdc_col: cfg.input.sdc_col,
             crop_ratio: cfg.input.grid / cfg.input.output_grid,
+            coords: Self::coordinate_plane(
+                [cfg.input.sdc_row, cfg.input.sdc_col, cfg.input.pixels_per_meter],
+                cfg.input.grid,
+                cfg.input.grid,
+                device,
+            ),
         }
     }
 
-    /// Coordinate channels `[H, W, 2]`: ego-frame (x, y) of each cell centre / 40 m.
-    fn coords(&self, h: usize, w: usize, device: &Device) -> Tensor<3> {
+    /// Coordinate channels `[H, W, 2]`: ego-frame (x, y) of each cell centre / 40 m, for the
+    /// SDC at (`sdc_row`, `sdc_col`) and `ppm` pixels per metre.
+    fn coordinate_plane(
+        [sdc_row, sdc_col, ppm]: [f32; 3],
+        h: usize,
+        w: usize,
+        device: &Device,
+    ) -> Tensor<3> {
         let mut v = Vec::with_capacity(h * w * 2);
         for r in 0..h {
             for c in 0..w {
-                v.push((self.sdc_row - r as f32 - 0.5) / self.ppm / COORD_SCALE_M);
-                v.push((self.sdc_col - c as f32 - 0.5) / self.ppm / COORD_SCALE_M);
+                v.push((sdc_row - r as f32 - 0.5) / ppm / COORD_SCALE_M);
+                v.push((sdc_col - c as f32 - 0.5) / ppm / COORD_SCALE_M);
             }
         }
         Tensor::from_data(TensorData::new(v, [h, w, 2]), device)
@@ -302,7 +344,10 @@ impl VisualEncoder {
     pub fn forward_with_pixels(&self, raster: Tensor<4>) -> (Tensor<4>, Vec<Tensor<4>>) {
         let [_, _, h, w] = raster.dims();
         let device = raster.device();
-        let coords = self.pixel1_coords.forward(self.coords(h, w, &device)).unsqueeze_dim::<4>(0);
+        let plane = constant_or(&self.coords, [h, w, 2], || {
+            Self::coordinate_plane([self.sdc_row, self.sdc_col, self.ppm], h, w, &device)
+        });
+        let coords = self.pixel1_coords.forward(plane).unsqueeze_dim::<4>(0);
         let x = self.pixel1.forward(raster.permute([0, 2, 3, 1])) + coords;
         let x = self.pixel2.forward(relu(x));
         let pixels = self.crop(x.clone());

@@ -6,5 +6,6 @@
 mod common;
 
 mod gpu;
+mod gpu_model;
 mod gpu_refine;
 mod gpu_stage2;
