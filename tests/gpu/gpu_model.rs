@@ -272,3 +272,30 @@ fn bias_gradient_over_many_rows_on_wgpu_equals_ndarray() {
     assert_eq!(direct(gpu), column_sums, "wgpu sum_dim(0)");
     assert_eq!(grads(gpu), vec![want; 3], "wgpu");
 }
+
+/// The workaround for the test above, for whoever lifts it: add the bias expanded to
+/// `[1, R, C]` onto the rows cut as `[N / R, R, C]` (R ≤ 65,536); the backward then sums
+/// over the N / R chunks and, through the expand, over R: two short reductions. Equal to
+/// ndarray's gradient, exactly, on lavapipe.
+#[test]
+fn bias_added_through_an_expand_gets_the_right_gradient_on_wgpu() {
+    let Some((_, gpu)) = shared("bias_added_through_an_expand_gets_the_right_gradient") else {
+        return;
+    };
+    let (rows, chunk) = (98_304usize, 4_096usize);
+    let x: Vec<f32> = (0..rows * 3).map(|i| ((i * 13) % 5) as f32 - 2.0).collect();
+    let grad = |device: &Device| {
+        let ad = device.clone().autodiff();
+        let bias = Param::from_tensor(Tensor::<1>::zeros([3], &ad));
+        let y: Tensor<3> =
+            Tensor::from_data(TensorData::new(x.clone(), [rows / chunk, chunk, 3]), &ad);
+        let b = bias.val().reshape([1, 1, 3]).expand([1, chunk, 3]);
+        let loss = (y + b).square().sum_dim(2).sum_dim(1).sum_dim(0);
+        let grads = loss.backward();
+        values(bias.val().grad(&grads).expect("bias gradient"))
+    };
+    // d/db_c Σ (x + b)² at b = 0: 2 Σ_rows x_c.
+    let want: Vec<f32> = (0..3).map(|c| 2.0 * x.iter().skip(c).step_by(3).sum::<f32>()).collect();
+    assert_eq!(grad(&cpu()), want, "ndarray");
+    assert_eq!(grad(gpu), want, "wgpu");
+}
