@@ -59,9 +59,9 @@ pub struct RefinerConfig {
     /// Weight of the progress residual ṡ − v_limit. Default 0.1 (the paper has the term, the
     /// code none). Small, so that imitation and safety dominate: where the network plan slows
     /// below the limit it usually slows for something, and progress pulls the refined plan
-    /// past it. Measured on the bundled evaluation: at 0.2 the refined plan ended on average
-    /// 1.0 m ahead of the network plan and ran into two gaps the prediction missed; any
-    /// weight in 0..0.1 gave the same collision count there.
+    /// past it. Chosen on the dev split (1,000 scenes, bundled model): OPGP collides in 9.7 %
+    /// of scenes at 0.1 and 10.3 % at 0.2; with oracle occupancy 3.6 % and 3.3 %
+    /// (docs/EVALUATION.md).
     pub w_progress: f32,
     /// Weight of the longitudinal acceleration residual s̈. Default 0.2 (paper; code has none).
     pub w_accel: f32,
