@@ -111,6 +111,22 @@ fn samples_become_the_network_layout() {
     }
 }
 
+/// Options to train the tiny config on `cache` into `out` for `epochs` with `seed`.
+fn tiny_options(cache: &Path, out: &Path, epochs: usize, seed: u64, resume: bool) -> TrainOptions {
+    let mut config = tiny();
+    config.train.epochs = epochs;
+    config.train.seed = seed;
+    TrainOptions {
+        config,
+        cache: cache.to_path_buf(),
+        features: FeatureConfig::opgp(),
+        val_cache: None,
+        out: out.to_path_buf(),
+        resume,
+        progress: false,
+    }
+}
+
 #[test]
 fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
     let _rng = rng_lock();
@@ -118,18 +134,7 @@ fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
     let cache = dir.path().join("cache");
     write_cache(&cache, &samples(6));
     let opts = |out: &str, epochs: usize, resume: bool| {
-        let mut config = tiny();
-        config.train.epochs = epochs;
-        config.train.seed = 3;
-        TrainOptions {
-            config,
-            cache: cache.clone(),
-            features: FeatureConfig::opgp(),
-            val_cache: None,
-            out: dir.path().join(out),
-            resume,
-            progress: false,
-        }
+        tiny_options(&cache, &dir.path().join(out), epochs, 3, resume)
     };
     #[allow(
         deprecated,
@@ -396,18 +401,7 @@ fn resume_falls_back_to_the_previous_checkpoint() {
     let cache = dir.path().join("cache");
     write_cache(&cache, &samples(6));
     let opts = |out: &str, epochs: usize, resume: bool| {
-        let mut config = tiny();
-        config.train.epochs = epochs;
-        config.train.seed = 5;
-        TrainOptions {
-            config,
-            cache: cache.clone(),
-            features: FeatureConfig::opgp(),
-            val_cache: None,
-            out: dir.path().join(out),
-            resume,
-            progress: false,
-        }
+        tiny_options(&cache, &dir.path().join(out), epochs, 5, resume)
     };
     #[allow(
         deprecated,
