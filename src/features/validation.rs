@@ -288,31 +288,6 @@ impl Bounds<'_> {
     }
 }
 
-/// Every polyline and polygon of a map feature (mutable), for the point repair.
-fn feature_points(f: &mut FeatureData) -> Option<&mut Vec<MapPoint>> {
-    match f {
-        FeatureData::Lane(l) => Some(&mut l.polyline),
-        FeatureData::RoadLine(l) => Some(&mut l.polyline),
-        FeatureData::RoadEdge(e) => Some(&mut e.polyline),
-        FeatureData::Crosswalk(c) => Some(&mut c.polygon),
-        FeatureData::SpeedBump(b) => Some(&mut b.polygon),
-        FeatureData::Driveway(d) => Some(&mut d.polygon),
-        FeatureData::StopSign(_) => None,
-    }
-}
-
-fn feature_points_ref(f: &FeatureData) -> Option<&[MapPoint]> {
-    match f {
-        FeatureData::Lane(l) => Some(&l.polyline),
-        FeatureData::RoadLine(l) => Some(&l.polyline),
-        FeatureData::RoadEdge(e) => Some(&e.polyline),
-        FeatureData::Crosswalk(c) => Some(&c.polygon),
-        FeatureData::SpeedBump(b) => Some(&b.polygon),
-        FeatureData::Driveway(d) => Some(&d.polygon),
-        FeatureData::StopSign(_) => None,
-    }
-}
-
 /// The skips: a scenario that fails one of these is not sampled at all.
 fn check_skips(scenario: &Scenario, cfg: &FeatureConfig) -> Result<(usize, usize), FeatureError> {
     let v = &cfg.validation;
@@ -407,9 +382,7 @@ pub fn validate<'a>(
         {
             true
         }
-        Some(d) => {
-            feature_points_ref(d).is_some_and(|pts| pts.iter().any(|p| b.point(p).is_some()))
-        }
+        Some(d) => d.points().is_some_and(|pts| pts.iter().any(|p| b.point(p).is_some())),
         None => false,
     });
     let signals_bad = scenario.dynamic_map_states.iter().any(|d| {
@@ -442,7 +415,7 @@ pub fn validate<'a>(
             l.speed_limit_mph = None;
             repairs.add(Repair::SpeedLimitCleared, 1);
         }
-        if let Some(pts) = feature_points(data) {
+        if let Some(pts) = data.points_mut() {
             pts.retain(|p| match b.point(p) {
                 Some(r) => {
                     repairs.add(r, 1);

@@ -237,6 +237,35 @@ pub mod map_feature {
         #[prost(message, tag = "10")]
         Driveway(super::Driveway),
     }
+
+    impl FeatureData {
+        /// The feature's polyline (lanes, lines, edges) or polygon (crosswalks, speed bumps,
+        /// driveways); `None` for a stop sign, which is one position.
+        pub fn points(&self) -> Option<&[super::MapPoint]> {
+            match self {
+                FeatureData::Lane(l) => Some(&l.polyline),
+                FeatureData::RoadLine(l) => Some(&l.polyline),
+                FeatureData::RoadEdge(e) => Some(&e.polyline),
+                FeatureData::Crosswalk(c) => Some(&c.polygon),
+                FeatureData::SpeedBump(b) => Some(&b.polygon),
+                FeatureData::Driveway(d) => Some(&d.polygon),
+                FeatureData::StopSign(_) => None,
+            }
+        }
+
+        /// [`Self::points`], mutable (the validation's point repair, mutation tests).
+        pub fn points_mut(&mut self) -> Option<&mut Vec<super::MapPoint>> {
+            match self {
+                FeatureData::Lane(l) => Some(&mut l.polyline),
+                FeatureData::RoadLine(l) => Some(&mut l.polyline),
+                FeatureData::RoadEdge(e) => Some(&mut e.polyline),
+                FeatureData::Crosswalk(c) => Some(&mut c.polygon),
+                FeatureData::SpeedBump(b) => Some(&mut b.polygon),
+                FeatureData::Driveway(d) => Some(&mut d.polygon),
+                FeatureData::StopSign(_) => None,
+            }
+        }
+    }
 }
 
 /// A map point, m.

@@ -163,18 +163,6 @@ fn mutation() -> impl Strategy<Value = Mutation> {
     ]
 }
 
-fn points_of(f: &mut FeatureData) -> Option<&mut Vec<MapPoint>> {
-    match f {
-        FeatureData::Lane(l) => Some(&mut l.polyline),
-        FeatureData::RoadLine(l) => Some(&mut l.polyline),
-        FeatureData::RoadEdge(e) => Some(&mut e.polyline),
-        FeatureData::Crosswalk(c) => Some(&mut c.polygon),
-        FeatureData::SpeedBump(b) => Some(&mut b.polygon),
-        FeatureData::Driveway(d) => Some(&mut d.polygon),
-        FeatureData::StopSign(_) => None,
-    }
-}
-
 fn apply(sc: &mut Scenario, m: &Mutation) {
     let n_tracks = sc.tracks.len();
     match *m {
@@ -272,7 +260,7 @@ fn apply(sc: &mut Scenario, m: &Mutation) {
                 return;
             }
             if let Some(pts) =
-                sc.map_features[feature % n].feature_data.as_mut().and_then(points_of)
+                sc.map_features[feature % n].feature_data.as_mut().and_then(FeatureData::points_mut)
                 && !pts.is_empty()
             {
                 let k = point % pts.len();
@@ -287,7 +275,8 @@ fn apply(sc: &mut Scenario, m: &Mutation) {
         Mutation::ClearPolyline(f) => {
             let n = sc.map_features.len();
             if n > 0
-                && let Some(pts) = sc.map_features[f % n].feature_data.as_mut().and_then(points_of)
+                && let Some(pts) =
+                    sc.map_features[f % n].feature_data.as_mut().and_then(FeatureData::points_mut)
             {
                 pts.clear();
             }
