@@ -118,18 +118,19 @@ impl Stage1 for NetworkStage1 {
             host(&name, out.scores, counter)?,
         )?
         .with_flow(flow);
-        // The visual input starts with the history's class planes, step by step (SDC
-        // removed): the current step's three are stage 2's current occupancy.
-        let current_channel = N_CURRENT_CLASSES * self.config.input.history_steps.saturating_sub(1);
+        let current = self.config.current_class_channels();
         Ok(match &self.transfers {
-            Some(t) if current_channel + N_CURRENT_CLASSES <= input.visual.dims()[1] => host_out
-                .with_device(DeviceStage1::new(
+            Some(t)
+                if current.len() == N_CURRENT_CLASSES && current.end <= input.visual.dims()[1] =>
+            {
+                host_out.with_device(DeviceStage1::new(
                     occupancy,
                     out.flow,
-                    input.visual.narrow(1, current_channel, N_CURRENT_CLASSES),
+                    input.visual.narrow(1, current.start, N_CURRENT_CLASSES),
                     self.device.clone(),
                     t.clone(),
-                )),
+                ))
+            }
             _ => host_out,
         })
     }

@@ -486,6 +486,15 @@ impl OpgpConfig {
             + if i.history_flow { HISTORY_FLOW_CHANNELS } else { 0 }
     }
 
+    /// The visual channels of the current step's occupancy classes (vehicle, pedestrian,
+    /// cyclist; SDC removed): the history planes come first, step by step
+    /// (`Sample::history_without_ego`, channel = t·3 + class), so the current step's three are
+    /// the last of them. Stage 2 reads them as the current occupancy.
+    pub fn current_class_channels(&self) -> std::ops::Range<usize> {
+        let end = self.input.history_steps * N_CURRENT_CLASSES;
+        end.saturating_sub(N_CURRENT_CLASSES)..end
+    }
+
     /// Checks that the sizes fit together (divisibility, one entry per stage/class…).
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |m: String| Err(ModelError::Config(m));

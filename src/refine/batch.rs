@@ -366,8 +366,9 @@ impl<'g> Refiner<'g> {
                 let mut summary = GnSummary::default();
                 let mut x = [0.0f32; N_VARS];
                 if let Some(line) = &prep.line {
-                    let mut guard = CPU_SCRATCH.with(|s| s.take());
-                    let CpuScratch { mass, pq, next, geometry, gather: scratch } = guard.sized(s_n);
+                    let mut buffers = CPU_SCRATCH.with(|s| s.take());
+                    let CpuScratch { mass, pq, next, geometry, gather: scratch } =
+                        buffers.sized(s_n);
                     geometry.clear();
                     geometry.extend(line.geometry());
                     let problems = [prep.problem];
@@ -382,7 +383,7 @@ impl<'g> Refiner<'g> {
                         next,
                     };
                     summary = cpu::gauss_newton::solve(&view, &cb, &prep.x_init, &mut x);
-                    CPU_SCRATCH.with(|s| s.set(guard));
+                    CPU_SCRATCH.with(|s| s.set(buffers));
                 } else {
                     summary.termination = Termination::NonFiniteInput.code();
                 }
