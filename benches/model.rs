@@ -43,7 +43,14 @@ fn bench_config(c: &mut Criterion, label: &str, cfg: &OpgpConfig, batch: usize) 
         b.iter(|| {
             let out = model.forward(&input);
             // Reading the data waits for the work (into_data is lazy).
-            black_box(out.plans.into_data().as_slice::<f32>().map(|s| s[0]).unwrap_or(0.0))
+            black_box(
+                out.plans()
+                    .expect("planning head")
+                    .into_data()
+                    .as_slice::<f32>()
+                    .map(|s| s[0])
+                    .unwrap_or(0.0),
+            )
         })
     });
 

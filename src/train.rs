@@ -427,8 +427,10 @@ impl Validation {
                 }
             }
         }
-        let plans = read_back(out.plans, "plans")?;
-        let scores = read_back(out.scores, "scores")?;
+        // An occupancy-only network has no plans to score.
+        let Some(plan) = out.plan else { return Ok(()) };
+        let plans = read_back(plan.plans, "plans")?;
+        let scores = read_back(plan.scores, "scores")?;
         let (k, steps) = (cfg.plan.modes, cfg.input.future_steps);
         for b in 0..batch.len() {
             let Some(err) = mode_errors(

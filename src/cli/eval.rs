@@ -14,10 +14,12 @@ use opgp::eval::config::OccupancySource;
 use opgp::eval::picture::{plan_sample, plan_scene};
 use opgp::eval::run::evaluate_with_progress;
 use opgp::eval::{
-    BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1,
-    ShardSpec, Stage1,
+    BUNDLED_DIM_MODEL, BUNDLED_MODEL, BUNDLED_OCCUPANCY_ONLY_MODEL, CompareModels, CompareOptions,
+    ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1, ShardSpec,
+    Stage1, compare,
 };
 use opgp::features::FeatureConfig;
+use opgp::model::PlanHeadKind;
 use opgp::refine::{Refiner, RefinerConfig};
 use opgp::sim::AgentMode;
 use opgp::womd::tfrecord::{ReaderOptions, ScenarioStream, expand_paths};
@@ -122,6 +124,27 @@ pub struct EvalArgs {
     /// the library); --agents, --replan-s and --horizon-s override it.
     #[arg(long, value_name = "FILE", requires = "closed_loop")]
     pub closed_loop_config: Option<PathBuf>,
+    /// Compare the paper's baselines and OPGP's ablations on the same scenes in one run:
+    /// Table I rows vanilla_il, dim, dim_stage2, opgp, opgp_no_warp, opgp_no_safety,
+    /// opgp_oracle, constant_velocity and log, each paired against Vanilla-IL; Table II rows
+    /// opgp, occupancy_only and persistence. The OPGP network is --checkpoint (default the
+    /// bundled one); writes OUT/compare.json and OUT/compare.md. One process, no shards.
+    #[arg(
+        long,
+        conflicts_with_all = ["baseline", "closed_loop", "shard", "num_shards", "render_worst", "occupancy"]
+    )]
+    pub compare: bool,
+    /// The DIM network for --compare (a run folder with `plan.head = "dim"`).
+    #[arg(long, value_name = "RUN", requires = "compare", default_value = BUNDLED_DIM_MODEL)]
+    pub dim_checkpoint: PathBuf,
+    /// The occupancy-only network for --compare (a run folder with `plan.head = "none"`).
+    #[arg(
+        long,
+        value_name = "RUN",
+        requires = "compare",
+        default_value = BUNDLED_OCCUPANCY_ONLY_MODEL
+    )]
+    pub occupancy_only_checkpoint: PathBuf,
 }
 
 /// The closed-loop protocol from the arguments, if `--closed-loop`.
@@ -197,13 +220,7 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
                     ckpt.display()
                 );
             }
-            // A checkpoint file inside a run folder's checkpoint/ names the run folder.
-            let run = if ckpt.is_file() {
-                ckpt.parent().and_then(Path::parent).unwrap_or(Path::new("."))
-            } else {
-                ckpt.as_path()
-            };
-            run.to_path_buf()
+            run_folder_of(ckpt)
         }
         (None, Some(Baseline::Cv)) => return Ok(Box::new(ConstantVelocity)),
         (None, None) => {
@@ -217,14 +234,116 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
             bundled
         }
     };
+    // A network without a planning head has no plans to evaluate (only `--compare` scores it).
+    network_of(&run, compute, &[PlanHeadKind::Modes, PlanHeadKind::Dim])
+}
+
+/// The run folder a `--checkpoint` names: itself, or the run folder around a checkpoint file
+/// (RUN/checkpoint/model.bpk).
+fn run_folder_of(ckpt: &Path) -> PathBuf {
+    let run = if ckpt.is_file() {
+        ckpt.parent().and_then(Path::parent).unwrap_or(Path::new("."))
+    } else {
+        ckpt
+    };
+    run.to_path_buf()
+}
+
+/// The network of a training run folder on the compute device; an error unless its planning
+/// head is one of `heads`.
+fn network_of(
+    run: &Path,
+    compute: &Compute,
+    heads: &[PlanHeadKind],
+) -> anyhow::Result<Box<dyn Stage1>> {
+    if !run.join("config.toml").is_file() {
+        bail!(
+            "{} is not a training run folder (no config.toml): give one written by `opgp train`",
+            run.display()
+        );
+    }
     let device = compute.burn_device()?;
-    let net = NetworkStage1::load(&run, device)
+    let net = NetworkStage1::load(run, device)
         .with_context(|| format!("loading the network from {}", run.display()))?;
+    let head = net.config().plan.head;
+    if !heads.contains(&head) {
+        let want: Vec<String> = heads.iter().map(|h| format!("\"{}\"", h.name())).collect();
+        bail!(
+            "{} has plan.head = \"{}\", this needs {}",
+            run.display(),
+            head.name(),
+            want.join(" or ")
+        );
+    }
     // On the GPU the outputs stay on the device for stage 2, and transfers are counted.
     Ok(match compute.gpu() {
         Some(g) => Box::new(net.on_gpu(g.transfers.clone())),
         None => Box::new(net),
     })
+}
+
+/// `opgp eval --compare`.
+fn run_compare(
+    args: &EvalArgs,
+    config: EvalConfig,
+    refiner: RefinerConfig,
+    input: &EvalInput,
+    compute: &Compute,
+    device: String,
+) -> anyhow::Result<()> {
+    let opgp = network_of(
+        &run_folder_of(args.checkpoint.as_deref().unwrap_or(Path::new(BUNDLED_MODEL))),
+        compute,
+        &[PlanHeadKind::Modes],
+    )
+    .context("the OPGP network (--checkpoint)")?;
+    let dim = network_of(&run_folder_of(&args.dim_checkpoint), compute, &[PlanHeadKind::Dim])
+        .context("the DIM baseline (--dim-checkpoint)")?;
+    let occupancy_only =
+        network_of(&run_folder_of(&args.occupancy_only_checkpoint), compute, &[PlanHeadKind::None])
+            .context("the occupancy-only baseline (--occupancy-only-checkpoint)")?;
+    let models = CompareModels {
+        opgp: opgp.as_ref(),
+        dim: dim.as_ref(),
+        occupancy_only: occupancy_only.as_ref(),
+    };
+    let options = CompareOptions {
+        batch_items: args.batch,
+        skip_corrupt: !args.strict,
+        config,
+        refiner,
+        device: device.clone(),
+    };
+    let bar = ProgressBar::new_spinner();
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {pos} scenes  [{elapsed_precise}]  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+    );
+    bar.set_message(format!("comparing 3 networks, 6 stage-2 arms on {device}"));
+    let report = compare(input, &models, compute.gpu(), &options, &mut |n| bar.set_position(n))
+        .context("comparing the baselines")?;
+    bar.finish_and_clear();
+    let t = &report.compare.timings;
+    eprintln!(
+        "compared on {} scenes in {:.1} s (features {:.1} s, stage 1 {}, stage 2 and metrics {:.1} s)",
+        report.compare.scenes,
+        t.total_s,
+        t.features_s,
+        t.stage1_s.iter().map(|(k, v)| format!("{k} {v:.1} s")).collect::<Vec<_>>().join(", "),
+        t.stage2_s
+    );
+    fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let (json, md) = opgp::eval::compare::report_paths(&args.out);
+    opgp::atomic_file::write(&json, report.to_json().as_bytes())
+        .with_context(|| format!("writing {}", json.display()))?;
+    opgp::atomic_file::write(&md, report.to_markdown().as_bytes())
+        .with_context(|| format!("writing {}", md.display()))?;
+    if args.json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.to_markdown());
+    }
+    Ok(())
 }
 
 /// Runs the subcommand.
@@ -238,11 +357,21 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;
     let input = input_of(&args.data)?;
     let compute = Compute::resolve(args.device).context("choosing the device")?;
-    let stage1 = stage1_of(&args, &compute)?;
     let device = match &compute {
         Compute::Gpu(g) => format!("gpu: {}", g.summary()),
         Compute::Cpu => "cpu".to_string(),
     };
+    // The global pool (not `install`): a stage 1 need not be `Send`.
+    if let Some(n) = args.jobs {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("starting worker threads")?;
+    }
+    if args.compare {
+        return run_compare(&args, cfg, rcfg, &input, &compute, device);
+    }
+    let stage1 = stage1_of(&args, &compute)?;
     let refiner = Refiner::new(rcfg, compute.gpu()).context("building the refiner")?;
     let options = EvalOptions {
         shard,
@@ -254,13 +383,6 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         config: cfg,
         closed_loop: closed_loop_of(&args)?,
     };
-    // The global pool (not `install`): a stage 1 need not be `Send`.
-    if let Some(n) = args.jobs {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build_global()
-            .context("starting worker threads")?;
-    }
     let bar = ProgressBar::new_spinner();
     bar.set_style(
         ProgressStyle::with_template("{spinner} {pos} scenes  [{elapsed_precise}]  {msg}")

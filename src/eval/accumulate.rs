@@ -181,6 +181,15 @@ pub fn scene_family(scenario_id: &str) -> String {
     crate::synth::family_of(scenario_id).map_or_else(|| "real".to_string(), |f| f.to_string())
 }
 
+/// One scene's collisions (grid rule, box rule) for Vanilla-IL and OPGP.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SceneCollisions {
+    /// The top-scoring network plan: (grid rule, box rule).
+    pub vanilla_il: [bool; 2],
+    /// The refined plan: (grid rule, box rule).
+    pub opgp: [bool; 2],
+}
+
 /// Everything an evaluation adds up; merge shards with [`EvalAccumulator::merge`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalAccumulator {
@@ -255,7 +264,8 @@ impl EvalAccumulator {
         }
     }
 
-    /// Adds one scene: its stage-1 output (sample `b` of `out`) and its refined plan.
+    /// Adds one scene: its stage-1 output (sample `b` of `out`) and its refined plan. Returns
+    /// the scene's collisions, for comparisons paired across runs (`super::compare`).
     pub fn add_scene(
         &mut self,
         sample: &Sample,
@@ -263,7 +273,7 @@ impl EvalAccumulator {
         b: usize,
         refined: &RefinedPlan,
         cfg: &EvalConfig,
-    ) -> Result<(), EvalError> {
+    ) -> Result<SceneCollisions, EvalError> {
         let il = out.top_plan(b);
         let truth = SceneTruth::of(sample, cfg)?;
         let (m_il, m_op) = (truth.metrics(il), truth.metrics(&refined.plan));
@@ -300,7 +310,10 @@ impl EvalAccumulator {
             anchor_step: sample.anchor_step,
             change_m: change,
         });
-        Ok(())
+        Ok(SceneCollisions {
+            vanilla_il: [m_il.collision, m_il.collision_box],
+            opgp: [m_op.collision, m_op.collision_box],
+        })
     }
 
     fn push_changed(&mut self, c: ChangedScene) {

@@ -12,6 +12,9 @@
 //! - [`report`]: the JSON object (`planning.vanilla_il`, `planning.opgp`, `occupancy`, …) and
 //!   Markdown tables next to the paper's numbers.
 //! - [`picture`]: a scene with its network plans, refined plan and logged future (PNG).
+//! - [`compare`]: `--compare`: the paper's baselines (DIM, occupancy only, constant
+//!   velocity) and OPGP's ablations (no flow warp, no safety term, oracle occupancy) on the
+//!   same scenes in one run, paired against Vanilla-IL.
 //! - [`closed_loop`]: `--closed-loop`: the scene simulated at 10 Hz with reactive agents
 //!   ([`crate::sim`]), the ego replanning from the simulated scene; Waymax-style metrics.
 //! - [`run`]: [`evaluate`] streams TFRecord files or a sample cache in batches, selects a
@@ -23,6 +26,7 @@
 
 pub mod accumulate;
 pub mod closed_loop;
+pub mod compare;
 pub mod config;
 pub mod exact;
 pub mod network;
@@ -36,8 +40,9 @@ pub mod stage2;
 pub mod stage2_device;
 
 pub use accumulate::{EvalAccumulator, ExactPlanning, OccupancyTable};
+pub use compare::{CompareModels, CompareOptions, CompareReport, compare};
 pub use config::EvalConfig;
-pub use network::{BUNDLED_MODEL, NetworkStage1};
+pub use network::{BUNDLED_DIM_MODEL, BUNDLED_MODEL, BUNDLED_OCCUPANCY_ONLY_MODEL, NetworkStage1};
 pub use partial::{Partial, merge_partials};
 pub use report::{EvalReport, PlanningRow};
 pub use run::{EvalInput, EvalOptions, EvalOutcome, evaluate};

@@ -27,6 +27,14 @@ use crate::train::{TrainError, load_run};
 /// trained on 3,000 synthetic scenes (its README.md has the commands and the numbers).
 pub const BUNDLED_MODEL: &str = "assets/models/small";
 
+/// The bundled DIM-OPGP baseline (`assets/configs/dim.toml`, same data and schedule as
+/// [`BUNDLED_MODEL`]; `opgp eval --compare`).
+pub const BUNDLED_DIM_MODEL: &str = "assets/models/dim";
+
+/// The bundled occupancy-only baseline (`assets/configs/occupancy-only.toml`;
+/// `opgp eval --compare`).
+pub const BUNDLED_OCCUPANCY_ONLY_MODEL: &str = "assets/models/occupancy-only";
+
 /// A trained [`Opgp`] on a burn device.
 pub struct NetworkStage1 {
     model: Opgp,
@@ -91,6 +99,25 @@ impl Stage1 for NetworkStage1 {
         self.run.display().to_string()
     }
 
+    fn predict_occupancy(&self, samples: &[Sample]) -> Result<Vec<f32>, EvalError> {
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let name = self.name();
+        let hi = host_input(&refs, &self.config.input).map_err(|e| EvalError::stage1(&name, e))?;
+        let input =
+            hi.to_tensors(&self.config, &self.device).map_err(|e| EvalError::stage1(&name, e))?;
+        let out = self.model.forward(&input);
+        let (g, n) = (self.config.input.output_grid, samples.len());
+        let occupancy = host(&name, sigmoid(out.occupancy), None)?;
+        let want = n * crate::shapes::N_CLASSES * crate::shapes::N_PRED_FRAMES * g * g;
+        if occupancy.len() != want {
+            return Err(EvalError::Shape(format!(
+                "{name}: {} occupancy values for {n} samples, expected {want}",
+                occupancy.len()
+            )));
+        }
+        Ok(occupancy)
+    }
+
     fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
         let refs: Vec<&Sample> = samples.iter().collect();
         let name = self.name();
@@ -102,6 +129,13 @@ impl Stage1 for NetworkStage1 {
         let input =
             hi.to_tensors(&self.config, &self.device).map_err(|e| EvalError::stage1(&name, e))?;
         let out = self.model.forward(&input);
+        let Some(plan) = out.plan else {
+            return Err(EvalError::stage1(
+                &name,
+                "this network has no planning head (plan.head = \"none\", occupancy only): \
+                 it can only be scored for occupancy (`opgp eval --compare` uses it so)",
+            ));
+        };
         let g = self.config.input.output_grid;
         let occupancy = sigmoid(out.occupancy);
         // On the GPU the flow stays there: stage 2 reads it in place.
@@ -114,8 +148,8 @@ impl Stage1 for NetworkStage1 {
             g,
             g,
             host(&name, occupancy.clone(), counter)?,
-            &host(&name, out.plans, counter)?,
-            host(&name, out.scores, counter)?,
+            &host(&name, plan.plans, counter)?,
+            host(&name, plan.scores, counter)?,
         )?
         .with_flow(flow);
         let current = self.config.current_class_channels();

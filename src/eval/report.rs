@@ -14,7 +14,7 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use super::accumulate::{EvalAccumulator, FrameScore, OCCUPANCY_CLASSES};
+use super::accumulate::{EvalAccumulator, FrameScore, OCCUPANCY_CLASSES, OccupancyTable};
 use super::exact::{Count, Discordance, ExactComfort, ExactPlanning, unscored};
 
 /// One row of Table I. Rates are fractions; `ci95` holds the 95 % interval of every rate
@@ -282,6 +282,16 @@ impl OccupancyRow {
     }
 }
 
+/// Table II of an occupancy table, by class name (`vehicle`, `pedestrian`, `cyclist`,
+/// `occluded`).
+pub fn occupancy_rows(t: &OccupancyTable) -> BTreeMap<String, OccupancyRow> {
+    OCCUPANCY_CLASSES
+        .iter()
+        .zip(&t.classes)
+        .map(|(n, f)| (n.to_string(), OccupancyRow::of(f)))
+        .collect()
+}
+
 /// Refiner outcomes in the report.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RefineSummary {
@@ -366,11 +376,7 @@ impl GpuReport {
 impl EvalReport {
     /// The report of an accumulator.
     pub fn new(acc: &EvalAccumulator, device: &str, stage1: &str) -> Self {
-        let occupancy = OCCUPANCY_CLASSES
-            .iter()
-            .zip(&acc.occupancy.classes)
-            .map(|(n, f)| (n.to_string(), OccupancyRow::of(f)))
-            .collect();
+        let occupancy = occupancy_rows(&acc.occupancy);
         let r = &acc.refine;
         Self {
             planning: PlanningTable {
@@ -590,7 +596,7 @@ impl EvalReport {
 }
 
 /// `value ± half-width` of a 95 % interval (3 decimals), or the value alone.
-fn with_ci(v: f64, ci: Option<[f64; 2]>) -> String {
+pub(crate) fn with_ci(v: f64, ci: Option<[f64; 2]>) -> String {
     match ci {
         Some([lo, hi]) => format!("{v:.3} ± {:.3}", 0.5 * (hi - lo)),
         None => format!("{v:.3}"),

@@ -29,9 +29,11 @@ use crate::refine::Refiner;
 use crate::womd::Scenario;
 use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
+use super::accumulate::SceneCollisions;
 use super::closed_loop::{ClosedLoopConfig, ClosedLoopPart, evaluate_scenarios};
 pub use super::partial::{PARTIAL_FORMAT, Partial, Timings, Transfers, merge_partials};
 pub use super::shard::ShardSpec;
+use super::stage1::Stage1Output;
 use super::stage1::predict_checked;
 use super::stage2::{Stage2Run, run_stage2};
 use super::{EvalAccumulator, EvalConfig, EvalError, Stage1};
@@ -273,26 +275,7 @@ impl Run<'_> {
         features: &FeatureConfig,
     ) -> Result<(), EvalError> {
         let t0 = Instant::now();
-        let built: Vec<_> = scenarios.par_iter().map(|s| scenario_samples(s, features)).collect();
-        let mut samples = Vec::with_capacity(built.len());
-        let acc = &mut self.state.accumulator;
-        for (s, b) in scenarios.iter().zip(built) {
-            match b {
-                Ok(r) => {
-                    for (reason, n) in r.repairs.iter() {
-                        acc.repair(reason, n);
-                    }
-                    for (_, sample) in r.samples {
-                        match sample {
-                            Ok(x) => samples.push(x),
-                            Err(e) => acc.skip(e.reason(), 1),
-                        }
-                    }
-                }
-                // A skip of the whole scenario counts at each of its anchors.
-                Err(e) => acc.skip(e.reason(), anchor_steps(s, features).len() as u64),
-            }
-        }
+        let samples = featurise(scenarios, features, &mut self.state.accumulator);
         self.state.timings.features_s += t0.elapsed().as_secs_f64();
         if let Some(part) = &mut self.state.closed_loop {
             evaluate_scenarios(
@@ -335,16 +318,7 @@ impl Run<'_> {
             .collect();
         for chunk in mine.chunks(self.options.batch_items) {
             let t0 = Instant::now();
-            let mut samples = Vec::with_capacity(chunk.len());
-            for &i in chunk {
-                match reader.get(i) {
-                    Ok(s) => samples.push(s),
-                    Err(CacheError::BadRecord { .. }) => {
-                        self.state.accumulator.skip("bad_record", 1)
-                    }
-                    Err(_) => self.state.accumulator.skip("corrupt_record", 1),
-                }
-            }
+            let samples = read_cached(&reader, chunk, &mut self.state.accumulator);
             self.state.timings.features_s += t0.elapsed().as_secs_f64();
             self.samples_batch(&samples, chunk.len() as u64)?;
             progress(self.state.items_done);
@@ -361,44 +335,24 @@ impl Run<'_> {
             let (t0, b0) = (Instant::now(), snap());
             let out = predict_checked(self.stage1, samples)?;
             let (t1, b1) = (Instant::now(), snap());
-            let Stage2Run { scenes, skips, refined, on_device } =
-                run_stage2(samples, &out, cfg, self.refiner)?;
+            let scored =
+                refine_and_score(samples, &out, cfg, self.refiner, &mut self.state.accumulator)?;
             let (t2, b2) = (Instant::now(), snap());
             if let Some(tr) = &mut self.state.transfers {
                 tr.stage1.add(b1.since(b0));
                 tr.stage2.add(b2.since(b1));
-                if on_device {
+                if scored.on_device {
                     tr.stage2_device_batches += 1;
                 } else {
                     tr.stage2_host_batches += 1;
                 }
             }
-            let acc = &mut self.state.accumulator;
-            for (_, reason) in &skips {
-                acc.skip(reason, 1);
-            }
-            if let Some(r) = &refined {
-                // Scenes in parallel, each into its own accumulator; integer sums make the
-                // merge order irrelevant.
-                let parts: Vec<Result<EvalAccumulator, EvalError>> = scenes
-                    .par_iter()
-                    .zip(&r.plans)
-                    .map(|(scene, plan)| {
-                        let mut a = EvalAccumulator::new(cfg);
-                        a.add_scene(&samples[scene.sample], &out, scene.sample, plan, cfg)?;
-                        Ok(a)
-                    })
-                    .collect();
-                for part in parts {
-                    acc.merge(&part?);
-                }
-            }
             let tm = &mut self.state.timings;
             tm.stage1_s += (t1 - t0).as_secs_f64();
-            tm.stage2_s += (t2 - t1).as_secs_f64();
-            tm.metrics_s += t2.elapsed().as_secs_f64();
+            tm.stage2_s += (t2 - t1).as_secs_f64() - scored.metrics_s;
+            tm.metrics_s += scored.metrics_s;
             tm.stage1_samples += samples.len() as u64;
-            tm.stage2_problems += scenes.len() as u64;
+            tm.stage2_problems += scored.scenes.len() as u64;
         }
         self.state.items_done += items;
         if let Some(p) = self.path {
@@ -408,9 +362,101 @@ impl Run<'_> {
     }
 }
 
+/// The samples of a batch of scenarios (validated, one per anchor step), featurised in
+/// parallel; skips and repairs are counted on `acc`.
+pub(crate) fn featurise(
+    scenarios: &[Scenario],
+    features: &FeatureConfig,
+    acc: &mut EvalAccumulator,
+) -> Vec<Sample> {
+    let built: Vec<_> = scenarios.par_iter().map(|s| scenario_samples(s, features)).collect();
+    let mut samples = Vec::with_capacity(built.len());
+    for (s, b) in scenarios.iter().zip(built) {
+        match b {
+            Ok(r) => {
+                for (reason, n) in r.repairs.iter() {
+                    acc.repair(reason, n);
+                }
+                for (_, sample) in r.samples {
+                    match sample {
+                        Ok(x) => samples.push(x),
+                        Err(e) => acc.skip(e.reason(), 1),
+                    }
+                }
+            }
+            // A skip of the whole scenario counts at each of its anchors.
+            Err(e) => acc.skip(e.reason(), anchor_steps(s, features).len() as u64),
+        }
+    }
+    samples
+}
+
+/// Cached samples `indices` of `reader`; records that cannot be read are counted on `acc`.
+pub(crate) fn read_cached(
+    reader: &CacheReader,
+    indices: &[usize],
+    acc: &mut EvalAccumulator,
+) -> Vec<Sample> {
+    let mut samples = Vec::with_capacity(indices.len());
+    for &i in indices {
+        match reader.get(i) {
+            Ok(s) => samples.push(s),
+            Err(CacheError::BadRecord { .. }) => acc.skip("bad_record", 1),
+            Err(_) => acc.skip("corrupt_record", 1),
+        }
+    }
+    samples
+}
+
+/// What [`refine_and_score`] did with one batch.
+pub(crate) struct ScoredBatch {
+    /// Each refined scene: (its sample's index in the batch, its collisions).
+    pub scenes: Vec<(usize, SceneCollisions)>,
+    /// Stage 2 ran on the device.
+    pub on_device: bool,
+    /// Seconds spent on the metrics (after stage 2).
+    pub metrics_s: f64,
+}
+
+/// Stage 2 on a batch's stage-1 output, then every scene into `acc` (scenes stage 2 cannot
+/// take are counted as skips).
+pub(crate) fn refine_and_score(
+    samples: &[Sample],
+    out: &Stage1Output,
+    cfg: &EvalConfig,
+    refiner: &Refiner,
+    acc: &mut EvalAccumulator,
+) -> Result<ScoredBatch, EvalError> {
+    let Stage2Run { scenes, skips, refined, on_device } = run_stage2(samples, out, cfg, refiner)?;
+    let t_metrics = Instant::now();
+    for (_, reason) in &skips {
+        acc.skip(reason, 1);
+    }
+    let mut scored = Vec::with_capacity(scenes.len());
+    if let Some(r) = &refined {
+        // Scenes in parallel, each into its own accumulator; integer sums make the merge
+        // order irrelevant.
+        let parts: Vec<Result<(EvalAccumulator, SceneCollisions), EvalError>> = scenes
+            .par_iter()
+            .zip(&r.plans)
+            .map(|(scene, plan)| {
+                let mut a = EvalAccumulator::new(cfg);
+                let c = a.add_scene(&samples[scene.sample], out, scene.sample, plan, cfg)?;
+                Ok((a, c))
+            })
+            .collect();
+        for (scene, part) in scenes.iter().zip(parts) {
+            let (a, c) = part?;
+            acc.merge(&a);
+            scored.push((scene.sample, c));
+        }
+    }
+    Ok(ScoredBatch { scenes: scored, on_device, metrics_s: t_metrics.elapsed().as_secs_f64() })
+}
+
 /// Skips and repairs recorded by `opgp preprocess` (`*.opgc.failures.json`), counted by
 /// reason. An unreadable failures file is an error: its counts would be lost.
-fn preprocess_failures(path: &Path) -> Result<(Counts, Counts), EvalError> {
+pub(crate) fn preprocess_failures(path: &Path) -> Result<(Counts, Counts), EvalError> {
     let (mut skipped, mut repaired) = (Counts::new(), Counts::new());
     for f in shard_files(path)? {
         let Some(file) = FailuresFile::read(&failures_path(&f))? else { continue };
@@ -425,4 +471,4 @@ fn preprocess_failures(path: &Path) -> Result<(Counts, Counts), EvalError> {
 }
 
 /// Counts by reason.
-type Counts = BTreeMap<String, u64>;
+pub(crate) type Counts = BTreeMap<String, u64>;

@@ -186,6 +186,13 @@ pub trait Stage1 {
     /// Predicts a batch. `samples` is never empty; the output must pass
     /// [`Stage1Output::validate`] for `samples.len()` and the samples' grid.
     fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError>;
+
+    /// Occupancy probabilities alone, `[B][4][5][H][W]` (as [`Stage1Output::occupancy`]).
+    /// Also for a network without a planning head (the occupancy-only baseline of
+    /// `opgp eval --compare`), whose [`Self::predict`] is an error.
+    fn predict_occupancy(&self, samples: &[Sample]) -> Result<Vec<f32>, EvalError> {
+        Ok(self.predict(samples)?.occupancy)
+    }
 }
 
 /// `stage1`'s prediction for `samples`, checked against their count and grid.

@@ -215,7 +215,10 @@ impl Default for OccupancyConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanConfig {
-    /// Number of modes k. Paper: 6 (the released code: 9).
+    /// Which planning head the network carries. Paper: `modes` (OPGP); `dim` and `none` are
+    /// the paper's Table I / Table II baselines (`opgp eval --compare`).
+    pub head: PlanHeadKind,
+    /// Number of modes k. Paper: 6 (the released code: 9). Must be 1 for `head = "dim"`.
     pub modes: usize,
     /// Attention heads. Paper: 8.
     pub heads: usize,
@@ -234,6 +237,7 @@ pub struct PlanConfig {
 impl Default for PlanConfig {
     fn default() -> Self {
         Self {
+            head: PlanHeadKind::Modes,
             modes: 6,
             heads: 8,
             ff_dim: 1024,
@@ -241,6 +245,32 @@ impl Default for PlanConfig {
             dt: 0.1,
             max_accel: 5.0,
             max_yaw_rate: 1.0,
+        }
+    }
+}
+
+/// The planning head of the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanHeadKind {
+    /// k scored modes trained by winner-take-all and a score cross-entropy (OPGP, the paper).
+    #[default]
+    Modes,
+    /// One Gaussian trajectory, mean and per-step scale, trained by negative log-likelihood on
+    /// the logged plan (DIM-OPGP of the paper's Table I, after Rhinehart et al.'s Deep
+    /// Imitative Models, on OPGP's encoders); its plan is the mean. Needs `modes = 1`.
+    Dim,
+    /// No planning head: an occupancy-only network (STrajNet-style, the paper's Table II).
+    None,
+}
+
+impl PlanHeadKind {
+    /// The name in config files (`plan.head = "…"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Modes => "modes",
+            Self::Dim => "dim",
+            Self::None => "none",
         }
     }
 }
@@ -585,6 +615,12 @@ impl OpgpConfig {
         }
         if self.plan.modes == 0 || !(0.0..1.0).contains(&self.dropout) {
             return bad("plan.modes must be > 0 and dropout in [0, 1)".into());
+        }
+        if self.plan.head == PlanHeadKind::Dim && self.plan.modes != 1 {
+            return bad(format!(
+                "plan.head = \"dim\" is one Gaussian trajectory: set plan.modes = 1 (got {})",
+                self.plan.modes
+            ));
         }
         Ok(())
     }

@@ -5,7 +5,8 @@
 //!
 //! Fixed relative to the released code: the heading target is the heading (the loader fed
 //! vy, §13 #6) and the heading error is wrapped to (−π, π] ([`wrap_angle`]), invalid future
-//! steps are left out, and the flow normaliser is never zero. Configurable beyond it
+//! steps are left out, and the flow normaliser is never zero. The DIM baseline's head is
+//! trained by a Gaussian negative log-likelihood instead ([`gaussian_nll`]). Configurable beyond it
 //! ([`LossConfig`]): each class's focal loss normalised by its positive cells instead of all
 //! cells, and the score cross-entropy taught the min-FDE mode instead of the plan winner.
 
@@ -237,14 +238,63 @@ fn plan_loss(
     (plan_term.mul_scalar(cfg.plan_weight), ce.mul_scalar(cfg.score_weight))
 }
 
-/// All losses of a forward pass against its targets.
+/// Log scales are clamped to this range (σ from 0.05 to 20 m or rad) so that one badly
+/// predicted step cannot make the likelihood infinite (σ → 0) or flat (σ → ∞). A clamped
+/// scale gets no gradient; the range is wide enough that a trained one stays inside it.
+const LOG_SCALE_RANGE: (f32, f32) = (-3.0, 3.0);
+
+/// Gaussian negative log-likelihood of the logged future under one predicted trajectory, per
+/// valid (step, coordinate), heading error wrapped:
+/// `mean over valid (s, c) of  ½ (d / σ)² + log σ + ½ log 2π`, `σ = exp(clamp(log_scale))`.
+/// The DIM baseline's loss (Rhinehart et al. fit a likelihood over whole trajectories; with
+/// independent per-step Gaussians that likelihood is this sum).
+///
+/// # Shapes
+/// - mean, log_scale: `[B, S, 3]`; gt: `[B, S, 5]` (x, y, heading, …); valid: `[B, S]`
+/// - output: `[1]`
+pub fn gaussian_nll(
+    mean: Tensor<3>,
+    log_scale: Tensor<3>,
+    gt: Tensor<3>,
+    valid: Tensor<2>,
+) -> Tensor<1> {
+    let diff = mean - gt.narrow(2, 0, 3);
+    let diff = Tensor::cat(vec![diff.clone().narrow(2, 0, 2), wrap_angle(diff.narrow(2, 2, 1))], 2);
+    let log_scale = log_scale.clamp(LOG_SCALE_RANGE.0, LOG_SCALE_RANGE.1);
+    let z = diff / log_scale.clone().exp();
+    let half_log_tau = 0.5 * std::f32::consts::TAU.ln();
+    let nll = (z.square().mul_scalar(0.5) + log_scale).add_scalar(half_log_tau);
+    let nll = nll * valid.clone().unsqueeze_dim::<3>(2);
+    let n = valid.sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
+    nll.sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n
+}
+
+/// All losses of a forward pass against its targets. Without a planning head the plan and
+/// score terms are zero; the DIM head's plan term is `plan_weight ·` [`gaussian_nll`] and its
+/// score term zero.
 pub fn opgp_loss(out: &OpgpOutput, targets: &ModelTargets, cfg: &LossConfig) -> LossTerms {
+    let device = out.occupancy.device();
     let occupancy = occupancy_loss(out.occupancy.clone(), targets, cfg);
     let flow = match (&out.flow, &targets.flow) {
         (Some(f), Some(t)) => flow_loss(f.clone(), t.clone()).mul_scalar(cfg.flow_weight),
-        _ => Tensor::zeros([1], &out.occupancy.device()),
+        _ => Tensor::zeros([1], &device),
     };
-    let (plan, score) = plan_loss(out.plans.clone(), out.scores.clone(), targets, cfg);
+    let (plan, score) = match &out.plan {
+        None => (Tensor::zeros([1], &device), Tensor::zeros([1], &device)),
+        Some(p) => match &p.log_scale {
+            Some(log_scale) => {
+                let [b, _, s, _] = p.plans.dims();
+                let nll = gaussian_nll(
+                    p.plans.clone().narrow(1, 0, 1).reshape([b, s, 3]),
+                    log_scale.clone().narrow(1, 0, 1).reshape([b, s, 3]),
+                    targets.ego_future.clone(),
+                    targets.ego_future_valid.clone(),
+                );
+                (nll.mul_scalar(cfg.plan_weight), Tensor::zeros([1], &device))
+            }
+            None => plan_loss(p.plans.clone(), p.scores.clone(), targets, cfg),
+        },
+    };
     let total = occupancy.clone() + flow.clone() + plan.clone() + score.clone();
     LossTerms { total, occupancy, flow, plan, score }
 }

@@ -33,11 +33,12 @@ use burn::tensor::{Device, Tensor};
 
 pub use config::{
     InputConfig, LossConfig, OccupancyConfig, OccupancyNormalisation, OpgpConfig, PlanConfig,
-    ScoreTarget, TrainConfig, VectorConfig, VisualConfig,
+    PlanHeadKind, ScoreTarget, TrainConfig, VectorConfig, VisualConfig,
 };
 pub use input::{HostBatch, HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
 pub use loss::{
-    LossTerms, focal_loss, min_fde_mode, opgp_loss, smooth_l1, winner_take_all, wrap_angle,
+    LossTerms, focal_loss, gaussian_nll, min_fde_mode, opgp_loss, smooth_l1, winner_take_all,
+    wrap_angle,
 };
 pub use plan_head::{PlanOutput, integrate_unicycle};
 
@@ -86,18 +87,28 @@ pub enum ModelError {
 /// # Shapes
 /// - `occupancy`: `[B, 4, 5, H, W]` logits (vehicle, pedestrian, cyclist, occluded; t = 1…5 s)
 /// - `flow`: `[B, 2, 5, H, W]` backward flow (dx, dy) in cells, `None` without a flow head
-/// - `plans`: `[B, k, 50, 3]` (x, y, heading), ego frame
-/// - `scores`: `[B, k]` mode logits
+/// - `plan`: plans `[B, k, 50, 3]` (x, y, heading, ego frame) and scores `[B, k]` (mode
+///   logits); `None` for an occupancy-only network (`plan.head = "none"`)
 #[derive(Debug, Clone)]
 pub struct OpgpOutput {
     /// `[B, 4, 5, H, W]`
     pub occupancy: Tensor<5>,
     /// `[B, 2, 5, H, W]`
     pub flow: Option<Tensor<5>>,
-    /// `[B, k, 50, 3]`
-    pub plans: Tensor<4>,
-    /// `[B, k]`
-    pub scores: Tensor<2>,
+    /// Plans, scores (and the DIM head's scales); `None` without a planning head.
+    pub plan: Option<PlanOutput>,
+}
+
+impl OpgpOutput {
+    /// The plans `[B, k, 50, 3]`; `None` without a planning head.
+    pub fn plans(&self) -> Option<Tensor<4>> {
+        self.plan.as_ref().map(|p| p.plans.clone())
+    }
+
+    /// The mode logits `[B, k]`; `None` without a planning head.
+    pub fn scores(&self) -> Option<Tensor<2>> {
+        self.plan.as_ref().map(|p| p.scores.clone())
+    }
 }
 
 /// The OPGP stage-1 network.
@@ -106,7 +117,7 @@ pub struct Opgp {
     visual: VisualEncoder,
     vector: VectorEncoder,
     occupancy: OccupancyDecoder,
-    plan: PlanHead,
+    plan: Option<PlanHead>,
     // Plan integration constants (dt, clamps); copied so `forward` needs no config.
     dt: f32,
     max_accel: f32,
@@ -122,7 +133,7 @@ impl Opgp {
             visual: VisualEncoder::new(cfg, device),
             vector: VectorEncoder::new(cfg, device),
             occupancy: OccupancyDecoder::new(cfg, device),
-            plan: PlanHead::new(cfg, device),
+            plan: (cfg.plan.head != PlanHeadKind::None).then(|| PlanHead::new(cfg, device)),
             dt: cfg.plan.dt,
             max_accel: cfg.plan.max_accel,
             max_yaw_rate: cfg.plan.max_yaw_rate,
@@ -144,9 +155,11 @@ impl Opgp {
             max_yaw_rate: self.max_yaw_rate,
             ..PlanConfig::default()
         };
-        let bev = maps[maps.len() - 1].clone();
-        let plan = self.plan.forward(&scene, bev, input.ego_state.clone(), &plan_cfg);
-        OpgpOutput { occupancy: occ.logits, flow: occ.flow, plans: plan.plans, scores: plan.scores }
+        let plan = self.plan.as_ref().map(|head| {
+            let bev = maps[maps.len() - 1].clone();
+            head.forward(&scene, bev, input.ego_state.clone(), &plan_cfg)
+        });
+        OpgpOutput { occupancy: occ.logits, flow: occ.flow, plan }
     }
 
     /// Number of scalar parameters.

@@ -4,6 +4,10 @@
 //! are integrated by a unicycle model from the ego's true current speed and heading (the
 //! released code reads θ0 and v0 from the wrong columns, OPGP-REFERENCE.md §13 #7).
 //!
+//! With `plan.head = "dim"` the head has one mode and a third MLP that predicts the log scale
+//! of a Gaussian around the integrated plan at each step (DIM-OPGP, trained by
+//! [`super::loss::gaussian_nll`]).
+//!
 //! Mode queries start from N(0, 1) (the code: Kaiming-uniform, ≈ ±0.05): at that scale the
 //! k queries are almost equal and winner-take-all needs many steps to pull the modes apart.
 
@@ -15,7 +19,7 @@ use burn::nn::{
 use burn::tensor::activation::{elu, gelu};
 use burn::tensor::{Device, Tensor};
 
-use super::config::{OpgpConfig, PlanConfig};
+use super::config::{OpgpConfig, PlanConfig, PlanHeadKind};
 use super::layers::{FeedForward, mha};
 use super::vector::SceneEncoding;
 
@@ -75,6 +79,9 @@ pub struct PlanOutput {
     pub plans: Tensor<4>,
     /// `[B, K]` mode logits.
     pub scores: Tensor<2>,
+    /// `[B, K, S, 3]` log standard deviation of (x, y, heading) per step: the DIM head's
+    /// Gaussian around `plans` (`None` for the scored-modes head).
+    pub log_scale: Option<Tensor<4>>,
 }
 
 /// The planning head.
@@ -90,6 +97,8 @@ pub struct PlanHead {
     norm2: LayerNorm,
     actions: EluMlp,
     score: EluMlp,
+    // DIM head only: the per-step log scale of (x, y, heading).
+    log_scale: Option<EluMlp>,
     steps: usize,
 }
 
@@ -110,6 +119,8 @@ impl PlanHead {
             norm2: LayerNormConfig::new(d).init(device),
             actions: EluMlp::new(d, p.head_hidden, 2 * steps, cfg.dropout, device),
             score: EluMlp::new(d, p.head_hidden, 1, cfg.dropout, device),
+            log_scale: (p.head == PlanHeadKind::Dim)
+                .then(|| EluMlp::new(d, p.head_hidden, 3 * steps, cfg.dropout, device)),
             steps,
         }
     }
@@ -138,7 +149,9 @@ impl PlanHead {
         let h = self.norm1.forward(cross + bev + q);
         let h = self.norm2.forward(h.clone() + self.ffn.forward(h));
         let actions = self.actions.forward(h.clone()).reshape([b, k, self.steps, 2]);
+        let log_scale =
+            self.log_scale.as_ref().map(|m| m.forward(h.clone()).reshape([b, k, self.steps, 3]));
         let scores = self.score.forward(h).reshape([b, k]);
-        PlanOutput { plans: integrate_unicycle(actions, ego_state, cfg), scores }
+        PlanOutput { plans: integrate_unicycle(actions, ego_state, cfg), scores, log_scale }
     }
 }

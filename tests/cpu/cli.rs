@@ -253,3 +253,77 @@ fn preprocess_with_an_anchor_stride_writes_four_samples_per_scene() {
     let (ok, _, err) = opgp(&["preprocess", "--input", &bundled_shard(), "--out", c]);
     assert!(!ok && err.contains("feature config hash"), "{err}");
 }
+
+/// `eval --compare` with a baseline that is not there, or a network in the wrong slot, is one
+/// clear line naming it.
+#[test]
+fn eval_compare_with_a_missing_or_wrong_baseline_is_a_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("o");
+    let out = out.to_str().expect("utf-8");
+    let shard = bundled_shard();
+    let missing = dir.path().join("no-such-dim");
+    let small = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/small");
+    for (flag, value, want) in [
+        ("--dim-checkpoint", missing.to_str().expect("utf-8"), "no-such-dim"),
+        ("--occupancy-only-checkpoint", small, "plan.head = \"modes\", this needs \"none\""),
+    ] {
+        let (ok, _, err) =
+            opgp(&["eval", "--compare", flag, value, "--data", &shard, "--out", out]);
+        assert!(!ok, "{flag} {value}");
+        let line = err
+            .lines()
+            .find(|l| l.starts_with("error"))
+            .unwrap_or_else(|| panic!("an error line in {err}"));
+        assert!(line.contains(want), "{line}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}
+
+/// `eval --compare --json` with the bundled networks on the bundled shard: every row and key
+/// the acceptance check reads, report files beside, and its OPGP rows equal to a plain
+/// `opgp eval` of the same scenes (the bundled networks are in the right slots).
+#[test]
+fn eval_compare_runs_the_bundled_baselines_and_matches_plain_eval() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let shard = bundled_shard();
+    let out = dir.path().join("c");
+    let (ok, stdout, err) = opgp(&[
+        "eval",
+        "--compare",
+        "--json",
+        "--data",
+        &shard,
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    let c = &v["compare"];
+    for row in [
+        "vanilla_il",
+        "dim",
+        "dim_stage2",
+        "opgp",
+        "opgp_no_warp",
+        "opgp_no_safety",
+        "opgp_oracle",
+        "constant_velocity",
+    ] {
+        for k in ["collision_rate", "l2_5s", "jerk"] {
+            assert!(c["planning"][row]["ci95"][k].is_array(), "{row}.ci95.{k}");
+        }
+    }
+    assert!(c["models"]["dim"].as_str().is_some_and(|m| m.ends_with("assets/models/dim")));
+    assert!(out.join("compare.json").is_file() && out.join("compare.md").is_file());
+
+    let plain = dir.path().join("p");
+    let (ok, stdout, err) =
+        opgp(&["eval", "--json", "--data", &shard, "--out", plain.to_str().expect("utf-8")]);
+    assert!(ok, "{err}");
+    let p: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    assert_eq!(c["scenes"], p["scenes"]);
+    assert_eq!(c["planning"]["opgp"], p["planning"]["opgp"]);
+    assert_eq!(c["planning"]["vanilla_il"], p["planning"]["vanilla_il"]);
+    assert_eq!(c["occupancy"]["opgp"], p["occupancy"]);
+}

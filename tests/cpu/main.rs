@@ -12,6 +12,7 @@ mod common;
 mod cache;
 mod cli;
 mod closed_loop;
+mod compare;
 mod eval;
 mod features;
 mod hostile;

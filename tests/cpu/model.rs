@@ -7,8 +7,8 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use opgp::model::layers::upsample_bilinear_2x;
 use opgp::model::{
-    ModelError, Opgp, OpgpConfig, PlanConfig, focal_loss, integrate_unicycle, min_fde_mode,
-    opgp_loss, synthetic_batch, winner_take_all, wrap_angle,
+    ModelError, Opgp, OpgpConfig, PlanConfig, PlanHeadKind, focal_loss, gaussian_nll,
+    integrate_unicycle, min_fde_mode, opgp_loss, synthetic_batch, winner_take_all, wrap_angle,
 };
 
 use crate::common::rng as common_rng;
@@ -42,10 +42,10 @@ fn check_shapes(cfg: &OpgpConfig, batch: usize) {
     let out = model.forward(&hi.to_tensors(cfg, &device).expect("shapes"));
     let (g, k) = (cfg.input.output_grid, cfg.plan.modes);
     assert_eq!(out.occupancy.dims(), [batch, 4, 5, g, g]);
-    assert_eq!(out.flow.expect("flow head").dims(), [batch, 2, 5, g, g]);
-    assert_eq!(out.plans.dims(), [batch, k, 50, 3]);
-    assert_eq!(out.scores.dims(), [batch, k]);
-    assert!(values(out.plans).iter().all(|v| v.is_finite()));
+    assert_eq!(out.flow.as_ref().expect("flow head").dims(), [batch, 2, 5, g, g]);
+    assert_eq!(out.plans().expect("planning head").dims(), [batch, k, 50, 3]);
+    assert_eq!(out.scores().expect("planning head").dims(), [batch, k]);
+    assert!(values(out.plans().expect("planning head")).iter().all(|v| v.is_finite()));
 }
 
 #[test]
@@ -111,12 +111,18 @@ fn padded_agents_and_map_points_do_not_change_outputs() {
         *v -= 3.0;
     }
     let b = model.forward(&hi.to_tensors(&cfg, &device).expect("shapes"));
-    assert_eq!(values(a.plans.clone()), values(b.plans));
+    assert_eq!(
+        values(a.plans().expect("planning head")),
+        values(b.plans().expect("planning head"))
+    );
     assert_eq!(values(a.occupancy.clone()), values(b.occupancy));
     // …while a valid agent does matter.
     hi.agents[0] += 1.0;
     let c = model.forward(&hi.to_tensors(&cfg, &device).expect("shapes"));
-    assert_ne!(values(a.plans), values(c.plans));
+    assert_ne!(
+        values(a.plans().expect("planning head")),
+        values(c.plans().expect("planning head"))
+    );
 }
 
 /// Trains on 8 fixed synthetic samples (full batch) and returns the loss per step.
@@ -181,14 +187,20 @@ fn saved_and_loaded_model_gives_identical_outputs() {
     let other = Opgp::new(&cfg, &device).expect("valid");
     let want = original.forward(&input);
     assert_ne!(
-        values(other.forward(&input).plans),
-        values(want.plans.clone()),
+        values(other.forward(&input).plans().expect("planning head")),
+        values(want.plans().expect("planning head")),
         "seeds should differ"
     );
     let loaded = other.load(&path).expect("load");
     let got = loaded.forward(&input);
-    assert_eq!(values(got.plans), values(want.plans));
-    assert_eq!(values(got.scores), values(want.scores));
+    assert_eq!(
+        values(got.plans().expect("planning head")),
+        values(want.plans().expect("planning head"))
+    );
+    assert_eq!(
+        values(got.scores().expect("planning head")),
+        values(want.scores().expect("planning head"))
+    );
     assert_eq!(values(got.occupancy), values(want.occupancy));
     // A checkpoint of another architecture is an error, not a panic.
     let paper = with_grid(config("paper.toml"), 32);
@@ -403,8 +415,11 @@ fn tiny_case(
     let out = opgp::model::OpgpOutput {
         occupancy: Tensor::zeros([1, 4, 1, 2, 2], &device),
         flow: None,
-        plans,
-        scores: Tensor::<2>::from_data(TensorData::new(scores, [1, k]), &device),
+        plan: Some(opgp::model::PlanOutput {
+            plans,
+            scores: Tensor::<2>::from_data(TensorData::new(scores, [1, k]), &device),
+            log_scale: None,
+        }),
     };
     let t = opgp::model::ModelTargets {
         occupancy: Tensor::<5>::from_data(
@@ -501,7 +516,12 @@ fn lane_codes_are_embedded_and_clamped_to_their_table() {
         for p in hi.lanes.chunks_exact_mut(lf) {
             p[10] = code;
         }
-        values(model.forward(&hi.to_tensors(&cfg, &device).expect("shapes")).plans)
+        values(
+            model
+                .forward(&hi.to_tensors(&cfg, &device).expect("shapes"))
+                .plans()
+                .expect("planning head"),
+        )
     };
     let (one, three, far) =
         (with_lane_type(&mut hi, 1.0), with_lane_type(&mut hi, 3.0), with_lane_type(&mut hi, 99.0));
@@ -560,4 +580,160 @@ fn prior_probability_sets_the_initial_class_probabilities() {
     assert!((0.0033..0.03).contains(&prior), "prior 0.01: median p {prior}");
     cfg.occupancy.prior_probability = Some(1.5);
     assert!(matches!(cfg.validate(), Err(ModelError::Config(_))));
+}
+
+/// `plan.head = "dim"` needs one mode; "none" has no planning head at all.
+#[test]
+fn baseline_heads_validate_and_shape_their_outputs() {
+    let _g = rng_lock();
+    let mut cfg = with_grid(config("tiny.toml"), 32);
+    cfg.plan.head = PlanHeadKind::Dim;
+    let err = cfg.validate().expect_err("dim with 6 modes");
+    assert!(err.to_string().contains("plan.modes = 1"), "{err}");
+    cfg.plan.modes = 1;
+    cfg.validate().expect("dim with one mode");
+    let device = Device::ndarray();
+    device.seed(3);
+    let dim = Opgp::new(&cfg, &device).expect("dim network");
+    let (hi, _) = synthetic_batch(&cfg, 2, 1);
+    let input = hi.to_tensors(&cfg, &device).expect("shapes");
+    let plan = dim.forward(&input).plan.expect("dim has a plan");
+    assert_eq!(plan.plans.dims(), [2, 1, 50, 3]);
+    assert_eq!(plan.log_scale.expect("dim predicts its scale").dims(), [2, 1, 50, 3]);
+
+    // Without a planning head: no plan, the same occupancy shape, and exactly the planning
+    // head's parameters fewer (the DIM network's are the modes head's plus its scale MLP).
+    let modes = with_grid(config("tiny.toml"), 32);
+    let mut none = modes.clone();
+    none.plan.head = PlanHeadKind::None;
+    let full = Opgp::new(&modes, &device).expect("full network");
+    let occ_only = Opgp::new(&none, &device).expect("occupancy-only network");
+    let (a, b) = (full.forward(&input), occ_only.forward(&input));
+    assert!(b.plan.is_none());
+    assert_eq!(a.occupancy.dims(), b.occupancy.dims());
+    assert!(values(b.occupancy).iter().all(|v| v.is_finite()));
+    let (d, h, steps) = (modes.vector.d_model, modes.plan.head_hidden, 50);
+    // One query per mode: 6 queries (full) vs 1 (dim); the scale MLP: d·h + h + h·3S + 3S.
+    let queries = (modes.plan.modes - 1) * d;
+    let scale_mlp = d * h + h + h * 3 * steps + 3 * steps;
+    assert_eq!(dim.num_params() + queries, full.num_params() + scale_mlp);
+    assert!(occ_only.num_params() < dim.num_params().min(full.num_params()));
+}
+
+/// The DIM loss against hand-derived values: one sample, two steps, the second invalid; a
+/// heading error of 2π + 0.1 wraps to 0.1; a log scale of 5 is clamped to 3.
+#[test]
+fn gaussian_nll_is_hand_derived_and_its_gradient_matches_finite_differences() {
+    let device = Device::ndarray();
+    let t3 =
+        |v: Vec<f32>, s: [usize; 3], d: &Device| Tensor::<3>::from_data(TensorData::new(v, s), d);
+    let mean = vec![1.0, 2.0, 0.1 + 2.0 * std::f32::consts::PI, 9.0, 9.0, 9.0];
+    let log_scale = vec![0.0, 0.5_f32.ln(), 5.0, 0.0, 0.0, 0.0];
+    let gt = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let valid = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2]), &device);
+    let got = gaussian_nll(
+        t3(mean.clone(), [1, 2, 3], &device),
+        t3(log_scale.clone(), [1, 2, 3], &device),
+        t3(gt.clone(), [1, 2, 5], &device),
+        valid.clone(),
+    )
+    .into_scalar::<f32>();
+    let h = 0.5 * (2.0 * std::f64::consts::PI).ln();
+    // x: d = 1, σ = 1; y: d = 2, σ = 0.5 (z = 4); heading: d = 0.1, σ = e³.
+    let want =
+        ((0.5 + h) + (0.5 * 16.0 + 0.5f64.ln() + h) + (0.5 * (0.1 / 3f64.exp()).powi(2) + 3.0 + h))
+            / 3.0;
+    assert!((f64::from(got) - want).abs() < 1e-5, "nll {got}, want {want}");
+
+    // Gradient with respect to the mean and the (unclamped) log scale.
+    let ad = Device::ndarray().autodiff();
+    let ls = vec![0.2, -0.4, 0.1, 0.0, 0.0, 0.0];
+    let nll = |m: Vec<f32>, s: Vec<f32>| -> f64 {
+        let v = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2]), &device);
+        f64::from(
+            gaussian_nll(
+                t3(m, [1, 2, 3], &device),
+                t3(s, [1, 2, 3], &device),
+                t3(gt.clone(), [1, 2, 5], &device),
+                v,
+            )
+            .into_scalar::<f32>(),
+        )
+    };
+    let m = t3(mean.clone(), [1, 2, 3], &ad).require_grad();
+    let s = t3(ls.clone(), [1, 2, 3], &ad).require_grad();
+    let vad = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0], [1, 2]), &ad);
+    let grads = gaussian_nll(m.clone(), s.clone(), t3(gt.clone(), [1, 2, 5], &ad), vad).backward();
+    let (gm, gs) =
+        (values(m.grad(&grads).expect("mean grad")), values(s.grad(&grads).expect("scale grad")));
+    let eps = 1e-2f32;
+    for i in 0..6 {
+        let bump = |v: &[f32], d: f32| {
+            let mut v = v.to_vec();
+            v[i] += d;
+            v
+        };
+        let fd_m = (nll(bump(&mean, eps), ls.clone()) - nll(bump(&mean, -eps), ls.clone()))
+            / (2.0 * f64::from(eps));
+        let fd_s = (nll(mean.clone(), bump(&ls, eps)) - nll(mean.clone(), bump(&ls, -eps)))
+            / (2.0 * f64::from(eps));
+        assert!(
+            (f64::from(gm[i]) - fd_m).abs() < 2e-3 * (1.0 + fd_m.abs()),
+            "d/dmean[{i}] {} vs {fd_m}",
+            gm[i]
+        );
+        assert!(
+            (f64::from(gs[i]) - fd_s).abs() < 2e-3 * (1.0 + fd_s.abs()),
+            "d/dlog_scale[{i}] {} vs {fd_s}",
+            gs[i]
+        );
+    }
+    // The invalid step contributes nothing.
+    assert_eq!(&gm[3..], &[0.0; 3]);
+}
+
+/// The DIM network's plan term is plan_weight · NLL of its one plan and its score term is zero;
+/// without a planning head both are zero; the occupancy term does not depend on the head.
+#[test]
+fn baseline_losses_use_the_likelihood_or_nothing() {
+    let _g = rng_lock();
+    let device = Device::ndarray();
+    let mut dim_cfg = with_grid(config("tiny.toml"), 32);
+    dim_cfg.plan.head = PlanHeadKind::Dim;
+    dim_cfg.plan.modes = 1;
+    dim_cfg.loss.plan_weight = 2.0;
+    device.seed(6);
+    let dim = Opgp::new(&dim_cfg, &device).expect("dim");
+    let (hi, ht) = synthetic_batch(&dim_cfg, 2, 5);
+    let input = hi.to_tensors(&dim_cfg, &device).expect("shapes");
+    let targets = ht.to_tensors(&dim_cfg, &device).expect("targets");
+    let out = dim.forward(&input);
+    let terms = opgp_loss(&out, &targets, &dim_cfg.loss);
+    let p = out.plan.clone().expect("plan");
+    let nll = gaussian_nll(
+        p.plans.reshape([2, 50, 3]),
+        p.log_scale.expect("scale").reshape([2, 50, 3]),
+        targets.ego_future.clone(),
+        targets.ego_future_valid.clone(),
+    );
+    let [occ, flow, plan, score, total] = [
+        values(terms.occupancy.clone())[0],
+        values(terms.flow.clone())[0],
+        values(terms.plan.clone())[0],
+        values(terms.score.clone())[0],
+        values(terms.total.clone())[0],
+    ];
+    assert!((plan - 2.0 * values(nll)[0]).abs() < 1e-5, "plan term {plan}");
+    assert_eq!(score, 0.0);
+    let sum = occ + flow + plan;
+    assert!((total - sum).abs() < 1e-4 * sum.abs().max(1.0));
+
+    let mut none_cfg = dim_cfg.clone();
+    none_cfg.plan.head = PlanHeadKind::None;
+    none_cfg.plan.modes = 6;
+    device.seed(6);
+    let none = Opgp::new(&none_cfg, &device).expect("occupancy only");
+    let t = opgp_loss(&none.forward(&input), &targets, &none_cfg.loss);
+    assert_eq!((values(t.plan)[0], values(t.score)[0]), (0.0, 0.0));
+    assert!((values(t.occupancy)[0] - occ).abs() < 1e-5);
 }

@@ -467,7 +467,10 @@ fn validation_metrics_match_a_recount_from_the_outputs() {
     let (hi, ht) = host_batch(&refs, &cfg.input).expect("batch");
     let out = model.forward(&hi.to_tensors(&cfg, &device).expect("tensors"));
     let f = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().expect("f32");
-    let (plans, scores) = (f(out.plans), out.scores.into_data().try_to_vec::<f32>().expect("f32"));
+    let (plans, scores) = (
+        f(out.plans().expect("planning head")),
+        out.scores().expect("planning head").into_data().try_to_vec::<f32>().expect("f32"),
+    );
     let flow = out.flow.expect("flow head").into_data().try_to_vec::<f32>().expect("f32");
     let (k, steps) = (cfg.plan.modes, cfg.input.future_steps);
     let (mut top1_fde, mut hits, mut min_ade) = (0.0f64, 0usize, 0.0f64);

@@ -134,10 +134,10 @@ fn tiny_forward_on_wgpu_equals_ndarray() {
         let model = tiny_on(&cfg, &ckpt, device);
         let out = model.forward(&batch.input.to_tensors(&cfg, device).expect("input shapes"));
         (
-            values(out.occupancy),
-            values(out.flow.expect("tiny has a flow head")),
-            values(out.plans),
-            values(out.scores),
+            values(out.occupancy.clone()),
+            values(out.flow.clone().expect("tiny has a flow head")),
+            values(out.plans().expect("planning head")),
+            values(out.scores().expect("planning head")),
         )
     };
     let (c, g) = (run(&cpu()), run(gpu));
