@@ -268,8 +268,13 @@ fn network_of(
     let head = net.config().plan.head;
     if !heads.contains(&head) {
         let want: Vec<String> = heads.iter().map(|h| format!("\"{}\"", h.name())).collect();
+        let hint = if head == PlanHeadKind::None {
+            " (an occupancy-only network has no plans: `opgp eval --compare` scores its occupancy)"
+        } else {
+            ""
+        };
         bail!(
-            "{} has plan.head = \"{}\", this needs {}",
+            "{} has plan.head = \"{}\", this needs {}{hint}",
             run.display(),
             head.name(),
             want.join(" or ")
