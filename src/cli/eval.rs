@@ -287,6 +287,16 @@ fn network_of(
     })
 }
 
+/// The spinner of a run over scenes (`{pos} scenes`, elapsed time, a message).
+fn scenes_spinner() -> ProgressBar {
+    let bar = ProgressBar::new_spinner();
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {pos} scenes  [{elapsed_precise}]  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+    );
+    bar
+}
+
 /// `opgp eval --compare`.
 fn run_compare(
     args: &EvalArgs,
@@ -319,11 +329,7 @@ fn run_compare(
         refiner,
         device: device.clone(),
     };
-    let bar = ProgressBar::new_spinner();
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} {pos} scenes  [{elapsed_precise}]  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
-    );
+    let bar = scenes_spinner();
     bar.set_message(format!("comparing 3 networks, 6 stage-2 arms on {device}"));
     let report = compare(input, &models, compute.gpu(), &options, &mut |n| bar.set_position(n))
         .context("comparing the baselines")?;
@@ -388,11 +394,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         config: cfg,
         closed_loop: closed_loop_of(&args)?,
     };
-    let bar = ProgressBar::new_spinner();
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} {pos} scenes  [{elapsed_precise}]  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_spinner()),
-    );
+    let bar = scenes_spinner();
     bar.set_message(format!("shard {}/{} on {device}", shard.index, shard.count));
     let outcome = evaluate_with_progress(&input, stage1.as_ref(), &refiner, &options, &mut |n| {
         bar.set_position(n)

@@ -43,13 +43,14 @@ use super::report::{
     occupancy_rows, with_ci,
 };
 use super::run::{EvalInput, featurise, preprocess_failures, read_cached, refine_and_score};
-use super::stage1::{ConstantVelocity, Stage1, Stage1Output, predict_checked};
+use super::stage1::{
+    ConstantVelocity, Stage1, Stage1Output, predict_checked, predict_occupancy_checked,
+};
 use super::{EvalAccumulator, EvalConfig, EvalError, OccupancyTable};
 use crate::cache::CacheReader;
 use crate::features::Sample;
 use crate::gpu::GpuContext;
 use crate::refine::{Refiner, RefinerConfig};
-use crate::shapes::{N_CLASSES, N_PRED_FRAMES};
 use crate::womd::Scenario;
 use crate::womd::tfrecord::{ReaderOptions, ScenarioStream};
 
@@ -190,8 +191,17 @@ pub enum Arm {
     ConstantVelocity,
 }
 
+/// Every arm, in declaration order (so `ARMS[a as usize] == a`).
 const ARMS: [Arm; 6] =
     [Arm::Opgp, Arm::NoWarp, Arm::NoSafety, Arm::Oracle, Arm::Dim, Arm::ConstantVelocity];
+
+const _: () = {
+    let mut i = 0;
+    while i < ARMS.len() {
+        assert!(ARMS[i] as usize == i, "ARMS must list the arms in declaration order");
+        i += 1;
+    }
+};
 
 /// Which plan of an arm a row scores.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -335,6 +345,7 @@ struct CompareRun<'a> {
     models: &'a CompareModels<'a>,
     refiner: &'a Refiner<'a>,
     no_safety: &'a Refiner<'a>,
+    /// One per arm, indexed by `Arm as usize` (the [`ARMS`] order).
     arms: Vec<ArmState>,
     /// Skips and repairs of reading and featurising (shared by every row).
     inputs: EvalAccumulator,
@@ -411,20 +422,10 @@ impl CompareRun<'_> {
             &chosen
         };
         let t0 = Instant::now();
-        let occ = self.models.occupancy_only.predict_occupancy(chosen)?;
+        let occ = predict_occupancy_checked(self.models.occupancy_only, chosen)?;
         *self.timings.stage1_s.entry("occupancy_only".into()).or_default() +=
             t0.elapsed().as_secs_f64();
-        let (h, w) = (chosen[0].history.height, chosen[0].history.width);
-        let n = N_CLASSES * N_PRED_FRAMES * h * w;
-        if occ.len() != chosen.len() * n {
-            return Err(EvalError::Shape(format!(
-                "{}: {} occupancy values for {} samples of {h}x{w}, expected {}",
-                self.models.occupancy_only.name(),
-                occ.len(),
-                chosen.len(),
-                chosen.len() * n
-            )));
-        }
+        let n = occ.len() / chosen.len();
         for (j, s) in chosen.iter().enumerate() {
             self.occupancy_only.add(s, &occ[j * n..(j + 1) * n], self.mask_ego);
         }
@@ -432,7 +433,7 @@ impl CompareRun<'_> {
     }
 
     fn report(self, device: &str) -> CompareReport {
-        let arm = |a: Arm| &self.arms[ARMS.iter().position(|&x| x == a).unwrap_or(0)];
+        let arm = |a: Arm| &self.arms[a as usize];
         let row = |a: Arm, p: Plan| {
             let acc = &arm(a).acc;
             match p {

@@ -19,7 +19,7 @@ use crate::features::Sample;
 use crate::gpu::TransferCounter;
 use crate::model::batching::host_input;
 use crate::model::input::HostInput;
-use crate::model::{Opgp, OpgpConfig};
+use crate::model::{ModelInput, Opgp, OpgpConfig, OpgpOutput};
 use crate::shapes::N_CURRENT_CLASSES;
 use crate::train::{TrainError, load_run};
 
@@ -64,6 +64,20 @@ impl NetworkStage1 {
     pub fn config(&self) -> &OpgpConfig {
         &self.config
     }
+
+    /// Samples → tensors (their bytes counted on the GPU) → the network's forward pass.
+    fn forward(&self, samples: &[Sample]) -> Result<(ModelInput, OpgpOutput), EvalError> {
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let name = self.name();
+        let hi = host_input(&refs, &self.config.input).map_err(|e| EvalError::stage1(&name, e))?;
+        if let Some(c) = self.transfers.as_deref() {
+            c.to_device(input_bytes(&hi));
+        }
+        let input =
+            hi.to_tensors(&self.config, &self.device).map_err(|e| EvalError::stage1(&name, e))?;
+        let out = self.model.forward(&input);
+        Ok((input, out))
+    }
 }
 
 /// A tensor read back to the host, its bytes counted on `transfers`.
@@ -100,35 +114,14 @@ impl Stage1 for NetworkStage1 {
     }
 
     fn predict_occupancy(&self, samples: &[Sample]) -> Result<Vec<f32>, EvalError> {
-        let refs: Vec<&Sample> = samples.iter().collect();
-        let name = self.name();
-        let hi = host_input(&refs, &self.config.input).map_err(|e| EvalError::stage1(&name, e))?;
-        let input =
-            hi.to_tensors(&self.config, &self.device).map_err(|e| EvalError::stage1(&name, e))?;
-        let out = self.model.forward(&input);
-        let (g, n) = (self.config.input.output_grid, samples.len());
-        let occupancy = host(&name, sigmoid(out.occupancy), None)?;
-        let want = n * crate::shapes::N_CLASSES * crate::shapes::N_PRED_FRAMES * g * g;
-        if occupancy.len() != want {
-            return Err(EvalError::Shape(format!(
-                "{name}: {} occupancy values for {n} samples, expected {want}",
-                occupancy.len()
-            )));
-        }
-        Ok(occupancy)
+        let (_, out) = self.forward(samples)?;
+        host(&self.name(), sigmoid(out.occupancy), self.transfers.as_deref())
     }
 
     fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
-        let refs: Vec<&Sample> = samples.iter().collect();
         let name = self.name();
         let counter = self.transfers.as_deref();
-        let hi = host_input(&refs, &self.config.input).map_err(|e| EvalError::stage1(&name, e))?;
-        if let Some(c) = counter {
-            c.to_device(input_bytes(&hi));
-        }
-        let input =
-            hi.to_tensors(&self.config, &self.device).map_err(|e| EvalError::stage1(&name, e))?;
-        let out = self.model.forward(&input);
+        let (input, out) = self.forward(samples)?;
         let Some(plan) = out.plan else {
             return Err(EvalError::stage1(
                 &name,

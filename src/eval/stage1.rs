@@ -203,6 +203,26 @@ pub fn predict_checked(stage1: &dyn Stage1, samples: &[Sample]) -> Result<Stage1
     Ok(out)
 }
 
+/// `stage1`'s occupancy for `samples`, checked against their count and grid (as
+/// [`predict_checked`] checks a whole prediction).
+pub fn predict_occupancy_checked(
+    stage1: &dyn Stage1,
+    samples: &[Sample],
+) -> Result<Vec<f32>, EvalError> {
+    let occupancy = stage1.predict_occupancy(samples)?;
+    let (h, w) = samples.first().map_or((0, 0), |s| (s.history.height, s.history.width));
+    let want = samples.len() * N_CLASSES * N_PRED_FRAMES * h * w;
+    if occupancy.len() != want {
+        return Err(EvalError::Shape(format!(
+            "{}: {} occupancy values for {} samples of {h}x{w}, expected {want}",
+            stage1.name(),
+            occupancy.len(),
+            samples.len()
+        )));
+    }
+    Ok(occupancy)
+}
+
 /// The ego's state at the anchor step from the agent vectors (agent 0 is the SDC):
 /// velocity (vx, vy) in the ego frame and the acceleration along x from the last two history
 /// steps (0 where one is missing), as the released code takes them.

@@ -82,6 +82,11 @@ pub fn wrap_angle<const D: usize>(d: Tensor<D>) -> Tensor<D> {
     d - turns.mul_scalar(two_pi)
 }
 
+/// A (x, y, heading) difference `[B, S, 3]` with its heading wrapped ([`wrap_angle`]).
+fn wrap_heading(diff: Tensor<3>) -> Tensor<3> {
+    Tensor::cat(vec![diff.clone().narrow(2, 0, 2), wrap_angle(diff.narrow(2, 2, 1))], 2)
+}
+
 /// Index of the mode with the smallest final displacement error on (x, y) per sample: the
 /// error at the last valid future step (step 0 when none is valid).
 ///
@@ -201,7 +206,7 @@ fn plan_loss(
     let best = plans.gather(1, index).reshape([b, s, 3]);
     let gt = targets.ego_future.clone().narrow(2, 0, 3);
     let diff = best - gt;
-    let diff = Tensor::cat(vec![diff.clone().narrow(2, 0, 2), wrap_angle(diff.narrow(2, 2, 1))], 2);
+    let diff = wrap_heading(diff);
     let err = smooth_l1(diff) * valid.clone().unsqueeze_dim::<3>(2); // [B, S, 3]
     let n_valid = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
     let mut plan_term = err.clone().sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n_valid;
@@ -259,7 +264,7 @@ pub fn gaussian_nll(
     valid: Tensor<2>,
 ) -> Tensor<1> {
     let diff = mean - gt.narrow(2, 0, 3);
-    let diff = Tensor::cat(vec![diff.clone().narrow(2, 0, 2), wrap_angle(diff.narrow(2, 2, 1))], 2);
+    let diff = wrap_heading(diff);
     let log_scale = log_scale.clamp(LOG_SCALE_RANGE.0, LOG_SCALE_RANGE.1);
     let z = diff / log_scale.clone().exp();
     let half_log_tau = 0.5 * std::f32::consts::TAU.ln();

@@ -299,21 +299,8 @@ fn eval_compare_runs_the_bundled_baselines_and_matches_plain_eval() {
     ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    crate::compare::assert_check_keys(&v);
     let c = &v["compare"];
-    for row in [
-        "vanilla_il",
-        "dim",
-        "dim_stage2",
-        "opgp",
-        "opgp_no_warp",
-        "opgp_no_safety",
-        "opgp_oracle",
-        "constant_velocity",
-    ] {
-        for k in ["collision_rate", "l2_5s", "jerk"] {
-            assert!(c["planning"][row]["ci95"][k].is_array(), "{row}.ci95.{k}");
-        }
-    }
     assert!(c["models"]["dim"].as_str().is_some_and(|m| m.ends_with("assets/models/dim")));
     assert!(out.join("compare.json").is_file() && out.join("compare.md").is_file());
 

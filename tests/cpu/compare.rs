@@ -73,6 +73,31 @@ fn plain(
     EvalReport::new(&p.accumulator, &p.device, &p.stage1)
 }
 
+/// Every row and key `shared/checks/L-baselines` reads from `{"compare": …}` (written out
+/// here, not taken from `compare::ROWS`, so that a renamed row fails).
+pub fn assert_check_keys(v: &serde_json::Value) {
+    let c = &v["compare"];
+    for row in [
+        "vanilla_il",
+        "dim",
+        "dim_stage2",
+        "opgp",
+        "opgp_no_warp",
+        "opgp_no_safety",
+        "opgp_oracle",
+        "constant_velocity",
+    ] {
+        for k in ["collision_rate", "l2_5s", "jerk"] {
+            assert!(c["planning"][row][k].is_number(), "{row}.{k}");
+            assert!(c["planning"][row]["ci95"][k].is_array(), "{row}.ci95.{k}");
+        }
+    }
+    assert!(c["planning"]["log"]["jerk"].is_number());
+    for row in ["opgp", "occupancy_only", "persistence"] {
+        assert!(c["occupancy"][row]["vehicle"]["auc"].is_number(), "{row}");
+    }
+}
+
 #[test]
 fn every_compare_row_equals_its_plain_evaluation() {
     let _g = rng_lock();
@@ -159,25 +184,7 @@ fn every_compare_row_equals_its_plain_evaluation() {
 
     // The JSON the acceptance check reads.
     let v: serde_json::Value = serde_json::from_str(&report.to_json()).expect("json");
-    for row in [
-        "vanilla_il",
-        "dim",
-        "dim_stage2",
-        "opgp",
-        "opgp_no_warp",
-        "opgp_no_safety",
-        "opgp_oracle",
-        "constant_velocity",
-    ] {
-        for k in ["collision_rate", "l2_5s", "jerk"] {
-            assert!(v["compare"]["planning"][row][k].is_number(), "{row}.{k}");
-            assert!(v["compare"]["planning"][row]["ci95"][k].is_array(), "{row}.ci95.{k}");
-        }
-    }
-    assert!(v["compare"]["planning"]["log"]["jerk"].is_number());
-    for row in ["opgp", "occupancy_only", "persistence"] {
-        assert!(v["compare"]["occupancy"][row]["vehicle"]["auc"].is_number(), "{row}");
-    }
+    assert_check_keys(&v);
     let md = report.to_markdown();
     assert!(md.contains("DIM-OPGP + stage 2") && md.contains("occupancy only"), "{md}");
 
