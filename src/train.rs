@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 use crate::cache::{CacheError, CacheReader};
 use crate::features::FeatureConfig;
 use crate::metrics::occupancy::{PrAuc, SoftIou};
-use crate::model::{HostBatch, ModelError, Opgp, OpgpConfig, TrainConfig, opgp_loss};
+use crate::model::{HostBatch, ModelError, Opgp, OpgpConfig, TrainConfig, Trainable, opgp_loss};
 
 pub mod checkpoint;
 pub mod clip;
@@ -238,6 +238,9 @@ pub struct TrainOptions {
     pub out: PathBuf,
     /// Continue from `out/checkpoint`.
     pub resume: bool,
+    /// Start from this run folder's trained weights instead of a fresh network (same
+    /// network config; a score-context head the run lacks starts fresh). Ignored on resume.
+    pub init: Option<PathBuf>,
     /// Show a progress bar.
     pub progress: bool,
 }
@@ -655,6 +658,43 @@ fn start_point(opts: &TrainOptions) -> Result<Option<ResumePoint>, TrainError> {
     Ok(found)
 }
 
+/// The network a fresh run starts from: new weights, or `opts.init`'s trained ones (the
+/// network parts of its config must equal this run's, but for a score-context head this run
+/// adds).
+fn initial_model(opts: &TrainOptions, device: &Device) -> Result<Opgp, TrainError> {
+    let cfg = &opts.config;
+    let Some(init) = &opts.init else {
+        if cfg.train.trainable == Trainable::ScoreContext {
+            return Err(TrainError::Invalid(
+                "train.trainable = \"score_context\" trains the score-context head of a trained network: name it with --init RUN".into(),
+            ));
+        }
+        return Ok(Opgp::new(cfg, device)?);
+    };
+    let init_cfg = OpgpConfig::from_file(init.join("config.toml"))?;
+    let mut base = cfg.clone();
+    base.plan.score_context = init_cfg.plan.score_context;
+    base.train.trainable = Trainable::All;
+    let same_network = base.input == init_cfg.input
+        && base.visual == init_cfg.visual
+        && base.vector == init_cfg.vector
+        && base.occupancy == init_cfg.occupancy
+        && base.plan == init_cfg.plan
+        && base.dropout == init_cfg.dropout;
+    if !same_network {
+        return Err(TrainError::Invalid(format!(
+            "--init {}: its network config differs from this run's (only plan.score_context may be added)",
+            init.display()
+        )));
+    }
+    let model = Opgp::new(&base, device)?.load(checkpoint::model_file(init))?;
+    eprintln!("starting from the weights of {}", init.display());
+    if cfg.plan.score_context && !init_cfg.plan.score_context {
+        return Ok(model.with_fresh_score_context(cfg, device)?);
+    }
+    Ok(model)
+}
+
 /// [`train`], data-parallel over `devices` (see the module docs); the first holds the
 /// optimiser and runs validation. One device is exactly [`train`].
 pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetrics>, TrainError> {
@@ -689,9 +729,13 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
             .map_err(|e| TrainError::Invalid(format!("loading the optimiser state: {e}")))?;
     } else {
         ad.seed(tc.seed);
-        model = Opgp::new(cfg, &ad)?;
+        model = initial_model(opts, &ad)?;
         state = TrainState { epochs_done: 0, step: 0, seed: tc.seed, history: Vec::new() };
         write_atomic(&config_path, &cfg.to_toml_string()?)?;
+    }
+
+    if tc.trainable == Trainable::ScoreContext {
+        model = model.train_only_score_context()?;
     }
 
     let loader = loader_options(tc);

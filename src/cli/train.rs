@@ -37,6 +37,11 @@ pub struct TrainArgs {
     /// Continue from the run folder's last checkpoint (same config and seed).
     #[arg(long)]
     pub resume: bool,
+    /// Start from this run folder's trained weights (its network config must match; a
+    /// score-context head it lacks starts fresh), e.g. `--init assets/models/small` with
+    /// `train.trainable = "score_context"` to train only that head.
+    #[arg(long, value_name = "RUN")]
+    pub init: Option<PathBuf>,
     /// Override the config's epochs.
     #[arg(long)]
     pub epochs: Option<usize>,
@@ -106,6 +111,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         val_cache: args.val_cache,
         out: args.out.clone(),
         resume: args.resume,
+        init: args.init.clone(),
         progress: true,
     };
     let history = train_on(&opts, &devices)

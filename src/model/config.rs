@@ -232,6 +232,10 @@ pub struct PlanConfig {
     pub max_accel: f32,
     /// Yaw-rate clamp, rad/s. Code: 1.
     pub max_yaw_rate: f32,
+    /// Re-score the modes with the score-context head (not in the paper, see
+    /// `model::score_context`): the mode's plan against the route and the predicted
+    /// occupancy, beside the query features the plain score head reads. Default false.
+    pub score_context: bool,
 }
 
 impl Default for PlanConfig {
@@ -245,6 +249,7 @@ impl Default for PlanConfig {
             dt: 0.1,
             max_accel: 5.0,
             max_yaw_rate: 1.0,
+            score_context: false,
         }
     }
 }
@@ -300,6 +305,10 @@ pub enum ScoreTarget {
     /// the top-scoring plan) and what the top-1 rate (`val_score_accuracy`,
     /// `top1_min_fde_rate`) counts.
     MinFde,
+    /// Every mode in proportion to `exp(−FDE / score_temperature_m)` (not in the paper): a
+    /// mode 0.1 m behind the best is nearly as right as the best, one 10 m off is wrong, so
+    /// the scores learn to rank by how far each plan ends from the log.
+    SoftMinFde,
 }
 
 /// Loss weights and focal-loss parameters.
@@ -342,6 +351,8 @@ pub struct LossConfig {
     /// Label smoothing of that cross-entropy. Code: 0.2 (with k = 6 its target gives the
     /// right mode 0.83 and every other 0.03, which caps how sharply the scores can rank).
     pub label_smoothing: f32,
+    /// Temperature of `score_target = "soft_min_fde"`, metres. Default 2 (ours).
+    pub score_temperature_m: f32,
 }
 
 impl Default for LossConfig {
@@ -360,6 +371,7 @@ impl Default for LossConfig {
             score_weight: 2.0,
             score_target: ScoreTarget::Winner,
             label_smoothing: 0.2,
+            score_temperature_m: 2.0,
         }
     }
 }
@@ -418,6 +430,22 @@ pub struct TrainConfig {
     pub loader_threads: usize,
     /// Batches decoded ahead per worker thread. Does not change any result.
     pub prefetch_batches: usize,
+    /// Which parameters the optimiser steps. Default `all`.
+    pub trainable: Trainable,
+}
+
+/// Which parameters `opgp train` updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trainable {
+    /// Every parameter (the paper).
+    #[default]
+    All,
+    /// Only the score-context head (`plan.score_context`), on a trained network given by
+    /// `opgp train --init RUN`: the rest is frozen, so a step costs a forward pass and a
+    /// backward pass through the head only, and the plans and occupancy stay exactly those
+    /// of the `--init` run.
+    ScoreContext,
 }
 
 impl Default for TrainConfig {
@@ -434,6 +462,7 @@ impl Default for TrainConfig {
             val_fraction: 0.1,
             loader_threads: 2,
             prefetch_batches: 2,
+            trainable: Trainable::All,
         }
     }
 }
@@ -621,6 +650,20 @@ impl OpgpConfig {
                 "plan.head = \"dim\" is one Gaussian trajectory: set plan.modes = 1 (got {})",
                 self.plan.modes
             ));
+        }
+        if self.loss.score_temperature_m.is_nan() || self.loss.score_temperature_m <= 0.0 {
+            return bad("loss.score_temperature_m must be > 0".into());
+        }
+        if self.plan.score_context && self.plan.head != PlanHeadKind::Modes {
+            return bad(format!(
+                "plan.score_context re-scores the modes of plan.head = \"modes\" (got \"{}\")",
+                self.plan.head.name()
+            ));
+        }
+        if self.train.trainable == Trainable::ScoreContext && !self.plan.score_context {
+            return bad(
+                "train.trainable = \"score_context\" needs plan.score_context = true".into()
+            );
         }
         Ok(())
     }

@@ -10,7 +10,7 @@
 //! ([`LossConfig`]): each class's focal loss normalised by its positive cells instead of all
 //! cells, and the score cross-entropy taught the min-FDE mode instead of the plan winner.
 
-use burn::tensor::activation::{log_sigmoid, log_softmax, sigmoid};
+use burn::tensor::activation::{log_sigmoid, log_softmax, sigmoid, softmax};
 use burn::tensor::{Int, Tensor};
 
 use super::OpgpOutput;
@@ -87,20 +87,31 @@ fn wrap_heading(diff: Tensor<3>) -> Tensor<3> {
     Tensor::cat(vec![diff.clone().narrow(2, 0, 2), wrap_angle(diff.narrow(2, 2, 1))], 2)
 }
 
-/// Index of the mode with the smallest final displacement error on (x, y) per sample: the
-/// error at the last valid future step (step 0 when none is valid).
+/// The final displacement error on (x, y) of every mode: the error at the last valid future
+/// step (step 0 when none is valid), detached.
 ///
 /// # Shapes
 /// - plans: `[B, K, S, 3]`, gt: `[B, S, 5]`, valid: `[B, S]`
-/// - output: `[B]`
-pub fn min_fde_mode(plans: Tensor<4>, gt: Tensor<3>, valid: Tensor<2>) -> Tensor<1, Int> {
+/// - output: `[B, K]`
+pub fn final_displacement(plans: Tensor<4>, gt: Tensor<3>, valid: Tensor<2>) -> Tensor<2> {
     let [b, k, s, _] = plans.dims();
     let device = plans.device();
     let steps = Tensor::<1, Int>::arange(1..s as i64 + 1, &device).float().reshape([1, s]);
     let last = (valid * steps).argmax(1).reshape([b, 1, 1]).expand([b, k, 1]);
     let gt_xy = gt.narrow(2, 0, 2).unsqueeze_dim::<4>(1);
     let d = (plans.detach().narrow(3, 0, 2) - gt_xy).square().sum_dim(3).reshape([b, k, s]);
-    d.gather(2, last).reshape([b, k]).argmin(1).reshape([b])
+    d.gather(2, last).reshape([b, k]).sqrt()
+}
+
+/// Index of the mode with the smallest final displacement error per sample
+/// ([`final_displacement`]).
+///
+/// # Shapes
+/// - plans: `[B, K, S, 3]`, gt: `[B, S, 5]`, valid: `[B, S]`
+/// - output: `[B]`
+pub fn min_fde_mode(plans: Tensor<4>, gt: Tensor<3>, valid: Tensor<2>) -> Tensor<1, Int> {
+    let b = plans.dims()[0];
+    final_displacement(plans, gt, valid).argmin(1).reshape([b])
 }
 
 /// The individual loss terms (weighted) and their sum.
@@ -226,19 +237,25 @@ fn plan_loss(
         let kp = err.select(1, idx).sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / kv;
         plan_term = plan_term + kp.mul_scalar(cfg.keypoint_weight);
     }
-    // Cross-entropy with label smoothing ε: target (1 − ε)·onehot + ε/K.
+    // Cross-entropy with label smoothing ε: target (1 − ε)·q + ε/K, q one-hot on the right
+    // mode or (soft_min_fde) a softmax of −FDE / T.
     let eps = cfg.label_smoothing;
-    let right = match cfg.score_target {
-        ScoreTarget::Winner => winner,
-        ScoreTarget::MinFde => min_fde_mode(
-            plans_for_score,
-            targets.ego_future.clone(),
-            targets.ego_future_valid.clone(),
-        ),
+    let (gt, valid) = (targets.ego_future.clone(), targets.ego_future_valid.clone());
+    let q = match cfg.score_target {
+        ScoreTarget::SoftMinFde => {
+            let fde = final_displacement(plans_for_score, gt, valid);
+            softmax(fde.div_scalar(cfg.score_temperature_m).neg(), 1)
+        }
+        target => {
+            let right = match target {
+                ScoreTarget::MinFde => min_fde_mode(plans_for_score, gt, valid),
+                _ => winner,
+            };
+            // One mode is always right (and burn's one_hot wants 2 classes): all ones.
+            if k > 1 { right.one_hot::<2>(k).float() } else { Tensor::ones([b, 1], &device) }
+        }
     };
-    // One mode is always right (and burn's one_hot wants 2 classes): the target is all ones.
-    let onehot = if k > 1 { right.one_hot::<2>(k).float() } else { Tensor::ones([b, 1], &device) };
-    let q = onehot.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);
+    let q = q.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);
     let ce = (q * log_softmax(scores, 1)).sum_dim(1).mean_dim(0).reshape([1]).neg();
     (plan_term.mul_scalar(cfg.plan_weight), ce.mul_scalar(cfg.score_weight))
 }

@@ -23,6 +23,7 @@ pub mod layers;
 pub mod loss;
 pub mod occupancy_head;
 pub mod plan_head;
+pub mod score_context;
 pub mod vector;
 pub mod visual;
 
@@ -33,7 +34,7 @@ use burn::tensor::{Device, Tensor};
 
 pub use config::{
     InputConfig, LossConfig, OccupancyConfig, OccupancyNormalisation, OpgpConfig, PlanConfig,
-    PlanHeadKind, ScoreTarget, TrainConfig, VectorConfig, VisualConfig,
+    PlanHeadKind, ScoreTarget, TrainConfig, Trainable, VectorConfig, VisualConfig,
 };
 pub use input::{HostBatch, HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
 pub use loss::{
@@ -43,7 +44,7 @@ pub use loss::{
 pub use plan_head::{PlanOutput, integrate_unicycle};
 
 use occupancy_head::OccupancyDecoder;
-use plan_head::PlanHead;
+use plan_head::{PlanHead, SceneForScores};
 use vector::VectorEncoder;
 use visual::VisualEncoder;
 
@@ -157,9 +158,48 @@ impl Opgp {
         };
         let plan = self.plan.as_ref().map(|head| {
             let bev = maps[maps.len() - 1].clone();
-            head.forward(&scene, bev, input.ego_state.clone(), &plan_cfg)
+            let for_scores = SceneForScores {
+                lanes: &input.lanes,
+                lanes_mask: &input.lanes_mask,
+                occupancy: &occ.logits,
+            };
+            head.forward(&scene, bev, input.ego_state.clone(), for_scores, &plan_cfg)
         });
         OpgpOutput { occupancy: occ.logits, flow: occ.flow, plan }
+    }
+
+    /// This network with a freshly initialised score-context head (`plan.score_context`),
+    /// for a network loaded from a checkpoint trained without one. Errors without a
+    /// scored-modes planning head.
+    pub fn with_fresh_score_context(
+        mut self,
+        cfg: &OpgpConfig,
+        device: &Device,
+    ) -> Result<Self, ModelError> {
+        let head = self.plan.take().filter(|_| cfg.plan.head == PlanHeadKind::Modes);
+        let Some(head) = head else {
+            return Err(ModelError::Config(
+                "a score-context head re-scores the modes of plan.head = \"modes\"".into(),
+            ));
+        };
+        self.plan = Some(head.with_fresh_score_context(cfg, device));
+        Ok(self)
+    }
+
+    /// This network with every parameter frozen but the score-context head's
+    /// (`train.trainable = "score_context"`). Errors when it has no score-context head.
+    pub fn train_only_score_context(mut self) -> Result<Self, ModelError> {
+        match self.plan.take() {
+            Some(head) if head.has_score_context() => {
+                let mut frozen = self.no_grad();
+                frozen.plan = Some(head.train_only_score_context());
+                Ok(frozen)
+            }
+            _ => Err(ModelError::Config(
+                "train.trainable = \"score_context\" needs a network with plan.score_context"
+                    .into(),
+            )),
+        }
     }
 
     /// Number of scalar parameters.

@@ -21,6 +21,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::config::{OpgpConfig, PlanConfig, PlanHeadKind};
 use super::layers::{FeedForward, mha};
+use super::score_context::{ScoreContext, ScoreContextInput};
 use super::vector::SceneEncoding;
 
 /// Linear → ELU → Dropout → Linear.
@@ -99,7 +100,20 @@ pub struct PlanHead {
     score: EluMlp,
     // DIM head only: the per-step log scale of (x, y, heading).
     log_scale: Option<EluMlp>,
+    // `plan.score_context` only: re-scores the modes (replaces `score`'s logits).
+    score_context: Option<ScoreContext>,
     steps: usize,
+}
+
+/// What the score-context head reads beside the plan head's own tensors (see
+/// [`ScoreContextInput`]).
+pub struct SceneForScores<'a> {
+    /// Route lanes `[B, L, P, F]`.
+    pub lanes: &'a Tensor<4>,
+    /// `[B, L, P]`.
+    pub lanes_mask: &'a Tensor<3>,
+    /// Occupancy logits `[B, 4, 5, H, W]`.
+    pub occupancy: &'a Tensor<5>,
 }
 
 impl PlanHead {
@@ -121,8 +135,28 @@ impl PlanHead {
             score: EluMlp::new(d, p.head_hidden, 1, cfg.dropout, device),
             log_scale: (p.head == PlanHeadKind::Dim)
                 .then(|| EluMlp::new(d, p.head_hidden, 3 * steps, cfg.dropout, device)),
+            score_context: p.score_context.then(|| ScoreContext::new(cfg, device)),
             steps,
         }
+    }
+
+    /// This head with a freshly initialised score-context head (for `opgp train --init`
+    /// from a network trained without one).
+    pub fn with_fresh_score_context(mut self, cfg: &OpgpConfig, device: &Device) -> Self {
+        self.score_context = Some(ScoreContext::new(cfg, device));
+        self
+    }
+
+    /// This head with only the score-context head's parameters requiring gradients.
+    pub fn train_only_score_context(self) -> Self {
+        let mut head = self.no_grad();
+        head.score_context = head.score_context.map(|s| s.set_require_grad(true));
+        head
+    }
+
+    /// Whether the head carries a score-context head.
+    pub fn has_score_context(&self) -> bool {
+        self.score_context.is_some()
     }
 
     /// # Shapes
@@ -134,6 +168,7 @@ impl PlanHead {
         scene: &SceneEncoding,
         bev: Tensor<4>,
         ego_state: Tensor<2>,
+        for_scores: SceneForScores<'_>,
         cfg: &PlanConfig,
     ) -> PlanOutput {
         let [b, _, d] = scene.tokens.dims();
@@ -151,7 +186,21 @@ impl PlanHead {
         let actions = self.actions.forward(h.clone()).reshape([b, k, self.steps, 2]);
         let log_scale =
             self.log_scale.as_ref().map(|m| m.forward(h.clone()).reshape([b, k, self.steps, 3]));
-        let scores = self.score.forward(h).reshape([b, k]);
-        PlanOutput { plans: integrate_unicycle(actions, ego_state, cfg), scores, log_scale }
+        let scores = self.score.forward(h.clone()).reshape([b, k]);
+        let plans = integrate_unicycle(actions, ego_state.clone(), cfg);
+        let scores = match &self.score_context {
+            None => scores,
+            Some(head) => head.forward(ScoreContextInput {
+                query: h,
+                scores,
+                plans: plans.clone(),
+                ego_state,
+                lanes: for_scores.lanes,
+                lanes_mask: for_scores.lanes_mask,
+                occupancy: for_scores.occupancy,
+                steps_per_second: (1.0 / cfg.dt).round() as usize,
+            }),
+        };
+        PlanOutput { plans, scores, log_scale }
     }
 }

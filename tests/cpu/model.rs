@@ -483,6 +483,17 @@ fn score_cross_entropy_names_the_configured_mode() {
         let want = 2.0 * (log_z - right);
         assert!((got - want).abs() < 1e-5, "{target:?}: {got} vs {want}");
     }
+    // soft_min_fde at T = 0.5 m: q = softmax(−1.4 / 0.5, −1.3 / 0.5) = (e^−2.8, e^−2.6) / Σ.
+    let cfg = opgp::model::LossConfig {
+        score_target: ScoreTarget::SoftMinFde,
+        score_temperature_m: 0.5,
+        ..loss_config()
+    };
+    let (a, b) = ((-2.8f32).exp(), (-2.6f32).exp());
+    let (q0, q1) = (a / (a + b), b / (a + b));
+    let want = 2.0 * (q0 * (log_z - 0.3) + q1 * (log_z + 0.2));
+    let got = opgp_loss(&out, &t, &cfg).score.into_scalar::<f32>();
+    assert!((got - want).abs() < 1e-5, "soft_min_fde: {got} vs {want}");
 }
 
 #[test]

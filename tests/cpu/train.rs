@@ -123,6 +123,7 @@ fn tiny_options(cache: &Path, out: &Path, epochs: usize, seed: u64, resume: bool
         val_cache: None,
         out: out.to_path_buf(),
         resume,
+        init: None,
         progress: false,
     }
 }
@@ -231,6 +232,7 @@ fn data_parallel_gradients_equal_the_single_device_gradients() {
         val_cache: None,
         out: dir.path().join(out),
         resume: false,
+        init: None,
         progress: false,
     };
     let one = train(&opts("one"), &cpu).expect("one device");
@@ -452,6 +454,7 @@ fn validation_metrics_match_a_recount_from_the_outputs() {
         val_cache: None,
         out: dir.path().join("run"),
         resume: false,
+        init: None,
         progress: false,
     };
     #[allow(
