@@ -671,25 +671,25 @@ fn initial_model(opts: &TrainOptions, device: &Device) -> Result<Opgp, TrainErro
         }
         return Ok(Opgp::new(cfg, device)?);
     };
-    let init_cfg = OpgpConfig::from_file(init.join("config.toml"))?;
-    let mut base = cfg.clone();
-    base.plan.score_context = init_cfg.plan.score_context;
-    base.train.trainable = Trainable::All;
-    let same_network = base.input == init_cfg.input
-        && base.visual == init_cfg.visual
-        && base.vector == init_cfg.vector
-        && base.occupancy == init_cfg.occupancy
-        && base.plan == init_cfg.plan
-        && base.dropout == init_cfg.dropout;
+    let (model, init_cfg) = load_run(init, device)?;
+    // This run may add a score-context head, not drop one the run it starts from has.
+    let adds_head = cfg.plan.score_context && !init_cfg.plan.score_context;
+    let mut plan = cfg.plan.clone();
+    plan.score_context &= !adds_head;
+    let same_network = cfg.input == init_cfg.input
+        && cfg.visual == init_cfg.visual
+        && cfg.vector == init_cfg.vector
+        && cfg.occupancy == init_cfg.occupancy
+        && plan == init_cfg.plan
+        && cfg.dropout == init_cfg.dropout;
     if !same_network {
         return Err(TrainError::Invalid(format!(
             "--init {}: its network config differs from this run's (only plan.score_context may be added)",
             init.display()
         )));
     }
-    let model = Opgp::new(&base, device)?.load(checkpoint::model_file(init))?;
     eprintln!("starting from the weights of {}", init.display());
-    if cfg.plan.score_context && !init_cfg.plan.score_context {
+    if adds_head {
         return Ok(model.with_fresh_score_context(cfg, device)?);
     }
     Ok(model)

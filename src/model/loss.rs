@@ -241,18 +241,16 @@ fn plan_loss(
     // mode or (soft_min_fde) a softmax of −FDE / T.
     let eps = cfg.label_smoothing;
     let (gt, valid) = (targets.ego_future.clone(), targets.ego_future_valid.clone());
+    // One mode is always right (and burn's one_hot wants 2 classes): all ones.
+    let one_hot = |right: Tensor<1, Int>| {
+        if k > 1 { right.one_hot::<2>(k).float() } else { Tensor::ones([b, 1], &device) }
+    };
     let q = match cfg.score_target {
+        ScoreTarget::Winner => one_hot(winner),
+        ScoreTarget::MinFde => one_hot(min_fde_mode(plans_for_score, gt, valid)),
         ScoreTarget::SoftMinFde => {
             let fde = final_displacement(plans_for_score, gt, valid);
             softmax(fde.div_scalar(cfg.score_temperature_m).neg(), 1)
-        }
-        target => {
-            let right = match target {
-                ScoreTarget::MinFde => min_fde_mode(plans_for_score, gt, valid),
-                _ => winner,
-            };
-            // One mode is always right (and burn's one_hot wants 2 classes): all ones.
-            if k > 1 { right.one_hot::<2>(k).float() } else { Tensor::ones([b, 1], &device) }
         }
     };
     let q = q.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);

@@ -100,7 +100,7 @@ pub struct PlanHead {
     score: EluMlp,
     // DIM head only: the per-step log scale of (x, y, heading).
     log_scale: Option<EluMlp>,
-    // `plan.score_context` only: re-scores the modes (replaces `score`'s logits).
+    // `plan.score_context` only: re-scores the modes (a residual on `score`'s logits).
     score_context: Option<ScoreContext>,
     steps: usize,
 }

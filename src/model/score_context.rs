@@ -101,13 +101,9 @@ pub fn score_features(x: ScoreContextInput<'_>, grid: GridGeometry, pool: &MaxPo
     let device = x.plans.device();
     let plans = x.plans.detach();
     let sps = x.steps_per_second;
-    let step_index = |steps: Vec<i64>| {
-        let n = steps.len();
-        Tensor::<1, Int>::from_data(TensorData::new(steps, [n]), &device)
-    };
     // Positions and headings at 1…5 s: steps sps−1, 2·sps−1, …
-    let seconds: Vec<i64> = (1..=SECONDS).map(|t| (t * sps - 1).min(s - 1) as i64).collect();
-    let at_seconds = plans.clone().select(2, step_index(seconds)); // [B, K, 5, 3]
+    let seconds = (1..=SECONDS).map(|t| (t * sps - 1).min(s - 1));
+    let at_seconds = plans.clone().select(2, index_tensor(seconds, &device)); // [B, K, 5, 3]
     let xy = at_seconds.clone().narrow(3, 0, 2); // [B, K, 5, 2]
     let heading = at_seconds.narrow(3, 2, 1).reshape([b, k, SECONDS]);
     let v = x.ego_state.clone().narrow(1, 3, 2).square().sum_dim(1).sqrt(); // [B, 1]
@@ -167,6 +163,13 @@ pub fn score_features(x: ScoreContextInput<'_>, grid: GridGeometry, pool: &MaxPo
     )
 }
 
+/// A 1-D index tensor of `indices` (for `select`).
+fn index_tensor(indices: impl Iterator<Item = usize>, device: &Device) -> Tensor<1, Int> {
+    let v: Vec<i64> = indices.map(|i| i as i64).collect();
+    let n = v.len();
+    Tensor::from_data(TensorData::new(v, [n]), device)
+}
+
 /// The max-pooled vehicle, pedestrian and cyclist probabilities under the plan every
 /// 0.5 s (0 off the grid), `[B, K, 3 · 10]`, from occupancy logits `[B, 4, 5, H, W]`.
 fn occupancy_under_plan(
@@ -181,12 +184,8 @@ fn occupancy_under_plan(
     let device = plans.device();
     let n = SECONDS * OCCUPANCY_SAMPLES_PER_SECOND;
     let every = steps_per_second / OCCUPANCY_SAMPLES_PER_SECOND;
-    let steps: Vec<i64> = (1..=n).map(|i| (i * every - 1).min(s - 1) as i64).collect();
-    // Sample i at (i+1)·0.5 s reads the frame of the next full second.
-    let frame_of: Vec<usize> =
-        (1..=n).map(|i| (i.div_ceil(OCCUPANCY_SAMPLES_PER_SECOND) - 1).min(frames - 1)).collect();
-    let idx = Tensor::<1, Int>::from_data(TensorData::new(steps, [n]), &device);
-    let xy = plans.clone().select(2, idx).narrow(3, 0, 2); // [B, K, n, 2]
+    let steps = (1..=n).map(|i| (i * every - 1).min(s - 1));
+    let xy = plans.clone().select(2, index_tensor(steps, &device)).narrow(3, 0, 2); // [B, K, n, 2]
     let row = (xy.clone().narrow(3, 0, 1).mul_scalar(-grid.pixels_per_meter) + grid.sdc_row + 0.5)
         .floor()
         .reshape([b, k, n]);
@@ -210,10 +209,10 @@ fn occupancy_under_plan(
         w,
     ]);
     let pooled = pool.forward(probs).reshape([b, OBSERVED_CLASSES, frames, h * w]);
-    // Per sample i, its frame's map: [B, 3, n, H·W], then the cell under the plan.
-    let frame_idx: Vec<i64> = frame_of.iter().map(|&f| f as i64).collect();
-    let frame_idx = Tensor::<1, Int>::from_data(TensorData::new(frame_idx, [n]), &device);
-    let maps = pooled.select(2, frame_idx); // [B, 3, n, H·W]
+    // Sample i at (i+1)·0.5 s reads the frame of the next full second: [B, 3, n, H·W], then
+    // the cell under the plan.
+    let frame_of = (1..=n).map(|i| (i.div_ceil(OCCUPANCY_SAMPLES_PER_SECOND) - 1).min(frames - 1));
+    let maps = pooled.select(2, index_tensor(frame_of, &device)); // [B, 3, n, H·W]
     let cells = cell.swap_dims(1, 2).reshape([b, 1, n, k]).expand([b, OBSERVED_CLASSES, n, k]);
     let under = maps.gather(3, cells); // [B, 3, n, K]
     let inside = inside.swap_dims(1, 2).reshape([b, 1, n, k]);

@@ -7,15 +7,13 @@ use std::path::Path;
 use burn::nn::PaddingConfig2d;
 use burn::nn::pool::MaxPool2dConfig;
 use burn::tensor::{Device, Tensor, TensorData};
-use opgp::cache::ShardWriter;
-use opgp::features::{FeatureConfig, build_sample};
 use opgp::model::batching::{POSITION_SCALE, training_batch};
 use opgp::model::score_context::{GridGeometry, ScoreContextInput, extra_features, score_features};
 use opgp::model::{OpgpConfig, Trainable};
-use opgp::synth::{SynthConfig, generate};
 use opgp::train::{TrainOptions, load_run, train};
 
 use crate::common::rng::rng_lock;
+use crate::train::{samples, tiny, tiny_options, write_cache};
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().expect("f32 tensor")
@@ -170,25 +168,14 @@ fn score_features_match_hand_derived_values() {
     close(&m1[41..71], &occ1, "mode 1 occupancy");
 }
 
-fn tiny() -> OpgpConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
-    let mut cfg = OpgpConfig::from_file(path).expect("tiny config");
-    cfg.train.batch_size = 3;
-    cfg.train.val_fraction = 0.0;
-    cfg.train.seed = 4;
-    cfg
-}
-
+/// Train options for `config` on `cache` into `out`, from `init`.
 fn options(config: OpgpConfig, cache: &Path, out: &Path, init: Option<&Path>) -> TrainOptions {
+    let seed = config.train.seed;
+    let epochs = config.train.epochs;
     TrainOptions {
         config,
-        cache: cache.to_path_buf(),
-        features: FeatureConfig::opgp(),
-        val_cache: None,
-        out: out.to_path_buf(),
-        resume: false,
         init: init.map(Path::to_path_buf),
-        progress: false,
+        ..tiny_options(cache, out, epochs, seed, false)
     }
 }
 
@@ -197,24 +184,18 @@ fn training_only_the_score_context_keeps_plans_and_occupancy() {
     let _rng = rng_lock();
     let dir = tempfile::tempdir().expect("tempdir");
     let cache = dir.path().join("cache");
-    std::fs::create_dir_all(&cache).expect("cache dir");
-    let features = FeatureConfig::opgp();
-    let samples: Vec<_> = (0..6)
-        .filter_map(|i| build_sample(&generate(&SynthConfig::default(), 5, i), &features, 10).ok())
-        .collect();
-    let mut w = ShardWriter::create(&cache.join("s.opgc"), &features).expect("shard");
-    for s in &samples {
-        w.push(s).expect("push");
-    }
-    w.finish().expect("finish");
+    let samples = samples(6);
+    write_cache(&cache, &samples);
     let device = Device::ndarray();
 
     let mut base_cfg = tiny();
+    base_cfg.train.seed = 4;
     base_cfg.train.epochs = 1;
     let base = dir.path().join("base");
     train(&options(base_cfg.clone(), &cache, &base, None), &device).expect("train the base");
 
     let mut cfg = tiny();
+    cfg.train.seed = 4;
     cfg.plan.score_context = true;
     cfg.train.trainable = Trainable::ScoreContext;
     cfg.train.epochs = 3;
@@ -253,6 +234,12 @@ fn training_only_the_score_context_keeps_plans_and_occupancy() {
         "plans untouched"
     );
     assert_ne!(values(oa.scores().expect("scores")), values(ob.scores().expect("scores")));
+    // Starting a run without the head from one that has it would drop trained weights.
+    let mut plain = base_cfg.clone();
+    plain.train.epochs = 1;
+    let err = train(&options(plain, &cache, &dir.path().join("z"), Some(&tuned)), &device)
+        .expect_err("dropping the head");
+    assert!(err.to_string().contains("network config differs"), "{err}");
     let (first, last) = (&history[0], &history[2]);
     assert!(last.train_score < first.train_score, "the score loss falls: {history:?}");
 }

@@ -21,13 +21,15 @@ use opgp::train::{
     TrainOptions, batch_gradients, is_validation, learning_rate, load_run, train, train_on,
 };
 
-fn samples(n: u64) -> Vec<Sample> {
+/// `n` seeded synthetic scenes' samples at anchor step 10 (shared with `score_context`).
+pub(crate) fn samples(n: u64) -> Vec<Sample> {
     let cfg = FeatureConfig::opgp();
     let synth = SynthConfig::default();
     (0..n).filter_map(|i| build_sample(&generate(&synth, 5, i), &cfg, 10).ok()).collect()
 }
 
-fn write_cache(dir: &Path, samples: &[Sample]) {
+/// One cache shard of `samples` in `dir`.
+pub(crate) fn write_cache(dir: &Path, samples: &[Sample]) {
     std::fs::create_dir_all(dir).expect("cache dir");
     let mut w = ShardWriter::create(&dir.join("s.opgc"), &FeatureConfig::opgp()).expect("shard");
     for s in samples {
@@ -36,7 +38,8 @@ fn write_cache(dir: &Path, samples: &[Sample]) {
     w.finish().expect("finish");
 }
 
-fn tiny() -> OpgpConfig {
+/// `tiny.toml` with batch 3 and no validation split.
+pub(crate) fn tiny() -> OpgpConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
     let mut cfg = OpgpConfig::from_file(path).expect("tiny config");
     cfg.train.batch_size = 3;
@@ -112,7 +115,13 @@ fn samples_become_the_network_layout() {
 }
 
 /// Options to train the tiny config on `cache` into `out` for `epochs` with `seed`.
-fn tiny_options(cache: &Path, out: &Path, epochs: usize, seed: u64, resume: bool) -> TrainOptions {
+pub(crate) fn tiny_options(
+    cache: &Path,
+    out: &Path,
+    epochs: usize,
+    seed: u64,
+    resume: bool,
+) -> TrainOptions {
     let mut config = tiny();
     config.train.epochs = epochs;
     config.train.seed = seed;
