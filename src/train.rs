@@ -664,10 +664,11 @@ fn start_point(opts: &TrainOptions) -> Result<Option<ResumePoint>, TrainError> {
 fn initial_model(opts: &TrainOptions, device: &Device) -> Result<Opgp, TrainError> {
     let cfg = &opts.config;
     let Some(init) = &opts.init else {
-        if cfg.train.trainable == Trainable::ScoreContext {
-            return Err(TrainError::Invalid(
-                "train.trainable = \"score_context\" trains the score-context head of a trained network: name it with --init RUN".into(),
-            ));
+        if cfg.train.trainable != Trainable::All {
+            return Err(TrainError::Invalid(format!(
+                "train.trainable = \"{}\" trains part of a trained network: name it with --init RUN",
+                cfg.train.trainable.name()
+            )));
         }
         return Ok(Opgp::new(cfg, device)?);
     };
@@ -676,6 +677,10 @@ fn initial_model(opts: &TrainOptions, device: &Device) -> Result<Opgp, TrainErro
     let adds_head = cfg.plan.score_context && !init_cfg.plan.score_context;
     let mut plan = cfg.plan.clone();
     plan.score_context &= !adds_head;
+    // The frame the actions are integrated in may change: the same action MLP learns to
+    // read its second output as a lateral speed instead of a yaw rate.
+    plan.frame = init_cfg.plan.frame;
+    plan.max_lateral_speed = init_cfg.plan.max_lateral_speed;
     let same_network = cfg.input == init_cfg.input
         && cfg.visual == init_cfg.visual
         && cfg.vector == init_cfg.vector
@@ -684,7 +689,7 @@ fn initial_model(opts: &TrainOptions, device: &Device) -> Result<Opgp, TrainErro
         && cfg.dropout == init_cfg.dropout;
     if !same_network {
         return Err(TrainError::Invalid(format!(
-            "--init {}: its network config differs from this run's (only plan.score_context may be added)",
+            "--init {}: its network config differs from this run's (only plan.score_context may be added and plan.frame changed)",
             init.display()
         )));
     }
@@ -734,9 +739,11 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
         write_atomic(&config_path, &cfg.to_toml_string()?)?;
     }
 
-    if tc.trainable == Trainable::ScoreContext {
-        model = model.train_only_score_context()?;
-    }
+    model = match tc.trainable {
+        Trainable::All => model,
+        Trainable::ScoreContext => model.train_only_score_context()?,
+        Trainable::PlanHead => model.train_only_plan_head()?,
+    };
 
     let loader = loader_options(tc);
     let log_lines = opts.progress && !std::io::IsTerminal::is_terminal(&std::io::stderr());

@@ -104,7 +104,9 @@ fn input_bytes(hi: &HostInput) -> u64 {
         + hi.lanes_mask.len()
         + hi.crosswalks.len()
         + hi.crosswalks_mask.len()
-        + hi.ego_state.len();
+        + hi.ego_state.len()
+        + hi.route.len()
+        + hi.route_offset.len();
     4 * n as u64
 }
 

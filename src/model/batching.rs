@@ -7,6 +7,7 @@
 //! is not scaled: the planning head integrates actions from the true speed and heading.
 
 use crate::features::Sample;
+use crate::features::route::RefRoute;
 use crate::features::vectors::{AGENT_FEATURES, AGENT_TYPES, LANE_FEATURES};
 
 use super::ModelError;
@@ -162,7 +163,51 @@ fn push_inputs(s: &Sample, cfg: &InputConfig, hi: &mut HostInput) {
     for &v in &s.crosswalks.valid {
         hi.crosswalks_mask.extend(std::iter::repeat_n(f32::from(v), cfg.crosswalk_points));
     }
-    hi.ego_state.extend(ego_state(s, cfg));
+    let ego = ego_state(s, cfg);
+    hi.ego_state.extend(ego);
+    let (stations, offset) = route_stations(&s.route, [ego[0], ego[1]], cfg);
+    hi.route.extend(stations.iter().flatten());
+    hi.route_offset.push(offset);
+}
+
+/// The reference route as `plan.frame = "route"` reads it: `cfg.route_points` stations
+/// (x, y, heading, ego frame) every `cfg.route_step_m` from the SDC's own station, linearly
+/// interpolated between the route's (0.1 m) stations and continued straight along its last
+/// tangent past its end (the cache crops the route `stations_ahead` ahead, 100 m, which a fast
+/// SDC passes within 5 s); and `ego`'s signed lateral offset from the first station, m (left
+/// positive). A route of fewer than two stations (the cache keeps none for a scene whose
+/// route failed) becomes the straight line along the SDC's heading, offset 0.
+pub fn route_stations(route: &RefRoute, ego: [f32; 2], cfg: &InputConfig) -> (Vec<[f32; 3]>, f32) {
+    let n = route.len().min(route.y.len()).min(route.yaw.len());
+    let spacing = route.spacing_m;
+    if n < 2 || !(spacing.is_finite() && spacing > 0.0) {
+        let line = (0..cfg.route_points).map(|j| [j as f32 * cfg.route_step_m, 0.0, 0.0]);
+        return (line.collect(), 0.0);
+    }
+    let (x, y, yaw) = (&route.x, &route.y, &route.yaw);
+    let e = (route.ego_index as usize).min(n - 1);
+    let last = n - 1;
+    let (tx, ty) = (x[last] - x[last - 1], y[last] - y[last - 1]);
+    let norm = (tx * tx + ty * ty).sqrt();
+    let (tx, ty) =
+        if norm > 0.0 { (tx / norm, ty / norm) } else { (yaw[last].cos(), yaw[last].sin()) };
+    let stations = (0..cfg.route_points)
+        .map(|j| {
+            let u = e as f32 + j as f32 * cfg.route_step_m / spacing;
+            if u >= last as f32 {
+                let beyond = (u - last as f32) * spacing;
+                return [x[last] + tx * beyond, y[last] + ty * beyond, yaw[last]];
+            }
+            let i = u.floor() as usize;
+            let f = u - i as f32;
+            let turn = (yaw[i + 1] - yaw[i] + std::f32::consts::PI)
+                .rem_euclid(2.0 * std::f32::consts::PI)
+                - std::f32::consts::PI;
+            [x[i] + f * (x[i + 1] - x[i]), y[i] + f * (y[i + 1] - y[i]), yaw[i] + f * turn]
+        })
+        .collect();
+    let offset = -(ego[0] - x[e]) * yaw[e].sin() + (ego[1] - y[e]) * yaw[e].cos();
+    (stations, offset)
 }
 
 fn push_targets(s: &Sample, cfg: &InputConfig, ht: &mut HostTargets) {

@@ -64,6 +64,13 @@ pub struct InputConfig {
     pub occupancy_frames: usize,
     /// Planned steps at `plan.dt`. Paper: 50.
     pub future_steps: usize,
+    /// Stations of the reference route handed to the network for `plan.frame = "route"`
+    /// (not in the paper): from the SDC's own station ahead, every `route_step_m`. Default 256,
+    /// which at 1 m covers 255 m, more than 5 s at 30 m/s plus the acceleration clamp's
+    /// 62.5 m.
+    pub route_points: usize,
+    /// Spacing of those stations, m. Default 1.
+    pub route_step_m: f32,
 }
 
 impl Default for InputConfig {
@@ -88,6 +95,8 @@ impl Default for InputConfig {
             occupancy_classes: 4,
             occupancy_frames: 5,
             future_steps: 50,
+            route_points: 256,
+            route_step_m: 1.0,
         }
     }
 }
@@ -232,6 +241,13 @@ pub struct PlanConfig {
     pub max_accel: f32,
     /// Yaw-rate clamp, rad/s. Code: 1.
     pub max_yaw_rate: f32,
+    /// The frame the action sequence is integrated in. Paper: `unicycle` (acceleration and
+    /// yaw rate from the current state); `route` integrates acceleration along the reference
+    /// route and reads the second action as a lateral speed off it
+    /// ([`super::plan_head::integrate_route`]).
+    pub frame: PlanFrame,
+    /// Lateral-speed clamp of `frame = "route"`, m/s. Default 2 (a lane change in 2 s).
+    pub max_lateral_speed: f32,
     /// Re-score the modes with the score-context head (not in the paper, see
     /// `model::score_context`): the mode's plan against the route and the predicted
     /// occupancy, beside the query features the plain score head reads. Default false.
@@ -249,9 +265,26 @@ impl Default for PlanConfig {
             dt: 0.1,
             max_accel: 5.0,
             max_yaw_rate: 1.0,
+            frame: PlanFrame::Unicycle,
+            max_lateral_speed: 2.0,
             score_context: false,
         }
     }
+}
+
+/// The frame a mode's actions are integrated in (`plan.frame`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanFrame {
+    /// (acceleration, yaw rate) through a unicycle from the current speed and heading (the
+    /// paper and the released code).
+    #[default]
+    Unicycle,
+    /// (acceleration, lateral speed) along the SDC's reference route (DIPP's Frenet frame;
+    /// not in the paper): the progress integrates the speed from the current one, the lateral
+    /// offset starts at the SDC's own, the heading is the route's. The route is privileged
+    /// information the network already reads (its route lanes, stage 2's route term).
+    Route,
 }
 
 /// The planning head of the network.
@@ -446,6 +479,22 @@ pub enum Trainable {
     /// backward pass through the head only, and the plans and occupancy stay exactly those
     /// of the `--init` run.
     ScoreContext,
+    /// Only the planning head (queries, attention, action, score and score-context MLPs), on
+    /// a trained network given by `opgp train --init RUN`: the encoders and the occupancy
+    /// decoder stay exactly those of the `--init` run, and a step's backward pass stops at the
+    /// head (for changing `plan.frame` or the plan losses of a trained network).
+    PlanHead,
+}
+
+impl Trainable {
+    /// The name in config files (`train.trainable = "…"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::All => "all",
+            Self::ScoreContext => "score_context",
+            Self::PlanHead => "plan_head",
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -633,6 +682,18 @@ impl OpgpConfig {
                 i.occupancy_classes
             ));
         }
+        if i.route_points < 2 || !(i.route_step_m.is_finite() && i.route_step_m > 0.0) {
+            return bad(format!(
+                "input.route_points = {} (≥ 2) and input.route_step_m = {} (> 0) describe the route the plan head reads",
+                i.route_points, i.route_step_m
+            ));
+        }
+        if !(self.plan.max_lateral_speed.is_finite() && self.plan.max_lateral_speed >= 0.0) {
+            return bad(format!(
+                "plan.max_lateral_speed = {} must be a finite speed ≥ 0",
+                self.plan.max_lateral_speed
+            ));
+        }
         if let Some(&k) = self.loss.keypoint_steps.iter().find(|&&k| k >= i.future_steps) {
             return bad(format!("loss.keypoint_steps entry {k} ≥ future_steps {}", i.future_steps));
         }
@@ -659,6 +720,12 @@ impl OpgpConfig {
                 "plan.score_context re-scores the modes of plan.head = \"modes\" (got \"{}\")",
                 self.plan.head.name()
             ));
+        }
+        if self.train.trainable == Trainable::PlanHead && self.plan.head == PlanHeadKind::None {
+            return bad(
+                "train.trainable = \"plan_head\" trains the planning head: plan.head = \"none\" has none"
+                    .into(),
+            );
         }
         if self.train.trainable == Trainable::ScoreContext && !self.plan.score_context {
             return bad(

@@ -21,6 +21,9 @@ use crate::rng::SplitMix64;
 /// - `lanes`: `[B, L, P, F_lane]` (3 × 100 × 17), `lanes_mask`: `[B, L, P]`
 /// - `crosswalks`: `[B, C, Q, F_cw]` (3 × 50 × 3), `crosswalks_mask`: `[B, C, Q]`
 /// - `ego_state`: `[B, 5]` current (x, y, heading, vx, vy) of the ego
+/// - `route`: `[B, R, 3]` (x, y, heading) of the reference route every `input.route_step_m`
+///   from the SDC's own station, R = `input.route_points`; `route_offset`: `[B, 1]` the SDC's
+///   signed lateral offset from it there, m (left positive). Read by `plan.frame = "route"`.
 #[derive(Debug, Clone)]
 pub struct ModelInput {
     /// `[B, C_vis, H, W]`
@@ -39,6 +42,10 @@ pub struct ModelInput {
     pub crosswalks_mask: Tensor<3>,
     /// `[B, 5]`
     pub ego_state: Tensor<2>,
+    /// `[B, R, 3]`
+    pub route: Tensor<3>,
+    /// `[B, 1]`
+    pub route_offset: Tensor<2>,
 }
 
 /// Training targets of a batch.
@@ -85,6 +92,10 @@ pub struct HostInput {
     pub crosswalks_mask: Vec<f32>,
     /// `[B, 5]`
     pub ego_state: Vec<f32>,
+    /// `[B, R, 3]`
+    pub route: Vec<f32>,
+    /// `[B]`
+    pub route_offset: Vec<f32>,
 }
 
 /// Host-side targets, row-major, same layouts as [`ModelTargets`].
@@ -127,7 +138,9 @@ impl HostInput {
             lanes_mask: part(&self.lanes_mask, b, range.clone()),
             crosswalks: part(&self.crosswalks, b, range.clone()),
             crosswalks_mask: part(&self.crosswalks_mask, b, range.clone()),
-            ego_state: part(&self.ego_state, b, range),
+            ego_state: part(&self.ego_state, b, range.clone()),
+            route: part(&self.route, b, range.clone()),
+            route_offset: part(&self.route_offset, b, range),
         }
     }
 }
@@ -190,7 +203,7 @@ fn tensor<const D: usize>(
     Ok(Tensor::from_data(TensorData::new(v.to_vec(), shape), device))
 }
 
-/// Shapes of the eight input tensors, in [`input_shapes`]'s order.
+/// Shapes of the ten input tensors, in [`input_shapes`]'s order.
 type InputShapes = (
     [usize; 4],
     [usize; 4],
@@ -200,10 +213,12 @@ type InputShapes = (
     [usize; 4],
     [usize; 3],
     [usize; 2],
+    [usize; 3],
+    [usize; 2],
 );
 
 /// The input shapes of `cfg` for batch `b` (visual, agents, agent mask, lanes, lane mask,
-/// crosswalks, crosswalk mask, ego state).
+/// crosswalks, crosswalk mask, ego state, route, route offset).
 fn input_shapes(cfg: &OpgpConfig, b: usize) -> InputShapes {
     let i = &cfg.input;
     (
@@ -215,13 +230,15 @@ fn input_shapes(cfg: &OpgpConfig, b: usize) -> InputShapes {
         [b, i.crosswalks, i.crosswalk_points, i.crosswalk_features],
         [b, i.crosswalks, i.crosswalk_points],
         [b, 5],
+        [b, i.route_points, 3],
+        [b, 1],
     )
 }
 
 impl HostInput {
     /// Checks every buffer length against `cfg` and uploads the batch to `device`.
     pub fn to_tensors(&self, cfg: &OpgpConfig, device: &Device) -> Result<ModelInput, ModelError> {
-        let (v, a, am, l, lm, c, cm, e) = input_shapes(cfg, self.batch);
+        let (v, a, am, l, lm, c, cm, e, r, ro) = input_shapes(cfg, self.batch);
         Ok(ModelInput {
             visual: tensor("visual", &self.visual, v, device)?,
             agents: tensor("agents", &self.agents, a, device)?,
@@ -231,6 +248,8 @@ impl HostInput {
             crosswalks: tensor("crosswalks", &self.crosswalks, c, device)?,
             crosswalks_mask: tensor("crosswalks_mask", &self.crosswalks_mask, cm, device)?,
             ego_state: tensor("ego_state", &self.ego_state, e, device)?,
+            route: tensor("route", &self.route, r, device)?,
+            route_offset: tensor("route_offset", &self.route_offset, ro, device)?,
         })
     }
 }
@@ -279,13 +298,17 @@ fn fill(r: &mut SplitMix64, n: usize, f: impl Fn(f32) -> f32) -> Vec<f32> {
 /// starting at the current state. For tests, benchmarks and smoke runs, not for learning.
 pub fn synthetic_batch(cfg: &OpgpConfig, batch: usize, seed: u64) -> (HostInput, HostTargets) {
     let mut r = SplitMix64::new(seed);
-    let (v, a, am, l, lm, c, cm, _) = input_shapes(cfg, batch);
+    let (v, a, am, l, lm, c, cm, _, _, _) = input_shapes(cfg, batch);
     let n = |s: &[usize]| s.iter().product::<usize>();
     let bit = |p: f32| move |u: f32| if u < p { 1.0 } else { 0.0 };
     let i = &cfg.input;
     let steps = i.future_steps;
     let mut ego_state = Vec::with_capacity(batch * 5);
     let mut ego_future = Vec::with_capacity(batch * steps * 5);
+    // A straight route along the ego's heading (the unicycle with yaw rate 0).
+    let route_one: Vec<f32> =
+        (0..i.route_points).flat_map(|j| [j as f32 * i.route_step_m, 0.0, 0.0]).collect();
+    let route = route_one.repeat(batch);
     for _ in 0..batch {
         let (speed, yaw_rate) = (2.0 + 8.0 * r.unit(), 0.2 * (r.unit() - 0.5));
         ego_state.extend([0.0, 0.0, 0.0, speed, 0.0]);
@@ -307,6 +330,8 @@ pub fn synthetic_batch(cfg: &OpgpConfig, batch: usize, seed: u64) -> (HostInput,
         crosswalks: fill(&mut r, n(&c), |u| 2.0 * u - 1.0),
         crosswalks_mask: fill(&mut r, n(&cm), bit(0.9)),
         ego_state,
+        route,
+        route_offset: vec![0.0; batch],
     };
     let (t, g) = (i.occupancy_frames, i.output_grid);
     let targets = HostTargets {

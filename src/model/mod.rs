@@ -34,14 +34,14 @@ use burn::tensor::{Device, Tensor};
 
 pub use config::{
     InputConfig, LossConfig, OccupancyConfig, OccupancyNormalisation, OpgpConfig, PlanConfig,
-    PlanHeadKind, ScoreTarget, TrainConfig, Trainable, VectorConfig, VisualConfig,
+    PlanFrame, PlanHeadKind, ScoreTarget, TrainConfig, Trainable, VectorConfig, VisualConfig,
 };
 pub use input::{HostBatch, HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
 pub use loss::{
     LossTerms, focal_loss, gaussian_nll, min_fde_mode, opgp_loss, smooth_l1, winner_take_all,
     wrap_angle,
 };
-pub use plan_head::{PlanOutput, integrate_unicycle};
+pub use plan_head::{PlanOutput, PlanStart, integrate_route, integrate_unicycle};
 
 use occupancy_head::OccupancyDecoder;
 use plan_head::{PlanHead, SceneForScores};
@@ -123,6 +123,10 @@ pub struct Opgp {
     dt: f32,
     max_accel: f32,
     max_yaw_rate: f32,
+    // `plan.frame = "route"`, its lateral-speed clamp and the route's station spacing.
+    route_frame: bool,
+    max_lateral_speed: f32,
+    route_step_m: f32,
 }
 
 impl Opgp {
@@ -138,6 +142,9 @@ impl Opgp {
             dt: cfg.plan.dt,
             max_accel: cfg.plan.max_accel,
             max_yaw_rate: cfg.plan.max_yaw_rate,
+            route_frame: cfg.plan.frame == PlanFrame::Route,
+            max_lateral_speed: cfg.plan.max_lateral_speed,
+            route_step_m: cfg.input.route_step_m,
         })
     }
 
@@ -154,6 +161,8 @@ impl Opgp {
             dt: self.dt,
             max_accel: self.max_accel,
             max_yaw_rate: self.max_yaw_rate,
+            frame: if self.route_frame { PlanFrame::Route } else { PlanFrame::Unicycle },
+            max_lateral_speed: self.max_lateral_speed,
             ..PlanConfig::default()
         };
         let plan = self.plan.as_ref().map(|head| {
@@ -163,7 +172,13 @@ impl Opgp {
                 lanes_mask: &input.lanes_mask,
                 occupancy: &occ.logits,
             };
-            head.forward(&scene, bev, input.ego_state.clone(), for_scores, &plan_cfg)
+            let start = PlanStart {
+                ego_state: &input.ego_state,
+                route: &input.route,
+                route_offset: &input.route_offset,
+                route_step_m: self.route_step_m,
+            };
+            head.forward(&scene, bev, start, for_scores, &plan_cfg)
         });
         OpgpOutput { occupancy: occ.logits, flow: occ.flow, plan }
     }
@@ -200,6 +215,19 @@ impl Opgp {
                     .into(),
             )),
         }
+    }
+
+    /// This network with every parameter frozen but the planning head's
+    /// (`train.trainable = "plan_head"`). Errors when it has no planning head.
+    pub fn train_only_plan_head(mut self) -> Result<Self, ModelError> {
+        let Some(head) = self.plan.take() else {
+            return Err(ModelError::Config(
+                "train.trainable = \"plan_head\" needs a network with a planning head".into(),
+            ));
+        };
+        let mut frozen = self.no_grad();
+        frozen.plan = Some(head);
+        Ok(frozen)
     }
 
     /// Number of scalar parameters.

@@ -2,7 +2,10 @@
 //! cross-attention to the fused scene tokens and to the coarsest BEV tokens, a feed-forward
 //! block, then per mode an action sequence (acceleration, yaw rate) and a score. The actions
 //! are integrated by a unicycle model from the ego's true current speed and heading (the
-//! released code reads θ0 and v0 from the wrong columns, OPGP-REFERENCE.md §13 #7).
+//! released code reads θ0 and v0 from the wrong columns, OPGP-REFERENCE.md §13 #7), or, with
+//! `plan.frame = "route"`, along the reference route as (acceleration, lateral speed)
+//! ([`integrate_route`]): every mode then follows the route's branch and lane changes, and
+//! the modes differ in speed and small lateral offsets.
 //!
 //! With `plan.head = "dim"` the head has one mode and a third MLP that predicts the log scale
 //! of a Gaussian around the integrated plan at each step (DIM-OPGP, trained by
@@ -19,7 +22,7 @@ use burn::nn::{
 use burn::tensor::activation::{elu, gelu};
 use burn::tensor::{Device, Tensor};
 
-use super::config::{OpgpConfig, PlanConfig, PlanHeadKind};
+use super::config::{OpgpConfig, PlanConfig, PlanFrame, PlanHeadKind};
 use super::layers::{FeedForward, mha};
 use super::score_context::{ScoreContext, ScoreContextInput};
 use super::vector::SceneEncoding;
@@ -71,6 +74,89 @@ pub fn integrate_unicycle(actions: Tensor<4>, ego_state: Tensor<2>, cfg: &PlanCo
     let x = (v.clone() * heading.clone().cos()).mul_scalar(dt).cumsum(2) + x0;
     let y = (v * heading.clone().sin()).mul_scalar(dt).cumsum(2) + y0;
     Tensor::stack(vec![x, y, heading], 3)
+}
+
+/// Integrates actions along the reference route (`plan.frame = "route"`, DIPP's Frenet
+/// frame): `a = clamp(a, ±max_accel)`, `ḋ = clamp(ḋ, ±max_lateral_speed)`,
+/// `v_i = max(v0 + Σ_{j≤i} a_j dt, 0)`, progress `s_i = Σ_{j≤i} v_j dt`, lateral offset
+/// `d_i = d0 + Σ_{j≤i} ḋ_j dt`; the pose is the route's point and heading at `s_i`
+/// (linear between stations) moved `d_i` along its left normal. `s` is clamped to the last
+/// station. Progress is continuous in the actions: between stations the position moves with
+/// the fraction of the way, so the gradient reaches the accelerations.
+///
+/// # Shapes
+/// - actions: `[B, K, S, 2]` (accel m/s², lateral speed m/s)
+/// - ego_state: `[B, 5]` (x, y, heading, vx, vy); only the speed is read
+/// - route: `[B, R, 3]` (x, y, heading) every `step_m` from the SDC's station; offset `[B, 1]`
+/// - output: `[B, K, S, 3]` (x, y, heading)
+pub fn integrate_route(
+    actions: Tensor<4>,
+    ego_state: Tensor<2>,
+    route: Tensor<3>,
+    route_offset: Tensor<2>,
+    step_m: f32,
+    cfg: &PlanConfig,
+) -> Tensor<4> {
+    let [b, k, s, _] = actions.dims();
+    let r = route.dims()[1];
+    let dt = cfg.dt;
+    let col = |i: usize| ego_state.clone().narrow(1, i, 1).reshape([b, 1, 1]);
+    let v0 = (col(3).square() + col(4).square()).sqrt();
+    let accel =
+        actions.clone().narrow(3, 0, 1).reshape([b, k, s]).clamp(-cfg.max_accel, cfg.max_accel);
+    let lateral = actions
+        .narrow(3, 1, 1)
+        .reshape([b, k, s])
+        .clamp(-cfg.max_lateral_speed, cfg.max_lateral_speed);
+    let v = (accel.mul_scalar(dt).cumsum(2) + v0).clamp_min(0.0);
+    // Station coordinate u = s / step, at most the last segment's end.
+    let u = v.mul_scalar(dt / step_m).cumsum(2).clamp(0.0, (r - 1) as f32 - 1e-3);
+    let i0 = u.clone().detach().floor();
+    let frac = (u - i0.clone()).reshape([b, k * s, 1]);
+    let i0 = i0.int().reshape([b, k * s, 1]).expand([b, k * s, 3]);
+    let p0 = route.clone().gather(1, i0.clone());
+    let p1 = route.gather(1, i0.add_scalar(1));
+    let delta = p1 - p0.clone();
+    // Heading: the shorter way round between the two stations.
+    let turn = super::loss::wrap_angle(delta.clone().narrow(2, 2, 1));
+    let delta = Tensor::cat(vec![delta.narrow(2, 0, 2), turn], 2);
+    let pose = (p0 + delta * frac).reshape([b, k, s, 3]);
+    let offset = lateral.mul_scalar(dt).cumsum(2) + route_offset.reshape([b, 1, 1]);
+    let heading = pose.clone().narrow(3, 2, 1).reshape([b, k, s]);
+    let x =
+        pose.clone().narrow(3, 0, 1).reshape([b, k, s]) - heading.clone().sin() * offset.clone();
+    let y = pose.narrow(3, 1, 1).reshape([b, k, s]) + heading.clone().cos() * offset;
+    Tensor::stack(vec![x, y, heading], 3)
+}
+
+/// Where a mode's actions start: the ego's current state and, for `plan.frame = "route"`,
+/// the reference route it is integrated along (see [`super::ModelInput`]).
+pub struct PlanStart<'a> {
+    /// `[B, 5]` (x, y, heading, vx, vy).
+    pub ego_state: &'a Tensor<2>,
+    /// `[B, R, 3]`.
+    pub route: &'a Tensor<3>,
+    /// `[B, 1]`.
+    pub route_offset: &'a Tensor<2>,
+    /// Station spacing of `route`, m.
+    pub route_step_m: f32,
+}
+
+impl PlanStart<'_> {
+    /// The poses `[B, K, S, 3]` of `actions` `[B, K, S, 2]` in `cfg.frame`.
+    pub fn integrate(&self, actions: Tensor<4>, cfg: &PlanConfig) -> Tensor<4> {
+        match cfg.frame {
+            PlanFrame::Unicycle => integrate_unicycle(actions, self.ego_state.clone(), cfg),
+            PlanFrame::Route => integrate_route(
+                actions,
+                self.ego_state.clone(),
+                self.route.clone(),
+                self.route_offset.clone(),
+                self.route_step_m,
+                cfg,
+            ),
+        }
+    }
 }
 
 /// Plans and scores of all modes.
@@ -161,13 +247,13 @@ impl PlanHead {
 
     /// # Shapes
     /// - scene: tokens `[B, N, d]` + padding `[B, N]`; bev: `[B, r, r, C_last]`
-    /// - ego_state: `[B, 5]`
+    /// - start: see [`PlanStart`]
     /// - output: plans `[B, K, S, 3]`, scores `[B, K]`
     pub fn forward(
         &self,
         scene: &SceneEncoding,
         bev: Tensor<4>,
-        ego_state: Tensor<2>,
+        start: PlanStart<'_>,
         for_scores: SceneForScores<'_>,
         cfg: &PlanConfig,
     ) -> PlanOutput {
@@ -187,14 +273,14 @@ impl PlanHead {
         let log_scale =
             self.log_scale.as_ref().map(|m| m.forward(h.clone()).reshape([b, k, self.steps, 3]));
         let scores = self.score.forward(h.clone()).reshape([b, k]);
-        let plans = integrate_unicycle(actions, ego_state.clone(), cfg);
+        let plans = start.integrate(actions, cfg);
         let scores = match &self.score_context {
             None => scores,
             Some(head) => head.forward(ScoreContextInput {
                 query: h,
                 scores,
                 plans: plans.clone(),
-                ego_state,
+                ego_state: start.ego_state.clone(),
                 lanes: for_scores.lanes,
                 lanes_mask: for_scores.lanes_mask,
                 occupancy: for_scores.occupancy,

@@ -20,9 +20,9 @@
 //! with `opgp train --init RUN`), which costs a forward pass per sample and a backward pass
 //! through this MLP only.
 //!
-//! Measured on the dev split (`assets/models/small/README.md`): trained alone on fresh scenes
-//! it ranked no better than the plain scores (Vanilla-IL 6.44 m at 5 s against 6.20 m), so
-//! the bundled model does not carry it.
+//! Measured on the dev split (`docs/EVALUATION.md`) on the previous bundled model: trained
+//! alone on fresh scenes it ranked no better than the plain scores (Vanilla-IL 6.44 m at 5 s
+//! against 6.20 m), so the bundled model does not carry it.
 
 use burn::module::Module;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};

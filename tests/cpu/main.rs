@@ -21,6 +21,7 @@ mod model;
 mod occupancy_metrics;
 mod planning_metrics;
 mod refine;
+mod route_frame;
 mod score_context;
 mod stats;
 mod synth;

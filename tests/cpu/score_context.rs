@@ -2,11 +2,12 @@
 //! the comments), and training only that head on a trained network (`--init`): the plans and
 //! the occupancy stay bit for bit those of the network it started from.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::pool::MaxPool2dConfig;
 use burn::tensor::{Device, Tensor, TensorData};
+use opgp::features::Sample;
 use opgp::model::batching::{POSITION_SCALE, training_batch};
 use opgp::model::score_context::{GridGeometry, ScoreContextInput, extra_features, score_features};
 use opgp::model::{OpgpConfig, Trainable};
@@ -168,8 +169,13 @@ fn score_features_match_hand_derived_values() {
     close(&m1[41..71], &occ1, "mode 1 occupancy");
 }
 
-/// Train options for `config` on `cache` into `out`, from `init`.
-fn options(config: OpgpConfig, cache: &Path, out: &Path, init: Option<&Path>) -> TrainOptions {
+/// Train options for `config` on `cache` into `out`, from `init` (shared with `route_frame`).
+pub(crate) fn options(
+    config: OpgpConfig,
+    cache: &Path,
+    out: &Path,
+    init: Option<&Path>,
+) -> TrainOptions {
     let seed = config.train.seed;
     let epochs = config.train.epochs;
     TrainOptions {
@@ -179,20 +185,26 @@ fn options(config: OpgpConfig, cache: &Path, out: &Path, init: Option<&Path>) ->
     }
 }
 
+/// The tiny network trained 1 epoch with `seed` on a 6-sample cache in `dir`: the samples,
+/// the cache, the run folder and its config (shared with `route_frame`).
+pub(crate) fn trained_base(dir: &Path, seed: u64) -> (Vec<Sample>, PathBuf, PathBuf, OpgpConfig) {
+    let cache = dir.join("cache");
+    let samples = samples(6);
+    write_cache(&cache, &samples);
+    let mut cfg = tiny();
+    cfg.train.seed = seed;
+    cfg.train.epochs = 1;
+    let base = dir.join("base");
+    train(&options(cfg.clone(), &cache, &base, None), &Device::ndarray()).expect("train the base");
+    (samples, cache, base, cfg)
+}
+
 #[test]
 fn training_only_the_score_context_keeps_plans_and_occupancy() {
     let _rng = rng_lock();
     let dir = tempfile::tempdir().expect("tempdir");
-    let cache = dir.path().join("cache");
-    let samples = samples(6);
-    write_cache(&cache, &samples);
+    let (samples, cache, base, base_cfg) = trained_base(dir.path(), 4);
     let device = Device::ndarray();
-
-    let mut base_cfg = tiny();
-    base_cfg.train.seed = 4;
-    base_cfg.train.epochs = 1;
-    let base = dir.path().join("base");
-    train(&options(base_cfg.clone(), &cache, &base, None), &device).expect("train the base");
 
     let mut cfg = tiny();
     cfg.train.seed = 4;

@@ -23,7 +23,7 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use opgp::features::{FeatureConfig, Sample, build_sample};
 use opgp::model::batching::training_batch;
-use opgp::model::{HostBatch, Opgp, OpgpConfig, opgp_loss};
+use opgp::model::{HostBatch, Opgp, OpgpConfig, PlanFrame, opgp_loss};
 use opgp::train::clip::{clip_grad_norm, global_grad_norm};
 use opgp::womd::tfrecord::{ReaderOptions, read_scenarios};
 
@@ -145,6 +145,19 @@ fn tiny_forward_on_wgpu_equals_ndarray() {
     assert_close("flow", &c.1, &g.1, FORWARD_REL);
     assert_close("plans", &c.2, &g.2, FORWARD_REL);
     assert_close("scores", &c.3, &g.3, FORWARD_REL);
+    // The same weights with the plans integrated along the scenes' routes (the gather of the
+    // route stations).
+    let mut along = cfg.clone();
+    along.plan.frame = PlanFrame::Route;
+    let plans = |device: &Device| {
+        let model = tiny_on(&along, &ckpt, device);
+        let out = model.forward(&batch.input.to_tensors(&along, device).expect("input shapes"));
+        values(out.plans().expect("planning head"))
+    };
+    let unicycle = c.2;
+    let (c, g) = (plans(&cpu()), plans(gpu));
+    assert_close("route-frame plans", &c, &g, FORWARD_REL);
+    assert_ne!(c, unicycle, "the frame changes the plans");
 }
 
 #[test]
