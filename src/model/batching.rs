@@ -7,6 +7,7 @@
 //! is not scaled: the planning head integrates actions from the true speed and heading.
 
 use crate::features::Sample;
+use crate::features::frame::wrap_angle;
 use crate::features::route::RefRoute;
 use crate::features::vectors::{AGENT_FEATURES, AGENT_TYPES, LANE_FEATURES};
 
@@ -200,9 +201,7 @@ pub fn route_stations(route: &RefRoute, ego: [f32; 2], cfg: &InputConfig) -> (Ve
             }
             let i = u.floor() as usize;
             let f = u - i as f32;
-            let turn = (yaw[i + 1] - yaw[i] + std::f32::consts::PI)
-                .rem_euclid(2.0 * std::f32::consts::PI)
-                - std::f32::consts::PI;
+            let turn = wrap_angle(f64::from(yaw[i + 1] - yaw[i])) as f32;
             [x[i] + f * (x[i + 1] - x[i]), y[i] + f * (y[i + 1] - y[i]), yaw[i] + f * turn]
         })
         .collect();
