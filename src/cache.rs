@@ -27,6 +27,7 @@ pub mod build;
 mod codec;
 pub use build::{
     Failure, FailuresFile, RepairRecord, ShardReport, build_shard, failures_path, shard_path,
+    shard_paths,
 };
 pub use codec::{decode_sample, decode_scenario_id, encode_sample};
 
@@ -82,6 +83,19 @@ pub enum CacheError {
         found: u64,
         /// Hash of the requested config.
         expected: u64,
+    },
+    /// Two input files would write the same shard (`<file name>.opgc`): the second would be
+    /// taken for a finished shard of the first and silently skipped.
+    #[error(
+        "{first} and {second} would both be cached as {shard}; give them distinct file names (e.g. symbolic links named per folder) or preprocess them into separate caches"
+    )]
+    ShardNameClash {
+        /// The earlier input.
+        first: PathBuf,
+        /// The later input with the same file name.
+        second: PathBuf,
+        /// The shard both map to.
+        shard: PathBuf,
     },
     /// The input TFRecord could not be read.
     #[error(transparent)]

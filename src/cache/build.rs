@@ -127,6 +127,26 @@ pub fn shard_path(out: &Path, input: &Path) -> PathBuf {
     out.join(format!("{name}.{}", super::EXTENSION))
 }
 
+/// The shard path of every input inside `out` ([`shard_path`]), in input order; an error when
+/// two inputs share a file name (say `synth-00000-of-00002.tfrecord` of two `opgp synth`
+/// runs), which would otherwise leave the second one out of the cache as "already done".
+pub fn shard_paths(out: &Path, inputs: &[PathBuf]) -> Result<Vec<PathBuf>, CacheError> {
+    let mut seen: BTreeMap<PathBuf, &PathBuf> = BTreeMap::new();
+    let mut paths = Vec::with_capacity(inputs.len());
+    for input in inputs {
+        let shard = shard_path(out, input);
+        if let Some(first) = seen.insert(shard.clone(), input) {
+            return Err(CacheError::ShardNameClash {
+                first: first.clone(),
+                second: input.clone(),
+                shard,
+            });
+        }
+        paths.push(shard);
+    }
+    Ok(paths)
+}
+
 /// Builds (or keeps) the shard of `input` at `dest`. An existing complete shard with the same
 /// config is kept (resume); one with another config is refused; a damaged one is rebuilt.
 /// Scenarios are decoded in order and featurised in parallel batches on the current rayon

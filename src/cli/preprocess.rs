@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use opgp::cache::{FailuresFile, build_shard, failures_path, shard_path};
+use opgp::cache::{FailuresFile, build_shard, failures_path, shard_paths};
 use opgp::features::FeatureConfig;
 use opgp::womd::tfrecord::{ReaderOptions, expand_paths};
 
@@ -116,8 +116,12 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
     }
     cfg.validate()?;
     let (shard, num_shards) = shard_of(&args)?;
-    let files: Vec<PathBuf> = expand_paths(&args.input)?
+    let all = expand_paths(&args.input)?;
+    // Checked over every input, not just this shard's, so all shards of a job agree.
+    let dests = shard_paths(&args.out, &all)?;
+    let files: Vec<(PathBuf, PathBuf)> = all
         .into_iter()
+        .zip(dests)
         .enumerate()
         .filter(|(i, _)| i % num_shards == shard)
         .map(|(_, p)| p)
@@ -138,12 +142,11 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
         (0usize, 0usize, 0usize, 0u64, 0usize);
     let mut failures: BTreeMap<String, usize> = BTreeMap::new();
     let mut repaired: BTreeMap<String, u64> = BTreeMap::new();
-    for file in &files {
-        let dest = shard_path(&args.out, file);
+    for (file, dest) in &files {
         let done = scenarios;
         let mut report = pool
             .install(|| {
-                build_shard(file, &dest, &cfg, options, |n| {
+                build_shard(file, dest, &cfg, options, |n| {
                     bar.set_message(format!("{} scenarios", done + n))
                 })
             })
@@ -153,7 +156,7 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
         if report.resumed {
             resumed += 1;
             // The counts of a shard built earlier live in its failures file.
-            if let Some(f) = FailuresFile::read(&failures_path(&dest))? {
+            if let Some(f) = FailuresFile::read(&failures_path(dest))? {
                 report.failures = f.skipped;
                 report.repairs = f.repaired;
             }

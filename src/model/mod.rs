@@ -171,6 +171,8 @@ impl Opgp {
                 lanes: &input.lanes,
                 lanes_mask: &input.lanes_mask,
                 occupancy: &occ.logits,
+                agents: &input.agents,
+                agents_mask: &input.agents_mask,
             };
             let start = PlanStart {
                 ego_state: &input.ego_state,

@@ -200,6 +200,10 @@ pub struct SceneForScores<'a> {
     pub lanes_mask: &'a Tensor<3>,
     /// Occupancy logits `[B, 4, 5, H, W]`.
     pub occupancy: &'a Tensor<5>,
+    /// Agent histories `[B, A, T, F_agent]`.
+    pub agents: &'a Tensor<4>,
+    /// `[B, A, T]`.
+    pub agents_mask: &'a Tensor<3>,
 }
 
 impl PlanHead {
@@ -284,6 +288,8 @@ impl PlanHead {
                 lanes: for_scores.lanes,
                 lanes_mask: for_scores.lanes_mask,
                 occupancy: for_scores.occupancy,
+                agents: for_scores.agents,
+                agents_mask: for_scores.agents_mask,
                 steps_per_second: (1.0 / cfg.dt).round() as usize,
             }),
         };

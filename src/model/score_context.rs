@@ -7,6 +7,9 @@
 //! - the query features and the plain score logit (and its log-softmax over modes);
 //! - the plan's shape: positions at 1…5 s, headings, distance covered each second, and the
 //!   ego's current speed;
+//! - the ego's own recent past and what it follows: its speed at every history step (so its
+//!   current acceleration), and the centre-to-centre gap to and closing speed of the nearest
+//!   agent ahead in its lane corridor at the current step (the cue an IDM driver brakes on);
 //! - the plan against the route: at 1…5 s the distance to each route lane's centre line and
 //!   to the nearest stop point of a red signal (WOMD states 1, 4, 7: arrow stop, stop,
 //!   flashing stop) on the route lanes, so a mode that runs a red light can be told from
@@ -20,9 +23,17 @@
 //! with `opgp train --init RUN`), which costs a forward pass per sample and a backward pass
 //! through this MLP only.
 //!
-//! Measured on the dev split (`docs/EVALUATION.md`) on the previous bundled model: trained
-//! alone on fresh scenes it ranked no better than the plain scores (Vanilla-IL 6.44 m at 5 s
-//! against 6.20 m), so the bundled model does not carry it.
+//! Measured on the dev split (`docs/EVALUATION.md`). On the previous bundled model, without
+//! the ego and leader features and trained on samples from every anchor step, it ranked no
+//! better than the plain scores (Vanilla-IL 6.44 m at 5 s against 6.20 m). The plain score
+//! head of today's bundled model is close to a scene-family classifier: in every parking
+//! scene it picks the same braking mode (the min-FDE one in 1.8 % of them, 10.4 m at 5 s),
+//! on every straight road the same cruising one, whatever the ego and its leader are doing.
+//! With the ego's speeds and its leader as features, trained alone for 3 epochs on the
+//! current step of 9,000 fresh scenes (the step the evaluation plans from; later anchor steps
+//! show what happened after the scripted events, a different prior), it lowers Vanilla-IL's
+//! error at 5 s from 5.22 to 3.55 m and raises top-1 = min-FDE from 36.8 to 50.9 %
+//! (`assets/models/small-ranked`, its README).
 
 use burn::module::Module;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
@@ -50,10 +61,18 @@ const STOP_POINT_FEATURE: usize = 14;
 const RED_SIGNAL_STATES: [f32; 3] = [1.0, 4.0, 7.0];
 /// Route distances are clamped here, metres (a mode 20 m off every lane is off, however far).
 const MAX_ROUTE_DISTANCE_M: f32 = 20.0;
+/// Half-width of the corridor ahead of the ego in which an agent counts as its leader,
+/// metres (half a 3.7 m lane plus a margin for the leader's offset in it).
+const LEADER_CORRIDOR_HALF_WIDTH_M: f32 = 2.0;
+/// Leader gaps are clamped here, metres (beyond it a leader does not slow an IDM driver
+/// within 5 s at urban speeds); no leader reads as this gap.
+const MAX_LEADER_GAP_M: f32 = 60.0;
 
 /// Number of features per mode besides the query's `d_model`.
-pub fn extra_features(route_lanes: usize) -> usize {
+pub fn extra_features(route_lanes: usize, history_steps: usize) -> usize {
     2 // score logit, its log-softmax
+        + history_steps // ego speed at each history step
+        + 2 // leader gap, closing speed
         + 2 * SECONDS // positions
         + SECONDS // headings
         + SECONDS // distance covered each second
@@ -85,6 +104,11 @@ pub struct ScoreContextInput<'a> {
     pub plans: Tensor<4>,
     /// `[B, 5]` current (x, y, heading, vx, vy).
     pub ego_state: Tensor<2>,
+    /// Agent histories `[B, A, T, F_agent]` (network units; agent 0 is the ego; features
+    /// x, y, vx, vy first, as `model::batching` writes them).
+    pub agents: &'a Tensor<4>,
+    /// `[B, A, T]`, 1 = valid step.
+    pub agents_mask: &'a Tensor<3>,
     /// Route lanes `[B, L, P, F]` (network units: positions × `POSITION_SCALE`).
     pub lanes: &'a Tensor<4>,
     /// `[B, L, P]`, 1 = valid point.
@@ -95,7 +119,7 @@ pub struct ScoreContextInput<'a> {
     pub steps_per_second: usize,
 }
 
-/// The per-mode features `[B, K, d + extra_features(L)]` (module docs).
+/// The per-mode features `[B, K, d + extra_features(L, T)]` (module docs).
 pub fn score_features(x: ScoreContextInput<'_>, grid: GridGeometry, pool: &MaxPool2d) -> Tensor<3> {
     let [b, k, s, _] = x.plans.dims();
     let device = x.plans.device();
@@ -143,6 +167,8 @@ pub fn score_features(x: ScoreContextInput<'_>, grid: GridGeometry, pool: &MaxPo
         .div_scalar(MAX_ROUTE_DISTANCE_M);
 
     let occupancy = occupancy_under_plan(&plans, x.occupancy, grid, pool, sps);
+    let (ego_speeds, leader) = ego_and_leader(x.agents, x.agents_mask);
+    let t = ego_speeds.dims()[1];
 
     let scores = x.scores.reshape([b, k, 1]);
     let relative = log_softmax(scores.clone(), 1);
@@ -155,12 +181,46 @@ pub fn score_features(x: ScoreContextInput<'_>, grid: GridGeometry, pool: &MaxPo
             heading,
             covered.mul_scalar(SPEED_SCALE),
             v.mul_scalar(SPEED_SCALE).reshape([b, 1, 1]).expand([b, k, 1]),
+            ego_speeds.reshape([b, 1, t]).expand([b, k, t]),
+            leader.reshape([b, 1, 2]).expand([b, k, 2]),
             route,
             red_stop,
             occupancy,
         ],
         2,
     )
+}
+
+/// The ego's speed at every history step `[B, T]` (network units, 0 where invalid) and its
+/// leader at the current step `[B, 2]`: the gap from the ego's centre to the nearest valid
+/// agent centre ahead (x > 0, |y| ≤ [`LEADER_CORRIDOR_HALF_WIDTH_M`] in the ego frame) over
+/// [`MAX_LEADER_GAP_M`], clamped to 1 (also: no leader), and its closing speed (ego speed
+/// minus the leader's speed along x, network units; 0 without a leader).
+pub fn ego_and_leader(agents: &Tensor<4>, agents_mask: &Tensor<3>) -> (Tensor<2>, Tensor<2>) {
+    let [b, a, t, f] = agents.dims();
+    let agents = agents.clone().detach();
+    let ego = agents.clone().narrow(1, 0, 1).narrow(3, 2, 2); // [B, 1, T, 2]
+    let ego_mask = agents_mask.clone().narrow(1, 0, 1).reshape([b, t]);
+    let ego_speeds = ego.square().sum_dim(3).sqrt().reshape([b, t]) * ego_mask;
+    let now = agents.narrow(2, t - 1, 1).reshape([b, a, f]);
+    let valid = agents_mask.clone().narrow(2, t - 1, 1).reshape([b, a]);
+    let x = now.clone().narrow(2, 0, 1).reshape([b, a]).div_scalar(POSITION_SCALE);
+    let y = now.clone().narrow(2, 1, 1).reshape([b, a]).div_scalar(POSITION_SCALE);
+    let vx = now.narrow(2, 2, 1).reshape([b, a]);
+    // Agent 0 is the ego itself: never its own leader.
+    let not_ego = Tensor::<2>::ones([b, a], &x.device()).slice_fill([0..b, 0..1], 0.0);
+    let ahead = x.clone().greater_elem(0.0).float()
+        * y.abs().lower_equal_elem(LEADER_CORRIDOR_HALF_WIDTH_M).float()
+        * valid
+        * not_ego;
+    let gap = x.clamp_max(MAX_LEADER_GAP_M) * ahead.clone()
+        + (ahead.clone().neg() + 1.0).mul_scalar(MAX_LEADER_GAP_M);
+    let nearest = gap.clone().argmin(1); // [B, 1]
+    let found = ahead.gather(1, nearest.clone());
+    let gap = gap.gather(1, nearest.clone()).div_scalar(MAX_LEADER_GAP_M);
+    let ego_vx = ego_speeds.clone().narrow(1, t - 1, 1);
+    let closing = (ego_vx - vx.gather(1, nearest)) * found;
+    (ego_speeds, Tensor::cat(vec![gap, closing], 1))
 }
 
 /// A 1-D index tensor of `indices` (for `select`).
@@ -238,7 +298,7 @@ impl ScoreContext {
     /// A freshly initialised head for `cfg` (width `plan.head_hidden`).
     pub fn new(cfg: &OpgpConfig, device: &Device) -> Self {
         let (d, hidden) = (cfg.vector.d_model, cfg.plan.head_hidden);
-        let n = d + extra_features(cfg.input.route_lanes);
+        let n = d + extra_features(cfg.input.route_lanes, cfg.input.history_steps);
         Self {
             fc1: LinearConfig::new(n, hidden).init(device),
             fc2: LinearConfig::new(hidden, hidden).init(device),

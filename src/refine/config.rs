@@ -34,9 +34,13 @@ pub struct RefinerConfig {
     pub corridor_margin_m: f32,
     /// ε: a station is confident, and can start the safety cost, when its column mass C(i)
     /// (the sum of the corridor's D cells, each an occupancy in [0, 1]) exceeds it. Default
-    /// 1.0: a 0.625 m pixel spans about four 0.15 m cells, so this is one pixel at
-    /// probability ≈ 0.25, or a fifth of the corridor fully occupied. (The code thresholds
-    /// cells at 0.3.)
+    /// 2.0: a 0.625 m pixel spans about four 0.15 m cells, so this is one pixel at
+    /// probability ≈ 0.5, or two fifths of the corridor fully occupied. (The code thresholds
+    /// cells at 0.3.) Chosen on the dev split (1,000 scenes) with the bundled model's
+    /// occupancy: OPGP collides in 7.8 % of scenes at 1.0, 5.2 % at 2.0, 5.6 % at 3.0 and
+    /// 6.3 % at 4.0 (Vanilla-IL 8.6 %). At 1.0 the faint mass the network spreads over a
+    /// junction stops the plan, and the logged followers, who do not react, run into it; with
+    /// the logged occupancy ε is immaterial (2.1 % at 1.0 and 2.0; docs/EVALUATION.md).
     pub epsilon: f32,
     /// Gap the ego front keeps to the first occupied station, metres. Default 1.0 (ours: the
     /// paper has none; the code uses a 5 m radius around the ego centre).
@@ -114,7 +118,7 @@ impl Default for RefinerConfig {
             station_spacing_m: 0.1,
             n_lateral: 20,
             corridor_margin_m: 0.25,
-            epsilon: 1.0,
+            epsilon: 2.0,
             safety_margin_m: 1.0,
             safety_slack_m: 0.3,
             red_light_margin_m: 1.0,

@@ -2,6 +2,7 @@
 
 use crate::common::womd as common_womd;
 
+use std::path::PathBuf;
 use std::process::Command;
 
 fn opgp(args: &[&str]) -> (bool, String, String) {
@@ -252,6 +253,38 @@ fn preprocess_with_an_anchor_stride_writes_four_samples_per_scene() {
     // Into the same folder without the stride: refused, not mixed.
     let (ok, _, err) = opgp(&["preprocess", "--input", &bundled_shard(), "--out", c]);
     assert!(!ok && err.contains("feature config hash"), "{err}");
+}
+
+/// Two inputs with the same file name (two `opgp synth` runs both write
+/// `synth-00000-of-00001.tfrecord`) would map to one shard, and the second would be skipped
+/// as "already done": refused in one line naming both, before anything is written.
+#[test]
+fn preprocess_refuses_two_inputs_with_the_same_file_name() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let shard = PathBuf::from(bundled_shard());
+    let name = shard.file_name().expect("a file name");
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    for d in [&a, &b] {
+        std::fs::create_dir_all(d).expect("mkdir");
+        std::fs::copy(&shard, d.join(name)).expect("copy");
+    }
+    let cache = dir.path().join("cache");
+    let (ok, _, err) = opgp(&[
+        "preprocess",
+        "--input",
+        a.join(name).to_str().expect("utf-8"),
+        b.join(name).to_str().expect("utf-8"),
+        "--out",
+        cache.to_str().expect("utf-8"),
+    ]);
+    assert!(!ok, "{err}");
+    let line = err.lines().find(|l| l.contains("would both be cached as")).unwrap_or_else(|| {
+        panic!("a clash line in {err}");
+    });
+    assert!(line.contains("/a/") && line.contains("/b/"), "{line}");
+    assert!(!err.contains("panicked"), "{err}");
+    let written = std::fs::read_dir(&cache).map(|d| d.count()).unwrap_or(0);
+    assert_eq!(written, 0, "nothing written into {}", cache.display());
 }
 
 /// `eval --compare` with a baseline that is not there, or a network in the wrong slot, is one

@@ -578,7 +578,7 @@ impl Stage1 for Fixed {
 
 /// The paper's central claim on the bundled smoke set with the bundled model and the default
 /// configs: refinement collides less than the top-scoring network plan (measured 3 of 24
-/// scenes → 2) and keeps the 5 s error within 25 % of it (4.66 → 3.70 m). A regression guard
+/// scenes → 1) and keeps the 5 s error within 25 % of it (4.66 → 3.37 m). A regression guard
 /// on 24 scenes, not evidence: the benchmark split is (README).
 #[test]
 fn refinement_collides_less_than_vanilla_il_on_the_bundled_data() {

@@ -9,7 +9,9 @@ use burn::nn::pool::MaxPool2dConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 use opgp::features::Sample;
 use opgp::model::batching::{POSITION_SCALE, training_batch};
-use opgp::model::score_context::{GridGeometry, ScoreContextInput, extra_features, score_features};
+use opgp::model::score_context::{
+    GridGeometry, ScoreContextInput, ego_and_leader, extra_features, score_features,
+};
 use opgp::model::{OpgpConfig, Trainable};
 use opgp::train::{TrainOptions, load_run, train};
 
@@ -34,6 +36,59 @@ fn plans(device: &Device) -> Tensor<4> {
         v.extend([0.0, 0.0, 0.3]);
     }
     Tensor::from_data(TensorData::new(v, [1, 2, S, 3]), device)
+}
+
+/// History steps of the hand-built agents.
+const T: usize = 3;
+
+/// Agents `[B, 5, 3, 5]` (network units: positions × 0.05, speeds × 0.1) and their mask. The
+/// ego (agent 0) moves at (0.2, 0), (0.3, 0.4), (0.6, 0.8): speeds 0.2, 0.5, 1.0, the first
+/// step invalid. With `leader`: agent 1 at (30 m, 1 m) with vx 0.4, in the corridor; agent 2
+/// nearer at (10 m, 3 m), outside it; agent 3 at (5 m, 0) but invalid now; agent 4 behind
+/// at (−5 m, 0). Without: agent 1 is moved out of the corridor to (30 m, −2.5 m).
+fn agents(leader: &[bool], device: &Device) -> (Tensor<4>, Tensor<3>) {
+    let (a, f) = (5, 5);
+    let b = leader.len();
+    let mut v = vec![0.0f32; b * a * T * f];
+    let mut m = vec![1.0f32; b * a * T];
+    for (bi, &has) in leader.iter().enumerate() {
+        let at = |agent: usize, t: usize| ((bi * a + agent) * T + t) * f;
+        for (t, vxy) in [[0.2, 0.0], [0.3, 0.4], [0.6, 0.8]].iter().enumerate() {
+            v[at(0, t) + 2] = vxy[0];
+            v[at(0, t) + 3] = vxy[1];
+        }
+        m[bi * a * T] = 0.0;
+        let now = T - 1;
+        let y1 = if has { 1.0 } else { -2.5 };
+        for (agent, x, y) in [(1, 30.0, y1), (2, 10.0, 3.0), (3, 5.0, 0.0), (4, -5.0, 0.0)] {
+            v[at(agent, now)] = x * POSITION_SCALE;
+            v[at(agent, now) + 1] = y * POSITION_SCALE;
+        }
+        v[at(1, now) + 2] = 0.4;
+        m[(bi * a + 3) * T + now] = 0.0;
+    }
+    (
+        Tensor::from_data(TensorData::new(v, [b, a, T, f]), device),
+        Tensor::from_data(TensorData::new(m, [b, a, T]), device),
+    )
+}
+
+/// Ego speeds and the leader, derived by hand (see [`agents`]): with a leader, gap 30 / 60
+/// and closing speed 1.0 − 0.4; without one, gap 1 (60 m, clamped) and closing 0.
+#[test]
+fn ego_and_leader_reads_the_nearest_agent_ahead_in_the_corridor() {
+    let device = Device::ndarray();
+    let (a, m) = agents(&[true, false], &device);
+    let (speeds, leader) = ego_and_leader(&a, &m);
+    let (speeds, leader) = (values(speeds), values(leader));
+    let want_speeds = [0.0, 0.5, 1.0, 0.0, 0.5, 1.0];
+    for (g, w) in speeds.iter().zip(want_speeds) {
+        assert!((g - w).abs() < 1e-6, "speeds {speeds:?}");
+    }
+    let want_leader = [0.5, 0.6, 1.0, 0.0];
+    for (g, w) in leader.iter().zip(want_leader) {
+        assert!((g - w).abs() < 1e-6, "leader {leader:?}");
+    }
 }
 
 #[test]
@@ -84,6 +139,7 @@ fn score_features_match_hand_derived_values() {
         Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 3.0f32.ln()], [1, 2]), &device);
     let ego_state =
         Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 0.0, 0.0, 3.0, 4.0], [1, 5]), &device);
+    let (agents_t, agents_mask) = agents(&[true], &device);
     let grid = GridGeometry { pixels_per_meter: 1.6, sdc_row: 96.0, sdc_col: 64.0 };
     let pool = MaxPool2dConfig::new([5, 5])
         .with_strides([1, 1])
@@ -95,6 +151,8 @@ fn score_features_match_hand_derived_values() {
             scores,
             plans: plans(&device),
             ego_state,
+            agents: &agents_t,
+            agents_mask: &agents_mask,
             lanes: &lanes,
             lanes_mask: &lanes_mask,
             occupancy: &occupancy,
@@ -103,7 +161,7 @@ fn score_features_match_hand_derived_values() {
         grid,
         &pool,
     );
-    let width = d + extra_features(l);
+    let width = d + extra_features(l, T);
     assert_eq!(out.dims(), [1, 2, width]);
     let v = values(out);
     let (m0, m1) = (&v[..width], &v[width..]);
@@ -128,6 +186,13 @@ fn score_features_match_hand_derived_values() {
     close(&m0[20..25], &[1.25; 5], "mode 0 distance per second");
     close(&m1[20..25], &[0.0; 5], "mode 1 distance per second");
     close(&m0[25..26], &[0.5], "speed");
+    // The ego's speeds and its leader, the same for every mode (see `agents`).
+    for m in [m0, m1] {
+        close(&m[26..29], &[0.0, 0.5, 1.0], "ego speeds");
+        close(&m[29..31], &[0.5, 0.6], "leader");
+    }
+    // The rest follows 5 features further on than without the ego's history and leader.
+    let (m0, m1) = (&m0[5..], &m1[5..]);
     // Route distances (t, lane), clamped at 20 m, / 20. Mode 0 at x = 12.5, 25, 37.5, 50,
     // 62.5: lane 0 nearest (10, 3), (20, 3) or (30, 3), (30, 3), (30, 3), (30, 3);
     // lane 1 only (0, −5).
@@ -256,6 +321,34 @@ fn training_only_the_score_context_keeps_plans_and_occupancy() {
     assert!(last.train_score < first.train_score, "the score loss falls: {history:?}");
 }
 
+/// `assets/models/small-ranked` is `assets/models/small` plus a trained score-context head:
+/// on fresh scenes its occupancy, flow and plans are the bundled model's bit for bit, and
+/// only the scores differ (they pick another top mode in at least one of 4 scenes).
+#[test]
+fn the_ranked_model_is_the_bundled_network_with_other_scores() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/models");
+    let device = Device::ndarray();
+    let (plain, plain_cfg) = load_run(&root.join("small"), &device).expect("small");
+    let (ranked, ranked_cfg) = load_run(&root.join("small-ranked"), &device).expect("ranked");
+    assert!(ranked_cfg.plan.score_context && !plain_cfg.plan.score_context);
+    let samples = samples(4);
+    let refs: Vec<&_> = samples.iter().collect();
+    let batch = training_batch(&refs, &ranked_cfg.input).expect("batch");
+    let input = batch.input.to_tensors(&ranked_cfg, &device).expect("tensors");
+    let (a, b) = (plain.forward(&input), ranked.forward(&input));
+    assert_eq!(values(a.occupancy.clone()), values(b.occupancy.clone()), "occupancy");
+    assert_eq!(values(a.flow.clone().expect("flow")), values(b.flow.clone().expect("flow")));
+    assert_eq!(values(a.plans().expect("plans")), values(b.plans().expect("plans")), "plans");
+    let (sa, sb) = (values(a.scores().expect("scores")), values(b.scores().expect("scores")));
+    let k = ranked_cfg.plan.modes;
+    let top = |s: &[f32]| -> Vec<usize> {
+        s.chunks(k)
+            .map(|m| (0..k).fold(0, |best, i| if m[i] > m[best] { i } else { best }))
+            .collect()
+    };
+    assert_ne!(top(&sa), top(&sb), "the head changes some choice: {sa:?} vs {sb:?}");
+}
+
 #[test]
 fn inconsistent_score_settings_are_config_errors() {
     let mut dim = tiny();
@@ -278,15 +371,20 @@ fn inconsistent_score_settings_are_config_errors() {
 
 #[test]
 fn the_score_context_config_is_small_plus_the_head() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/configs");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = root.join("assets/configs");
     let sc = OpgpConfig::from_file(dir.join("score-context.toml")).expect("score-context.toml");
     let small = OpgpConfig::from_file(dir.join("small.toml")).expect("small.toml");
+    let bundled = OpgpConfig::from_file(root.join("assets/models/small/config.toml"))
+        .expect("the bundled model's config");
     assert!(sc.plan.score_context);
     assert_eq!(sc.train.trainable, Trainable::ScoreContext);
     let mut plan = sc.plan.clone();
     plan.score_context = false;
-    // The same network and losses, so `--init assets/models/small` loads into it.
-    assert_eq!(plan, small.plan);
+    // The bundled model's planning settings (route frame, lateral channel off), so that
+    // `--init assets/models/small` loads into it and ranks the plans it makes.
+    assert_eq!(plan, bundled.plan);
+    // The same network and losses as small.toml.
     assert_eq!((&sc.input, &sc.visual, &sc.vector), (&small.input, &small.visual, &small.vector));
     assert_eq!(
         (&sc.occupancy, &sc.loss, sc.dropout),

@@ -18,7 +18,7 @@
 //! lr·g/(|g| + ε), is smooth in g: with ε ≈ 0 it is lr·sign(g), and a gradient that rounds
 //! to the other sign on one backend would move a weight by 2·lr.
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use opgp::features::{FeatureConfig, Sample, build_sample};
@@ -158,6 +158,54 @@ fn tiny_forward_on_wgpu_equals_ndarray() {
     let (c, g) = (plans(&cpu()), plans(gpu));
     assert_close("route-frame plans", &c, &g, FORWARD_REL);
     assert_ne!(c, unicycle, "the frame changes the plans");
+}
+
+/// Adds a fixed ±0.05 pattern to every float parameter, so a head whose last layer starts
+/// at zero (the score-context residual) contributes to the scores.
+struct Perturb {
+    seen: usize,
+}
+
+impl ModuleMapper for Perturb {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let seen = &mut self.seen;
+        param.map(|t| {
+            let shape = t.shape();
+            let n = shape.num_elements();
+            let v: Vec<f32> =
+                (0..n).map(|i| ((((*seen + i) * 7919) % 101) as f32 / 100.0 - 0.5) * 0.1).collect();
+            *seen += n;
+            let noise = Tensor::<D>::from_data(TensorData::new(v, shape), &t.device());
+            t + noise
+        })
+    }
+}
+
+/// The score-context head (ego speeds, leader, route, red stops and occupancy under each
+/// plan: selects, gathers, max-pooling and an argmin) gives the same scores on wgpu as on
+/// ndarray, with weights that make it matter.
+#[test]
+fn score_context_forward_on_wgpu_equals_ndarray() {
+    let Some((_, gpu)) = shared("score_context_forward_on_wgpu_equals_ndarray") else { return };
+    let mut cfg = tiny();
+    cfg.plan.score_context = true;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ckpt = dir.path().join("tiny-score-context.bpk");
+    {
+        let _rng = rng_lock();
+        let cpu = cpu();
+        cpu.seed(5);
+        let model = Opgp::new(&cfg, &cpu).expect("tiny config with the head");
+        model.map(&mut Perturb { seen: 0 }).save(&ckpt).expect("save");
+    }
+    let batch = bundled_batch(&cfg);
+    let scores = |device: &Device| {
+        let model = Opgp::new(&cfg, device).expect("tiny config").load(&ckpt).expect("loads");
+        let out = model.forward(&batch.input.to_tensors(&cfg, device).expect("input shapes"));
+        values(out.scores().expect("planning head"))
+    };
+    let (c, g) = (scores(&cpu()), scores(gpu));
+    assert_close("score-context scores", &c, &g, FORWARD_REL);
 }
 
 #[test]
