@@ -115,11 +115,20 @@ fn tiny_on(cfg: &OpgpConfig, checkpoint: &std::path::Path, device: &Device) -> O
 }
 
 fn save_tiny(cfg: &OpgpConfig, dir: &tempfile::TempDir) -> std::path::PathBuf {
+    save_tiny_mapped(cfg, dir, |model| model)
+}
+
+/// As [`save_tiny`], with `map` applied to the weights before they are saved.
+fn save_tiny_mapped(
+    cfg: &OpgpConfig,
+    dir: &tempfile::TempDir,
+    map: impl FnOnce(Opgp) -> Opgp,
+) -> std::path::PathBuf {
     let _rng = rng_lock();
     let cpu = cpu();
     cpu.seed(5);
     let path = dir.path().join("tiny.bpk");
-    Opgp::new(cfg, &cpu).expect("tiny config").save(&path).expect("save");
+    map(Opgp::new(cfg, &cpu).expect("tiny config")).save(&path).expect("save");
     path
 }
 
@@ -190,17 +199,10 @@ fn score_context_forward_on_wgpu_equals_ndarray() {
     let mut cfg = tiny();
     cfg.plan.score_context = true;
     let dir = tempfile::tempdir().expect("tempdir");
-    let ckpt = dir.path().join("tiny-score-context.bpk");
-    {
-        let _rng = rng_lock();
-        let cpu = cpu();
-        cpu.seed(5);
-        let model = Opgp::new(&cfg, &cpu).expect("tiny config with the head");
-        model.map(&mut Perturb { seen: 0 }).save(&ckpt).expect("save");
-    }
+    let ckpt = save_tiny_mapped(&cfg, &dir, |model| model.map(&mut Perturb { seen: 0 }));
     let batch = bundled_batch(&cfg);
     let scores = |device: &Device| {
-        let model = Opgp::new(&cfg, device).expect("tiny config").load(&ckpt).expect("loads");
+        let model = tiny_on(&cfg, &ckpt, device);
         let out = model.forward(&batch.input.to_tensors(&cfg, device).expect("input shapes"));
         values(out.scores().expect("planning head"))
     };
