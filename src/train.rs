@@ -330,17 +330,6 @@ fn mode_errors(plans: &[f32], gt: &[f32], valid: &[f32], k: usize) -> Option<Vec
         .collect()
 }
 
-/// Index of the first maximum score; NaN never wins (as `Stage1Output::top_mode`).
-fn top_mode(scores: &[f32]) -> usize {
-    let mut best = (0, f32::NEG_INFINITY);
-    for (i, &s) in scores.iter().enumerate() {
-        if s > best.1 {
-            best = (i, s);
-        }
-    }
-    best.0
-}
-
 fn read_back<const D: usize>(
     t: burn::tensor::Tensor<D>,
     what: &str,
@@ -381,7 +370,7 @@ struct Validation {
     min_fde: f64,
     top1_ade: f64,
     top1_fde: f64,
-    top1_is_min_fde: usize,
+    is_min_fde: usize,
     epe_sum: f64,
     epe_cells: u64,
     has_flow: bool,
@@ -444,7 +433,7 @@ impl Validation {
             ) else {
                 continue;
             };
-            let top = top_mode(&scores[b * k..(b + 1) * k]);
+            let top = crate::eval::selection::top_score(&scores[b * k..(b + 1) * k]);
             // First minimum, as argmin.
             let best_fde = (0..k).fold(0, |m, i| if err[i].1 < err[m].1 { i } else { m });
             self.plans += 1;
@@ -452,7 +441,7 @@ impl Validation {
             self.min_fde += err[best_fde].1;
             self.top1_ade += err[top].0;
             self.top1_fde += err[top].1;
-            self.top1_is_min_fde += usize::from(top == best_fde);
+            self.is_min_fde += usize::from(top == best_fde);
         }
         Ok(())
     }
@@ -468,7 +457,7 @@ impl Validation {
         m.val_min_fde = mean(self.min_fde, self.plans);
         m.val_top1_ade = mean(self.top1_ade, self.plans);
         m.val_top1_fde = mean(self.top1_fde, self.plans);
-        m.val_score_accuracy = mean(self.top1_is_min_fde as f64, self.plans);
+        m.val_score_accuracy = mean(self.is_min_fde as f64, self.plans);
         m.val_flow_epe =
             if self.has_flow { mean(self.epe_sum, self.epe_cells as usize) } else { f64::NAN };
     }

@@ -161,7 +161,7 @@ pub struct ChangedScene {
 pub struct GroupPlanning {
     /// Scenes.
     pub scenes: u64,
-    /// The top-scoring network plan.
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default).
     pub vanilla_il: ExactPlanning,
     /// The refined plan.
     pub opgp: ExactPlanning,
@@ -184,7 +184,7 @@ pub fn scene_family(scenario_id: &str) -> String {
 /// One scene's collisions (grid rule, box rule) for Vanilla-IL and OPGP.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SceneCollisions {
-    /// The top-scoring network plan: (grid rule, box rule).
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default): (grid rule, box rule).
     pub vanilla_il: [bool; 2],
     /// The refined plan: (grid rule, box rule).
     pub opgp: [bool; 2],
@@ -201,7 +201,7 @@ pub struct EvalAccumulator {
     /// (agents dropped, map points removed); `features::validation` lists them.
     #[serde(default)]
     pub repaired: BTreeMap<String, u64>,
-    /// The top-scoring network plan, unrefined.
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default), unrefined.
     pub vanilla_il: ExactPlanning,
     /// The refined plan.
     pub opgp: ExactPlanning,
@@ -213,6 +213,10 @@ pub struct EvalAccumulator {
     pub paired_collision_box: Discordance,
     /// Scenes whose top-scoring mode is the min-FDE mode (of those with a valid 5 s log).
     pub top1_min_fde: Count,
+    /// Scenes whose chosen mode (`EvalConfig::plan_selection`, Vanilla-IL's plan) is the
+    /// min-FDE mode; the same as `top1_min_fde` under `top_score`.
+    #[serde(default)]
+    pub chosen_min_fde: Count,
     /// Scenes whose logged SDC size was missing, zero or negative, so the collision rules
     /// used [`EvalConfig::default_sdc_size_m`].
     pub sdc_size_defaulted: u64,
@@ -241,6 +245,7 @@ impl EvalAccumulator {
             paired_collision: Discordance::default(),
             paired_collision_box: Discordance::default(),
             top1_min_fde: Count::default(),
+            chosen_min_fde: Count::default(),
             sdc_size_defaulted: 0,
             by_family: BTreeMap::new(),
             occupancy: OccupancyTable::default(),
@@ -274,7 +279,8 @@ impl EvalAccumulator {
         refined: &RefinedPlan,
         cfg: &EvalConfig,
     ) -> Result<SceneCollisions, EvalError> {
-        let il = out.top_plan(b);
+        let chosen = out.chosen_mode(b, cfg.plan_selection);
+        let il = &out.plans_of(b)[chosen];
         let truth = SceneTruth::of(sample, cfg)?;
         let (m_il, m_op) = (truth.metrics(il), truth.metrics(&refined.plan));
         self.scenes += 1;
@@ -283,8 +289,11 @@ impl EvalAccumulator {
         self.log.add(truth.log_comfort());
         self.paired_collision.add(m_il.collision, m_op.collision);
         self.paired_collision_box.add(m_il.collision_box, m_op.collision_box);
-        if let Some(hit) = truth.top1_is_min_fde(out.plans_of(b), out.top_mode(b)) {
+        if let Some(hit) = truth.is_min_fde(out.plans_of(b), out.top_mode(b)) {
             self.top1_min_fde.add(hit);
+        }
+        if let Some(hit) = truth.is_min_fde(out.plans_of(b), chosen) {
+            self.chosen_min_fde.add(hit);
         }
         self.sdc_size_defaulted += u64::from(truth.size_defaulted);
         let g = self.by_family.entry(scene_family(&sample.scenario_id)).or_default();
@@ -345,6 +354,7 @@ impl EvalAccumulator {
         self.paired_collision.merge(&o.paired_collision);
         self.paired_collision_box.merge(&o.paired_collision_box);
         self.top1_min_fde.merge(&o.top1_min_fde);
+        self.chosen_min_fde.merge(&o.chosen_min_fde);
         self.sdc_size_defaulted += o.sdc_size_defaulted;
         for (k, g) in &o.by_family {
             self.by_family.entry(k.clone()).or_default().merge(g);
@@ -456,9 +466,10 @@ impl SceneTruth {
         self.gt_valid.iter().all(|&v| v).then(|| planning::comfort(&self.gt))
     }
 
-    /// Whether mode `top` of `plans` has the smallest L2 error at 5 s (the first minimum);
-    /// `None` where the log is invalid at 5 s or no plan is finite there.
-    pub fn top1_is_min_fde(&self, plans: &[Plan], top: usize) -> Option<bool> {
+    /// Whether mode `mode` of `plans` (the top-scoring or the chosen one) has the smallest L2
+    /// error at 5 s (the first minimum); `None` where the log is invalid at 5 s or no plan is
+    /// finite there.
+    pub fn is_min_fde(&self, plans: &[Plan], mode: usize) -> Option<bool> {
         let fde = |p: &Plan| displacement_errors(p, &self.gt, &self.gt_valid).0[2];
         let mut best: Option<(usize, f32)> = None;
         for (i, p) in plans.iter().enumerate() {
@@ -467,7 +478,7 @@ impl SceneTruth {
                 best = Some((i, e));
             }
         }
-        best.map(|(i, _)| i == top)
+        best.map(|(i, _)| i == mode)
     }
 }
 

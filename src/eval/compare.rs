@@ -5,7 +5,7 @@
 //!
 //! | row | stage 1 | stage 2 | plan scored |
 //! |---|---|---|---|
-//! | `vanilla_il` | OPGP network | none | top-scoring mode |
+//! | `vanilla_il` | OPGP network | none | chosen mode (`plan_selection`) |
 //! | `opgp` | OPGP network | default | refined |
 //! | `opgp_no_warp` | OPGP network | no flow warp (`EvalConfig::flow_warp = false`) | refined |
 //! | `opgp_no_safety` | OPGP network | no safety term (`RefinerConfig::w_safety = 0`) | refined |
@@ -94,7 +94,7 @@ impl Default for CompareOptions {
 /// Table I of the comparison: every method's row on the same scenes.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ComparePlanning {
-    /// The OPGP network's top-scoring plan.
+    /// The OPGP network's chosen plan (`EvalConfig::plan_selection`).
     pub vanilla_il: PlanningRow,
     /// The DIM network's plan (its Gaussian's mean), unrefined.
     pub dim: PlanningRow,
@@ -206,7 +206,7 @@ const _: () = {
 /// Which plan of an arm a row scores.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Plan {
-    /// The top-scoring stage-1 plan.
+    /// The chosen stage-1 plan (`EvalConfig::plan_selection`).
     Stage1,
     /// The refined plan.
     Refined,
@@ -466,6 +466,7 @@ impl CompareRun<'_> {
         let planning = ComparePlanning {
             vanilla_il: PlanningRow {
                 top1_min_fde_rate: Some(base.acc.top1_min_fde.rate()),
+                chosen_min_fde_rate: Some(base.acc.chosen_min_fde.rate()),
                 ..row(Arm::Opgp, Plan::Stage1)
             },
             dim: row(Arm::Dim, Plan::Stage1),

@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::selection::PlanSelection;
+
 /// Evaluation protocol (TOML/JSON via serde; missing fields take the defaults below). Partial
 /// results record it, and `opgp merge` refuses parts made with different values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -48,6 +50,12 @@ pub struct EvalConfig {
     /// own output either way: the paper's Table II comes from the unwarped validation path
     /// (OPGP-REFERENCE §7.2). A model without a flow head is never warped.
     pub flow_warp: bool,
+    /// Which network plan is Vanilla-IL's and stage 2's initial plan ([`PlanSelection`]).
+    /// Default `top_score` (paper and code). Measured on the dev split (1,000 scenes, bundled
+    /// model), `min_expected_fde` trades L2 for collisions: Vanilla-IL 5.22 → 4.12 m at 5 s
+    /// (collisions 8.6 → 8.1 %), OPGP 4.73 → 3.80 m but 5.2 → 6.2 % collisions; with
+    /// `assets/models/small-ranked` Vanilla-IL 3.55 → 3.39 m, OPGP 8.1 → 9.7 %.
+    pub plan_selection: PlanSelection,
 }
 
 impl Default for EvalConfig {
@@ -64,6 +72,7 @@ impl Default for EvalConfig {
             occupancy_floor: 0.1,
             occupancy_source: OccupancySource::Network,
             flow_warp: true,
+            plan_selection: PlanSelection::default(),
         }
     }
 }

@@ -135,6 +135,9 @@ pub struct ExactPlanning {
     pub collisions: u64,
     /// Scenes with a collision, box rule (invalid plans included).
     pub collisions_box: u64,
+    /// Box-rule collisions whose first contact is a follower driving into the ego's rear.
+    #[serde(default)]
+    pub collisions_box_rear_end: u64,
     /// Plans with a non-finite value.
     pub invalid_plans: u64,
     /// Plans off route (invalid plans included).
@@ -166,6 +169,7 @@ impl ExactPlanning {
         }
         self.collisions += u64::from(m.collision);
         self.collisions_box += u64::from(m.collision_box);
+        self.collisions_box_rear_end += u64::from(m.collision_box_rear_end);
         self.invalid_plans += u64::from(m.invalid);
         self.off_route += u64::from(m.off_route);
         if !m.gt_off_route {
@@ -191,6 +195,7 @@ impl ExactPlanning {
         }
         self.collisions += o.collisions;
         self.collisions_box += o.collisions_box;
+        self.collisions_box_rear_end += o.collisions_box_rear_end;
         self.invalid_plans += o.invalid_plans;
         self.off_route += o.off_route;
         self.off_route_rel.merge(&o.off_route_rel);

@@ -3,7 +3,7 @@
 //!
 //! - [`stage1`]: the [`Stage1`] trait the network implements (occupancy, k plans, scores per
 //!   sample), and [`ConstantVelocity`], a network-free baseline used as reference and in tests.
-//! - [`stage2`]: samples + stage-1 output → [`crate::refine::RefineBatch`] (top-scoring plan,
+//! - [`stage2`]: samples + stage-1 output → [`crate::refine::RefineBatch`] (the chosen plan,
 //!   reference route, ego state, predicted and current occupancy) → the refiner;
 //!   [`stage2_device`]: the same on the GPU from the network's buffers in place.
 //! - [`accumulate`]: [`EvalAccumulator`], exact under merge (integer counts, fixed-point
@@ -21,7 +21,9 @@
 //!   [`shard`], writes [`partial`] results atomically after every batch and resumes from them;
 //!   [`merge_partials`] adds shards up.
 //!
-//! "Vanilla-IL" is the top-scoring network plan without refinement and "OPGP" the refined
+//! - [`selection`]: which of the k network plans is "the plan" ([`PlanSelection`]).
+//!
+//! "Vanilla-IL" is the chosen network plan without refinement and "OPGP" the refined
 //! plan, both scored on the same scenes (OPGP-REFERENCE.md §8).
 
 pub mod accumulate;
@@ -34,6 +36,7 @@ pub mod partial;
 pub mod picture;
 pub mod report;
 pub mod run;
+pub mod selection;
 pub mod shard;
 pub mod stage1;
 pub mod stage2;
@@ -46,6 +49,7 @@ pub use network::{BUNDLED_DIM_MODEL, BUNDLED_MODEL, BUNDLED_OCCUPANCY_ONLY_MODEL
 pub use partial::{Partial, merge_partials};
 pub use report::{EvalReport, PlanningRow};
 pub use run::{EvalInput, EvalOptions, EvalOutcome, evaluate};
+pub use selection::PlanSelection;
 pub use shard::ShardSpec;
 pub use stage1::{ConstantVelocity, Stage1, Stage1Output, predict_checked};
 pub use stage2::{Stage2Batch, Stage2Scene, build_refine_batch};

@@ -1,7 +1,7 @@
 //! Pictures of evaluated scenes: [`crate::render::scene_canvas`] three times, with the logged,
 //! the network's and stage 2's occupancy (flow-warped, thresholded, the SDC's own cells
 //! cleared), and the plans on top of each: the k network plans as thin grey lines, the
-//! top-scoring one (Vanilla-IL: red casing, square marks every second) and the refined one
+//! chosen one (Vanilla-IL: red casing, square marks every second) and the refined one
 //! (OPGP: white casing, discs), both coloured by time inside, the logged future as a dashed
 //! yellow line; a time colour bar, the legends and a metre scale bar.
 
@@ -14,7 +14,7 @@ use super::stage1::Plan;
 
 /// Colour of the network's other plans.
 pub const MODES: Rgb = [150, 150, 150];
-/// Colour of the top-scoring network plan (Vanilla-IL).
+/// Colour of the chosen network plan (Vanilla-IL).
 pub const VANILLA_IL: Rgb = [255, 80, 80];
 /// Colour of the refined plan (OPGP).
 pub const OPGP: Rgb = [255, 255, 255];
@@ -74,7 +74,7 @@ pub fn plan_picture(
 }
 
 /// Runs stage 1 and stage 2 on one scenario at `anchor` and draws it: the scene, the k
-/// network plans, the top-scoring one, the refined one and the logged future.
+/// network plans, the chosen one, the refined one and the logged future.
 pub fn plan_scene(
     scenario: &Scenario,
     features: &FeatureConfig,
@@ -106,7 +106,7 @@ pub fn plan_sample(
     let samples = std::slice::from_ref(sample);
     let pred = super::stage1::predict_checked(stage1, samples)?;
     let batch = super::build_refine_batch(samples, &pred, config)?.batch;
-    let top = *pred.top_plan(0);
+    let top = *pred.chosen_plan(0, config.plan_selection);
     // A scene without a usable route has nothing to refine: draw the network plan as refined
     // and the network's own occupancy.
     let (refined, predicted) = if batch.is_empty() {

@@ -28,6 +28,12 @@ pub struct PlanningRow {
     /// Scenes with a collision (box rule: the ego box against every logged agent box at
     /// every 0.1 s step) / scenes.
     pub collision_rate_box: f64,
+    /// Box-rule collisions whose first contact is *not* a follower driving into the ego's rear
+    /// (`metrics::planning::BoxContact`) / scenes: the collisions the plan drove into. In
+    /// open loop the logged followers do not react, so a plan slower than the log is run
+    /// into from behind; this rate leaves those out.
+    #[serde(default)]
+    pub collision_rate_box_at_fault: f64,
     /// Off route where the log is on route / log on route.
     pub off_route_rate: f64,
     /// Through a red light where the log is not / log not through a red light.
@@ -58,11 +64,18 @@ pub struct PlanningRow {
     pub collisions: u64,
     /// Scenes with a collision (box rule).
     pub collisions_box: u64,
+    /// Of those, scenes whose first contact is a follower driving into the ego's rear.
+    #[serde(default)]
+    pub collisions_box_rear_end: u64,
     /// Plans with a non-finite value (counted as collisions and off route).
     pub invalid_plans: u64,
     /// Fraction of scenes whose top-scoring mode is the min-FDE mode (Vanilla-IL only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub top1_min_fde_rate: Option<f64>,
+    /// Fraction of scenes whose chosen mode (`EvalConfig::plan_selection`) is the min-FDE
+    /// mode (Vanilla-IL only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chosen_min_fde_rate: Option<f64>,
     /// 95 % intervals, by metric name.
     pub ci95: BTreeMap<String, [f64; 2]>,
     /// Scenes without a value, by metric and reason.
@@ -97,6 +110,10 @@ impl PlanningRow {
             ("red_light_rate", p.red_light_rel),
             ("off_route_rate_all", all(p.off_route)),
             ("red_light_rate_all", all(p.red_light)),
+            (
+                "collision_rate_box_at_fault",
+                all(p.collisions_box.saturating_sub(p.collisions_box_rear_end)),
+            ),
         ];
         let means = L2
             .iter()
@@ -135,11 +152,14 @@ impl PlanningRow {
             ade: p.ade.mean(),
             off_route_rate_all: rates[4].1.rate(),
             red_light_rate_all: rates[5].1.rate(),
+            collision_rate_box_at_fault: rates[6].1.rate(),
             scenes: p.n,
             collisions: p.collisions,
             collisions_box: p.collisions_box,
+            collisions_box_rear_end: p.collisions_box_rear_end,
             invalid_plans: p.invalid_plans,
             top1_min_fde_rate: None,
+            chosen_min_fde_rate: None,
             ci95,
             unscored,
         }
@@ -221,7 +241,7 @@ pub struct PairedTable {
 /// Table I: the two methods, the log's comfort and the paired comparison.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanningTable {
-    /// The top-scoring network plan, unrefined.
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default), unrefined.
     pub vanilla_il: PlanningRow,
     /// The refined plan.
     pub opgp: PlanningRow,
@@ -236,7 +256,7 @@ pub struct PlanningTable {
 pub struct FamilyRow {
     /// Scenes of the family.
     pub scenes: u64,
-    /// The top-scoring network plan.
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default).
     pub vanilla_il: PlanningRow,
     /// The refined plan.
     pub opgp: PlanningRow,
@@ -382,6 +402,7 @@ impl EvalReport {
             planning: PlanningTable {
                 vanilla_il: PlanningRow {
                     top1_min_fde_rate: Some(acc.top1_min_fde.rate()),
+                    chosen_min_fde_rate: Some(acc.chosen_min_fde.rate()),
                     ..PlanningRow::of(&acc.vanilla_il)
                 },
                 opgp: PlanningRow::of(&acc.opgp),
@@ -550,6 +571,16 @@ impl EvalReport {
             s,
             "\nOff-route and red-light rates count only scenes where the logged human does not violate (as the paper). Collisions: the published grid rule (ground-truth occupancy under the SDC box plus margins at t = 1..5 s, more than `collision_min_cells` cells) and the box rule (the SDC box against every logged agent box at every 0.1 s step). Lateral acceleration is DIPP's (lateral speed against the plan's heading)."
         );
+        let _ = writeln!(
+            s,
+            "Box-rule collisions whose first contact is a follower driving into the ego's rear (the logged followers do not react to a plan slower than the log): Vanilla-IL {} of {}, OPGP {} of {}; at fault (the rest): Vanilla-IL {:.1} %, OPGP {:.1} %.",
+            p.vanilla_il.collisions_box_rear_end,
+            p.vanilla_il.collisions_box,
+            p.opgp.collisions_box_rear_end,
+            p.opgp.collisions_box,
+            100.0 * p.vanilla_il.collision_rate_box_at_fault,
+            100.0 * p.opgp.collision_rate_box_at_fault
+        );
         let (c, b) = (&p.paired.collision, &p.paired.collision_box);
         let _ = writeln!(
             s,
@@ -560,6 +591,16 @@ impl EvalReport {
             let _ = writeln!(
                 s,
                 "The top-scoring mode is the min-FDE mode in {:.1} % of scenes.",
+                100.0 * t
+            );
+        }
+        // Under `top_score` the chosen mode is the top-scoring one: say it once.
+        if let Some(t) =
+            p.vanilla_il.chosen_min_fde_rate.filter(|&t| Some(t) != p.vanilla_il.top1_min_fde_rate)
+        {
+            let _ = writeln!(
+                s,
+                "The chosen mode (Vanilla-IL's plan) is the min-FDE mode in {:.1} % of scenes.",
                 100.0 * t
             );
         }

@@ -11,6 +11,7 @@ use crate::features::vectors::AGENT_FEATURES;
 use crate::shapes::{N_CLASSES, N_PRED_FRAMES, N_STEPS, PLAN_DT_S};
 
 use super::EvalError;
+use super::selection::PlanSelection;
 
 /// One plan: (x, y, heading) at t = 0.1..5.0 s in the ego frame (x forward, y left, rad).
 pub type Plan = [[f32; 3]; N_STEPS];
@@ -32,8 +33,8 @@ pub struct Stage1Output {
     pub occupancy: Vec<f32>,
     /// Plans, `[B][k]`.
     pub plans: Vec<Plan>,
-    /// Scores, `[B][k]`; higher is better (logits or probabilities). The top-scoring plan is
-    /// "Vanilla-IL" and the refiner's initial plan.
+    /// Scores, `[B][k]`: logits, higher is better. The plan [`PlanSelection`] chooses from
+    /// them (`EvalConfig::plan_selection`) is "Vanilla-IL" and the refiner's initial plan.
     pub scores: Vec<f32>,
     /// Predicted backward flow, `[B][2][5][H][W]` in grid cells (dx along columns, dy along
     /// rows: where the occupant of a cell was one frame earlier), the class sum as the
@@ -163,18 +164,22 @@ impl Stage1Output {
 
     /// Index of sample `b`'s top-scoring plan: the first maximum; NaN scores never win.
     pub fn top_mode(&self, b: usize) -> usize {
-        let mut best = (0, f32::NEG_INFINITY);
-        for (i, &s) in self.scores_of(b).iter().enumerate() {
-            if s > best.1 {
-                best = (i, s);
-            }
-        }
-        best.0
+        super::selection::top_score(self.scores_of(b))
     }
 
     /// Sample `b`'s top-scoring plan.
     pub fn top_plan(&self, b: usize) -> &Plan {
         &self.plans_of(b)[self.top_mode(b)]
+    }
+
+    /// Index of the plan `rule` chooses for sample `b` (Vanilla-IL's plan, stage 2's start).
+    pub fn chosen_mode(&self, b: usize, rule: PlanSelection) -> usize {
+        rule.choose(self.plans_of(b), self.scores_of(b))
+    }
+
+    /// The plan `rule` chooses for sample `b`.
+    pub fn chosen_plan(&self, b: usize, rule: PlanSelection) -> &Plan {
+        &self.plans_of(b)[self.chosen_mode(b, rule)]
     }
 }
 

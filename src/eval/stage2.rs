@@ -1,6 +1,6 @@
 //! Stage 2 inputs: samples + [`Stage1Output`] → [`RefineBatch`].
 //!
-//! Per sample the refiner gets the top-scoring plan, the reference route (the sample's 0.1 m
+//! Per sample the refiner gets the chosen plan (`EvalConfig::plan_selection`), the reference route (the sample's 0.1 m
 //! stations, behind and ahead of the ego), the current speed and acceleration, the speed
 //! limit, the red-light stop station, the SDC's length, the predicted occupancy `[4][5][128]²`
 //! and the current observed occupancy `[3][128]²`. A sample whose route is unusable is left out
@@ -96,7 +96,7 @@ pub fn refine_problem(
     // The refiner's v0 is the speed along the ego heading (0 in this frame).
     Ok(RefineProblem {
         route,
-        plan: *out.top_plan(b),
+        plan: *out.chosen_plan(b, cfg.plan_selection),
         speed_mps: vx,
         accel_mps2: accel,
         speed_limit_mps: speed_limit(sample, vx, cfg),

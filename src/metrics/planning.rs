@@ -134,6 +134,9 @@ pub struct PlanningMetrics {
     pub collision: bool,
     /// The box rule: the ego box overlaps a logged agent box at some 0.1 s step.
     pub collision_box: bool,
+    /// A box-rule collision whose first contact is a follower driving into the ego's rear
+    /// ([`BoxContact::rear_end`]); false for an invalid plan.
+    pub collision_box_rear_end: bool,
     /// Some plan point is more than 5 m from the route (or the plan is invalid).
     pub off_route: bool,
     /// The ground truth itself is off route (for the relative rate).
@@ -313,9 +316,34 @@ pub fn collides_with_boxes(
     size: [f32; 2],
     boxes: &[Vec<Box2>],
 ) -> bool {
-    plan.iter().zip(boxes).any(|(p, others)| {
+    first_box_contact(plan, size, boxes).is_some()
+}
+
+/// The first step at which the ego box overlaps a ground-truth box.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BoxContact {
+    /// Plan step (0 = t 0.1 s).
+    pub step: usize,
+    /// Every box overlapping the ego then has its centre behind the ego's rear bumper (in the
+    /// ego box's own frame): a follower driving into the ego. In open loop the logged follower
+    /// cannot react to a plan that is slower than the log, so such a contact is not the plan's
+    /// fault the way driving into something is.
+    pub rear_end: bool,
+}
+
+/// The ego box's first overlap with a ground-truth box ([`BoxContact`]), if any.
+pub fn first_box_contact(
+    plan: &[[f32; 3]; N_STEPS],
+    size: [f32; 2],
+    boxes: &[Vec<Box2>],
+) -> Option<BoxContact> {
+    plan.iter().zip(boxes).enumerate().find_map(|(step, (p, others))| {
         let ego = Box2::at_pose(*p, size);
-        others.iter().any(|o| ego.overlaps(o))
+        let (c, s) = (p[2].cos(), p[2].sin());
+        let mut hit = others.iter().filter(|o| ego.overlaps(o)).peekable();
+        hit.peek()?;
+        let rear_end = hit.all(|o| (o.x - p[0]) * c + (o.y - p[1]) * s < -0.5 * size[0]);
+        Some(BoxContact { step, rear_end })
     })
 }
 
@@ -330,6 +358,7 @@ pub fn evaluate(s: &PlanningSample<'_>) -> PlanningMetrics {
             ade_m: f32::NAN,
             collision: true,
             collision_box: true,
+            collision_box_rear_end: false,
             off_route: true,
             gt_off_route,
             red_light: false,
@@ -339,13 +368,15 @@ pub fn evaluate(s: &PlanningSample<'_>) -> PlanningMetrics {
         };
     }
     let (l2_m, ade_m) = displacement_errors(s.plan, s.gt, s.gt_valid);
+    let contact = s.gt_boxes.and_then(|b| first_box_contact(s.plan, s.ego_size_m, b));
     PlanningMetrics {
         l2_m,
         ade_m,
         collision: s
             .gt_occupancy
             .is_some_and(|o| collides_with_occupancy(s.plan, s.collision_box_m, &o)),
-        collision_box: s.gt_boxes.is_some_and(|b| collides_with_boxes(s.plan, s.ego_size_m, b)),
+        collision_box: contact.is_some(),
+        collision_box_rear_end: contact.is_some_and(|c| c.rear_end),
         off_route: off_route(s.plan, s.route),
         gt_off_route,
         red_light: red_light_violation(s.plan, s.route, s.red_light_station_m),

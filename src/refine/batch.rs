@@ -55,7 +55,8 @@ pub struct RefineProblem {
     /// Reference route polyline (any spacing; resampled to the station grid). It should pass
     /// near the ego; it is extended straight beyond its ends.
     pub route: Vec<[f32; 2]>,
-    /// The network's top-scoring plan: (x, y, heading) at t = 0.1..5.0 s.
+    /// The network plan to refine (`opgp eval`: the chosen one, top-scoring by default):
+    /// (x, y, heading) at t = 0.1..5.0 s.
     pub plan: [[f32; 3]; N_STEPS],
     /// Current ego speed, m/s (along its heading, which is 0 in this frame).
     pub speed_mps: f32,

@@ -144,13 +144,14 @@ fn every_compare_row_equals_its_plain_evaluation() {
 
     let d = plain(&input, &dim, cfg.clone(), rcfg.clone());
     let mut dim_row = d.planning.vanilla_il.clone();
-    dim_row.top1_min_fde_rate = None; // one mode: always the min-FDE one; not a DIM metric
+    // One mode: always the min-FDE one; not a DIM metric.
+    (dim_row.top1_min_fde_rate, dim_row.chosen_min_fde_rate) = (None, None);
     assert_eq!(c.planning.dim, dim_row);
     assert_eq!(c.planning.dim_stage2, d.planning.opgp);
 
     let cv = plain(&input, &ConstantVelocity, cfg.clone(), rcfg);
     let mut cv_row = cv.planning.vanilla_il.clone();
-    cv_row.top1_min_fde_rate = None;
+    (cv_row.top1_min_fde_rate, cv_row.chosen_min_fde_rate) = (None, None);
     assert_eq!(c.planning.constant_velocity, cv_row);
     assert_eq!(c.planning.constant_velocity_stage2, cv.planning.opgp);
 

@@ -13,7 +13,8 @@ use opgp::eval::stage1::current_occupancy;
 use opgp::eval::stage2::{NO_ROUTE, build_refine_batch, flow_warped};
 use opgp::eval::{
     BUNDLED_MODEL, ConstantVelocity, EvalConfig, EvalError, EvalInput, EvalOptions, EvalReport,
-    NetworkStage1, Partial, ShardSpec, Stage1, Stage1Output, evaluate, predict_checked,
+    NetworkStage1, Partial, PlanSelection, ShardSpec, Stage1, Stage1Output, evaluate,
+    predict_checked,
 };
 use opgp::features::{BitPlanes, FeatureConfig, Sample, build_sample};
 use opgp::gpu::TransferBytes;
@@ -606,4 +607,64 @@ fn refinement_collides_less_than_vanilla_il_on_the_bundled_data() {
         il.collision_rate
     );
     assert!(op.l2_5s <= 1.25 * il.l2_5s, "L2 at 5 s: OPGP {} vs Vanilla-IL {}", op.l2_5s, il.l2_5s);
+}
+
+/// Constant velocity fanned into three modes: the plan scaled by 0 (standing), 1 and 1.1,
+/// with probabilities 0.4, 0.3, 0.3. The top score is the standing plan; the expected L2 at
+/// 5 s (ends 0, e and 1.1·e along one line: 0.3·e + 0.33·e, 0.4·e + 0.03·e, 0.44·e + 0.03·e)
+/// is least for the unscaled one.
+struct Fanned;
+
+impl Stage1 for Fanned {
+    fn name(&self) -> String {
+        "fanned-cv".into()
+    }
+    fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
+        let cv = ConstantVelocity.predict(samples)?;
+        let scale = |p: &opgp::eval::stage1::Plan, f: f32| p.map(|[x, y, h]| [f * x, f * y, h]);
+        let plans = cv.plans.iter().flat_map(|p| [scale(p, 0.0), *p, scale(p, 1.1)]).collect();
+        let scores =
+            cv.plans.iter().flat_map(|_| [0.4f32.ln(), 0.3f32.ln(), 0.3f32.ln()]).collect();
+        Ok(Stage1Output { modes: 3, plans, scores, ..cv })
+    }
+}
+
+/// Constant velocity standing still (the fanned model's top-scoring mode).
+struct Standing;
+
+impl Stage1 for Standing {
+    fn name(&self) -> String {
+        "standing".into()
+    }
+    fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
+        let mut cv = ConstantVelocity.predict(samples)?;
+        for p in &mut cv.plans {
+            *p = p.map(|[_, _, h]| [0.0, 0.0, h]);
+        }
+        Ok(cv)
+    }
+}
+
+#[test]
+fn plan_selection_decides_which_mode_vanilla_il_and_stage_2_take() {
+    let r = refiner();
+    let run = |stage1: &dyn Stage1, rule: PlanSelection| {
+        let mut o = options(ShardSpec::default(), 8, None);
+        o.config.plan_selection = rule;
+        evaluate(&input(vec![bundled()]), stage1, &r, &o).expect("run").partial.accumulator
+    };
+    let top = run(&Fanned, PlanSelection::TopScore);
+    let expected = run(&Fanned, PlanSelection::MinExpectedFde);
+    let standing = run(&Standing, PlanSelection::TopScore);
+    let cv = run(&ConstantVelocity, PlanSelection::TopScore);
+    // Vanilla-IL and OPGP (refined from the chosen plan) are exactly those of the
+    // one-mode model whose plan the rule picks.
+    assert!(top.vanilla_il == standing.vanilla_il && top.opgp == standing.opgp);
+    assert!(expected.vanilla_il == cv.vanilla_il && expected.opgp == cv.opgp);
+    assert!(top.vanilla_il != cv.vanilla_il, "the two plans must score differently");
+    // The top-1 count is the top-scoring mode's under either rule; the chosen count follows
+    // the rule.
+    assert_eq!(top.top1_min_fde, expected.top1_min_fde);
+    assert_eq!(top.chosen_min_fde, top.top1_min_fde);
+    assert_ne!(expected.chosen_min_fde, expected.top1_min_fde);
 }

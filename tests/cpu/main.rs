@@ -23,6 +23,7 @@ mod planning_metrics;
 mod refine;
 mod route_frame;
 mod score_context;
+mod selection;
 mod stats;
 mod synth;
 mod train;

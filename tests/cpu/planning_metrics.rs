@@ -249,3 +249,54 @@ fn accumulator_rates_and_merge() {
     // Every ground truth runs the light, so the relative red-light rate has no denominator: 0.
     assert_eq!((r.red_light_rate_all, r.red_light_rate), (1.0, 0.0));
 }
+
+#[test]
+fn first_box_contact_tells_a_follower_driving_in_from_one_the_plan_drove_into() {
+    // The plan drives at 5 m/s (ego 4.8 x 2.0: rear bumper 2.4 m behind its centre).
+    let plan = straight(5.0, 0.0);
+    let size = [4.8, 2.0];
+    let car = |x: f32| Box2 { x, y: 0.2, heading: 0.0, length: 4.5, width: 1.9 };
+    let row = |boxes: &[Vec<Box2>]| {
+        let m = evaluate(&PlanningSample {
+            gt_boxes: Some(boxes),
+            gt_occupancy: None,
+            ..sample_of(&plan, &[true; N_STEPS])
+        });
+        (m.collision_box, m.collision_box_rear_end)
+    };
+    // A follower at 7 m/s from 7 m behind the ego's centre: its front (centre + 2.25 m) meets
+    // the ego's rear (centre − 2.4 m) when 7 − 2·t = 4.65, at t = 1.175 s, step 11 (t = 1.2 s).
+    let follower: Vec<Vec<Box2>> = (0..N_STEPS)
+        .map(|k| vec![car(plan[k][0] - 7.0 + 2.0 * (k + 1) as f32 * PLAN_DT_S)])
+        .collect();
+    let c = first_box_contact(&plan, size, &follower).expect("the follower reaches the ego");
+    assert_eq!(c, BoxContact { step: 11, rear_end: true });
+    assert_eq!(row(&follower), (true, true));
+    // Later it is deep inside the ego box (centre ahead of the rear bumper): still the
+    // follower's contact, the first one decides.
+    assert!(follower[40][0].x - plan[40][0] > -2.4);
+    // A car standing 20 m ahead: the plan's front (centre + 2.4) meets its rear (17.75 m)
+    // when 5·t + 2.4 ≥ 17.75, at t = 3.07 s, step 30 (t = 3.1 s): the plan's fault.
+    let standing: Vec<Vec<Box2>> = (0..N_STEPS).map(|_| vec![car(20.0)]).collect();
+    let c = first_box_contact(&plan, size, &standing).expect("the plan reaches the car");
+    assert_eq!(c, BoxContact { step: 30, rear_end: false });
+    assert_eq!(row(&standing), (true, false));
+    // Both at the follower's first step: one box ahead of the rear bumper makes it the
+    // plan's contact.
+    let mut both = follower.clone();
+    both[11].push(car(plan[11][0] + 3.0));
+    assert_eq!(first_box_contact(&plan, size, &both).map(|c| c.rear_end), Some(false));
+    let none: Vec<Vec<Box2>> = vec![Vec::new(); N_STEPS];
+    assert_eq!(row(&none), (false, false));
+    // The report leaves the rear-end contacts out of the at-fault rate.
+    let mut acc = ExactPlanning::default();
+    for boxes in [&follower, &standing, &none] {
+        acc.add(&evaluate(&PlanningSample {
+            gt_boxes: Some(boxes),
+            ..sample_of(&plan, &[true; N_STEPS])
+        }));
+    }
+    let r = PlanningRow::of(&acc);
+    assert_eq!((r.collisions_box, r.collisions_box_rear_end), (2, 1));
+    assert_eq!(r.collision_rate_box_at_fault, 1.0 / 3.0);
+}

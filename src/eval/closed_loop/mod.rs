@@ -5,7 +5,7 @@
 //!
 //! Per scene four rollouts run side by side, each in its own world (the agents react to that
 //! ego): `log` (the logged ego replayed: the sanity row), `constant_velocity` (keep speed and
-//! heading, replanned like the others), `vanilla_il` (stage 1's top-scoring plan) and `opgp`
+//! heading, replanned like the others), `vanilla_il` (stage 1's chosen plan, `EvalConfig::plan_selection`) and `opgp`
 //! (that plan refined by stage 2). Features of every replan are built from the simulated
 //! history ([`crate::sim::Rollout::sim_scenario`]); the SDC's logged future stays in that
 //! scenario only as the route's navigation (the reference route is the lane-graph route
@@ -41,7 +41,7 @@ pub enum Method {
     Log,
     /// Keep the current speed and heading (replanned every `replan_s`).
     ConstantVelocity,
-    /// Stage 1's top-scoring plan, unrefined.
+    /// Stage 1's chosen plan (`EvalConfig::plan_selection`), unrefined.
     VanillaIl,
     /// That plan refined by stage 2.
     Opgp,

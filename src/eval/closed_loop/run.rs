@@ -215,9 +215,9 @@ pub fn simulate_batch<'a>(
                 let plan = match m {
                     Method::Opgp => refined[b].unwrap_or_else(|| {
                         s.stage2_fallbacks += 1;
-                        *out.top_plan(b)
+                        *out.chosen_plan(b, eval_cfg.plan_selection)
                     }),
-                    _ => *out.top_plan(b),
+                    _ => *out.chosen_plan(b, eval_cfg.plan_selection),
                 };
                 let r = &mut s.rollouts[m.index()];
                 let pts = plan_points(&s.scene, r, &plan);
