@@ -13,6 +13,7 @@ use opgp::eval::closed_loop::{ClosedLoopConfig, ClosedLoopPart, simulate_batch};
 use opgp::eval::config::OccupancySource;
 use opgp::eval::picture::{plan_sample, plan_scene};
 use opgp::eval::run::evaluate_with_progress;
+use opgp::eval::selection::PlanSelection;
 use opgp::eval::{
     BUNDLED_DIM_MODEL, BUNDLED_MODEL, BUNDLED_OCCUPANCY_ONLY_MODEL, CompareModels, CompareOptions,
     ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1, ShardSpec,
@@ -38,7 +39,8 @@ pub enum Baseline {
 }
 
 /// Evaluate OPGP: stage 1 (network) and stage 2 (refiner) over a dataset; print Table I
-/// (Vanilla-IL = top network plan, OPGP = refined) and Table II (occupancy PR-AUC, soft-IoU).
+/// (Vanilla-IL = the chosen network plan, OPGP = refined) and Table II (occupancy PR-AUC,
+/// soft-IoU).
 ///
 /// With no arguments it evaluates the bundled synthetic validation shard (and the real WOMD
 /// scenario at ../shared/womd when present). Results are sharded with `--shard I/N` (or a
@@ -91,6 +93,12 @@ pub struct EvalArgs {
     /// config's `occupancy_source`.
     #[arg(long, value_enum, value_name = "network|oracle")]
     pub occupancy: Option<OccupancySource>,
+    /// Which of the network's plans is Vanilla-IL's and stage 2's starting plan: `top_score`
+    /// (the paper; the default) or `min_expected_fde` (the mode with the least expected L2
+    /// error at 5 s under the scores' softmax: about 1 m closer to the log, more collisions
+    /// after refinement on the dev split). Overrides the eval config's `plan_selection`.
+    #[arg(long, value_enum, value_name = "RULE")]
+    pub plan_selection: Option<PlanSelection>,
     /// A TOML `EvalConfig` (protocol numbers; defaults documented in the library).
     #[arg(long, value_name = "FILE")]
     pub eval_config: Option<PathBuf>,
@@ -362,6 +370,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let mut cfg: EvalConfig = toml_or_default(args.eval_config.as_deref(), "eval config")?;
     if let Some(source) = args.occupancy {
         cfg.occupancy_source = source;
+    }
+    if let Some(rule) = args.plan_selection {
+        cfg.plan_selection = rule;
     }
     let rcfg: RefinerConfig = toml_or_default(args.refiner_config.as_deref(), "refiner config")?;
     let shard =

@@ -15,8 +15,9 @@ use super::stage1::Plan;
 use crate::shapes::N_STEPS;
 
 /// The rule that picks one plan of k from the network's plans and scores.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum PlanSelection {
     /// The top-scoring mode (the paper, the released code): the first maximum; NaN scores
     /// never win.
@@ -25,7 +26,7 @@ pub enum PlanSelection {
     /// The mode `i` minimising `Σ_j p_j · ‖end_i − end_j‖`, `p = softmax(scores)` and `end` the
     /// plan's (x, y) at 5 s: the expected L2 error at 5 s if the log ends at mode `j`'s end
     /// with probability `p_j`. Modes with a non-finite end or score carry no weight and are
-    /// never chosen; the first minimum wins; with no finite mode, [`Self::TopScore`]'s choice.
+    /// never chosen; the first minimum wins; with no finite mode, the top score's choice.
     MinExpectedFde,
 }
 

@@ -208,6 +208,28 @@ fn eval_on_a_cache_prints_the_tables_and_draws_the_most_changed_scenes() {
         serde_json::from_str(json2.trim().lines().last().expect("one JSON line")).expect("JSON");
     assert_eq!(v["planning"], w["planning"]);
     assert_eq!(v["occupancy"], w["occupancy"]);
+    // The other plan rule: the same top-scoring modes, other chosen ones, the same occupancy.
+    let expected = dir.path().join("eval-expected");
+    let (ok, json3, err) = opgp(&[
+        "eval",
+        "--data",
+        cache.to_str().expect("utf-8"),
+        "--out",
+        expected.to_str().expect("utf-8"),
+        "--json",
+        "--plan-selection",
+        "min_expected_fde",
+    ]);
+    assert!(ok, "eval --plan-selection: {err}");
+    let x: serde_json::Value =
+        serde_json::from_str(json3.trim().lines().last().expect("one JSON line")).expect("JSON");
+    let (il_v, il_x) = (&v["planning"]["vanilla_il"], &x["planning"]["vanilla_il"]);
+    assert_eq!(il_v["chosen_min_fde_rate"], il_v["top1_min_fde_rate"], "top_score by default");
+    assert_eq!(il_x["top1_min_fde_rate"], il_v["top1_min_fde_rate"]);
+    assert_ne!(il_x["l2_5s"], il_v["l2_5s"], "the rule changes some scene's plan");
+    assert_eq!(x["occupancy"], v["occupancy"]);
+    let (ok, _, err) = opgp(&["eval", "--plan-selection", "best", "--data", &bundled_shard()]);
+    assert!(!ok && err.contains("best") && err.contains("min_expected_fde"), "{err}");
 }
 
 /// A checkpoint that is not there is one clear line, not a panic.
