@@ -5,13 +5,19 @@ use crate::common::womd as common_womd;
 use std::path::PathBuf;
 use std::process::Command;
 
-fn opgp(args: &[&str]) -> (bool, String, String) {
+/// Runs the `opgp` binary: (success, stdout, stderr).
+pub(crate) fn opgp(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_opgp")).args(args).output().expect("run opgp");
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+/// The JSON object on the last line of a `--json` run's stdout.
+pub(crate) fn last_json(stdout: &str) -> serde_json::Value {
+    serde_json::from_str(stdout.trim().lines().last().expect("one JSON line")).expect("JSON")
 }
 
 #[test]
@@ -158,8 +164,7 @@ fn eval_on_a_cache_prints_the_tables_and_draws_the_most_changed_scenes() {
         "2",
     ]);
     assert!(ok, "eval: {err}");
-    let v: serde_json::Value =
-        serde_json::from_str(json.trim().lines().last().expect("one JSON line")).expect("JSON");
+    let v = last_json(&json);
     for method in ["vanilla_il", "opgp"] {
         for key in [
             "collision_rate",
@@ -204,8 +209,7 @@ fn eval_on_a_cache_prints_the_tables_and_draws_the_most_changed_scenes() {
         "--json",
     ]);
     assert!(ok, "eval on records: {err}");
-    let w: serde_json::Value =
-        serde_json::from_str(json2.trim().lines().last().expect("one JSON line")).expect("JSON");
+    let w = last_json(&json2);
     assert_eq!(v["planning"], w["planning"]);
     assert_eq!(v["occupancy"], w["occupancy"]);
     // The other plan rule: the same top-scoring modes, other chosen ones, the same occupancy.
@@ -221,8 +225,7 @@ fn eval_on_a_cache_prints_the_tables_and_draws_the_most_changed_scenes() {
         "min_expected_fde",
     ]);
     assert!(ok, "eval --plan-selection: {err}");
-    let x: serde_json::Value =
-        serde_json::from_str(json3.trim().lines().last().expect("one JSON line")).expect("JSON");
+    let x = last_json(&json3);
     let (il_v, il_x) = (&v["planning"]["vanilla_il"], &x["planning"]["vanilla_il"]);
     assert_eq!(il_v["chosen_min_fde_rate"], il_v["top1_min_fde_rate"], "top_score by default");
     assert_eq!(il_x["top1_min_fde_rate"], il_v["top1_min_fde_rate"]);

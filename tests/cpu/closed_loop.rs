@@ -6,6 +6,8 @@
 
 use std::path::PathBuf;
 
+use crate::cli::{last_json, opgp};
+
 use opgp::eval::closed_loop::{ClosedLoopAccumulator, ClosedLoopConfig, METHODS, Method};
 use opgp::eval::exact::Moments;
 use opgp::eval::run::merge_partials;
@@ -502,18 +504,6 @@ fn closed_loop_refuses_a_cache_and_bad_settings() {
     assert!(ClosedLoopConfig::default().validate().is_ok());
 }
 
-fn opgp(args: &[&str]) -> (bool, String, String) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_opgp"))
-        .args(args)
-        .output()
-        .expect("run opgp");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
 /// `eval --closed-loop` end to end: the JSON section, the Markdown table, and an animated PNG
 /// per rendered scene (an `acTL` chunk with one frame per 0.2 s, IL and OPGP side by side);
 /// closed-loop options without `--closed-loop` and a cache input are one-line errors.
@@ -540,8 +530,7 @@ fn eval_closed_loop_cli_prints_the_section_and_draws_animated_rollouts() {
         "--json",
     ]);
     assert!(ok, "eval --closed-loop: {err}");
-    let v: serde_json::Value =
-        serde_json::from_str(json.trim().lines().last().expect("one JSON line")).expect("JSON");
+    let v = last_json(&json);
     assert_eq!(v["closed_loop"]["agents"], "log");
     assert_eq!(v["closed_loop"]["horizon_s"], 2.0);
     assert_eq!(v["closed_loop"]["scenes"], 24);
