@@ -184,7 +184,8 @@ pub fn scene_family(scenario_id: &str) -> String {
 /// One scene's collisions (grid rule, box rule) for Vanilla-IL and OPGP.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct SceneCollisions {
-    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default): (grid rule, box rule).
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by
+    /// default): (grid rule, box rule).
     pub vanilla_il: [bool; 2],
     /// The refined plan: (grid rule, box rule).
     pub opgp: [bool; 2],
@@ -201,7 +202,8 @@ pub struct EvalAccumulator {
     /// (agents dropped, map points removed); `features::validation` lists them.
     #[serde(default)]
     pub repaired: BTreeMap<String, u64>,
-    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default), unrefined.
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by
+    /// default), unrefined.
     pub vanilla_il: ExactPlanning,
     /// The refined plan.
     pub opgp: ExactPlanning,
@@ -289,11 +291,9 @@ impl EvalAccumulator {
         self.log.add(truth.log_comfort());
         self.paired_collision.add(m_il.collision, m_op.collision);
         self.paired_collision_box.add(m_il.collision_box, m_op.collision_box);
-        if let Some(hit) = truth.is_min_fde(out.plans_of(b), out.top_mode(b)) {
-            self.top1_min_fde.add(hit);
-        }
-        if let Some(hit) = truth.is_min_fde(out.plans_of(b), chosen) {
-            self.chosen_min_fde.add(hit);
+        if let Some(best) = truth.min_fde_mode(out.plans_of(b)) {
+            self.top1_min_fde.add(best == out.top_mode(b));
+            self.chosen_min_fde.add(best == chosen);
         }
         self.sdc_size_defaulted += u64::from(truth.size_defaulted);
         let g = self.by_family.entry(scene_family(&sample.scenario_id)).or_default();
@@ -466,10 +466,9 @@ impl SceneTruth {
         self.gt_valid.iter().all(|&v| v).then(|| planning::comfort(&self.gt))
     }
 
-    /// Whether mode `mode` of `plans` (the top-scoring or the chosen one) has the smallest L2
-    /// error at 5 s (the first minimum); `None` where the log is invalid at 5 s or no plan is
-    /// finite there.
-    pub fn is_min_fde(&self, plans: &[Plan], mode: usize) -> Option<bool> {
+    /// The mode of `plans` with the smallest L2 error at 5 s (the first minimum); `None` where
+    /// the log is invalid at 5 s or no plan is finite there.
+    pub fn min_fde_mode(&self, plans: &[Plan]) -> Option<usize> {
         let fde = |p: &Plan| displacement_errors(p, &self.gt, &self.gt_valid).0[2];
         let mut best: Option<(usize, f32)> = None;
         for (i, p) in plans.iter().enumerate() {
@@ -478,7 +477,7 @@ impl SceneTruth {
                 best = Some((i, e));
             }
         }
-        best.map(|(i, _)| i == mode)
+        best.map(|(i, _)| i)
     }
 }
 

@@ -106,13 +106,13 @@ pub fn plan_sample(
     let samples = std::slice::from_ref(sample);
     let pred = super::stage1::predict_checked(stage1, samples)?;
     let batch = super::build_refine_batch(samples, &pred, config)?.batch;
-    let top = *pred.chosen_plan(0, config.plan_selection);
+    let chosen = *pred.chosen_plan(0, config.plan_selection);
     // A scene without a usable route has nothing to refine: draw the network plan as refined
     // and the network's own occupancy.
     let (refined, predicted) = if batch.is_empty() {
-        (top, pred.occupancy_of(0).to_vec())
+        (chosen, pred.occupancy_of(0).to_vec())
     } else {
-        let plan = refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(top);
+        let plan = refiner.refine(&batch)?.plans.first().map(|p| p.plan).unwrap_or(chosen);
         (plan, stage2_as_classes(batch.occupancy_of(0), pred.occupancy_len()))
     };
     Ok(plan_picture(
@@ -123,7 +123,7 @@ pub fn plan_sample(
         pred.occupancy_of(0),
         &predicted,
         pred.plans_of(0),
-        &top,
+        &chosen,
         &refined,
     ))
 }

@@ -241,7 +241,8 @@ pub struct PairedTable {
 /// Table I: the two methods, the log's comfort and the paired comparison.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanningTable {
-    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by default), unrefined.
+    /// The chosen network plan (`EvalConfig::plan_selection`; the top-scoring one by
+    /// default), unrefined.
     pub vanilla_il: PlanningRow,
     /// The refined plan.
     pub opgp: PlanningRow,

@@ -35,7 +35,9 @@ impl PlanSelection {
     pub fn choose(self, plans: &[Plan], scores: &[f32]) -> usize {
         match self {
             Self::TopScore => top_score(scores),
-            Self::MinExpectedFde => min_expected_fde(plans, scores).unwrap_or(top_score(scores)),
+            Self::MinExpectedFde => {
+                min_expected_fde(plans, scores).unwrap_or_else(|| top_score(scores))
+            }
         }
     }
 }

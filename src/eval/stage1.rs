@@ -167,11 +167,6 @@ impl Stage1Output {
         super::selection::top_score(self.scores_of(b))
     }
 
-    /// Sample `b`'s top-scoring plan.
-    pub fn top_plan(&self, b: usize) -> &Plan {
-        &self.plans_of(b)[self.top_mode(b)]
-    }
-
     /// Index of the plan `rule` chooses for sample `b` (Vanilla-IL's plan, stage 2's start).
     pub fn chosen_mode(&self, b: usize, rule: PlanSelection) -> usize {
         rule.choose(self.plans_of(b), self.scores_of(b))

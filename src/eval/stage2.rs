@@ -1,10 +1,11 @@
 //! Stage 2 inputs: samples + [`Stage1Output`] → [`RefineBatch`].
 //!
-//! Per sample the refiner gets the chosen plan (`EvalConfig::plan_selection`), the reference route (the sample's 0.1 m
-//! stations, behind and ahead of the ego), the current speed and acceleration, the speed
-//! limit, the red-light stop station, the SDC's length, the predicted occupancy `[4][5][128]²`
-//! and the current observed occupancy `[3][128]²`. A sample whose route is unusable is left out
-//! with a reason (counted as a skip by the caller), never an error.
+//! Per sample the refiner gets the chosen plan (`EvalConfig::plan_selection`), the reference
+//! route (the sample's 0.1 m stations, behind and ahead of the ego), the current speed and
+//! acceleration, the speed limit, the red-light stop station, the SDC's length, the predicted
+//! occupancy `[4][5][128]²` and the current observed occupancy `[3][128]²`. A sample whose
+//! route is unusable is left out with a reason (counted as a skip by the caller), never an
+//! error.
 
 use rayon::prelude::*;
 

@@ -385,7 +385,7 @@ fn stage1_output_from_flat_tensors_and_top_mode() {
     assert_eq!(out.top_mode(0), 1, "first of the tied maxima");
     assert_eq!(out.top_mode(1), 1, "NaN never wins");
     assert_eq!(
-        out.top_plan(1)[2],
+        out.chosen_plan(1, PlanSelection::TopScore)[2],
         [(4 * 150 + 6) as f32, (4 * 150 + 7) as f32, (4 * 150 + 8) as f32]
     );
     assert!(out.validate(3, h, w).is_err());

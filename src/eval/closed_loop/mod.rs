@@ -5,11 +5,11 @@
 //!
 //! Per scene four rollouts run side by side, each in its own world (the agents react to that
 //! ego): `log` (the logged ego replayed: the sanity row), `constant_velocity` (keep speed and
-//! heading, replanned like the others), `vanilla_il` (stage 1's chosen plan, `EvalConfig::plan_selection`) and `opgp`
-//! (that plan refined by stage 2). Features of every replan are built from the simulated
-//! history ([`crate::sim::Rollout::sim_scenario`]); the SDC's logged future stays in that
-//! scenario only as the route's navigation (the reference route is the lane-graph route
-//! consistent with the log, as in open loop).
+//! heading, replanned like the others), `vanilla_il` (stage 1's chosen plan,
+//! `EvalConfig::plan_selection`) and `opgp` (that plan refined by stage 2). Features of every
+//! replan are built from the simulated history ([`crate::sim::Rollout::sim_scenario`]); the
+//! SDC's logged future stays in that scenario only as the route's navigation (the reference
+//! route is the lane-graph route consistent with the log, as in open loop).
 //!
 //! - [`ClosedLoopConfig`]: the protocol numbers.
 //! - [`run`]: the batches in lockstep: each replan runs stage 1 once and stage 2 once for every
