@@ -26,8 +26,8 @@ use crate::features::{FeatureConfig, Sample};
 pub mod build;
 mod codec;
 pub use build::{
-    Failure, FailuresFile, RepairRecord, ShardReport, build_shard, failures_path, shard_path,
-    shard_paths,
+    Failure, FailuresFile, RepairRecord, ShardReport, ShardSource, build_shard, failures_path,
+    shard_path, shard_paths, source_path,
 };
 pub use codec::{decode_sample, decode_scenario_id, encode_sample};
 
@@ -96,6 +96,22 @@ pub enum CacheError {
         second: PathBuf,
         /// The shard both map to.
         shard: PathBuf,
+    },
+    /// A finished shard whose input file has changed since (same name, other contents): keeping
+    /// it would train or evaluate on the old scenes.
+    #[error(
+        "{shard} was built from another {input} ({} bytes, CRC-32C {:08x}; now {} bytes, {:08x}); delete the shard (and its .source.json) to rebuild it, or preprocess into a new folder",
+        built.bytes, built.crc32c, now.bytes, now.crc32c
+    )]
+    SourceChanged {
+        /// The shard.
+        shard: PathBuf,
+        /// The input it maps to.
+        input: PathBuf,
+        /// What the shard was built from.
+        built: Box<ShardSource>,
+        /// What the input is now.
+        now: Box<ShardSource>,
     },
     /// The input TFRecord could not be read.
     #[error(transparent)]

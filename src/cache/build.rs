@@ -4,6 +4,11 @@
 //! skipped (with their reason) and the repairs validation made, per scenario. It is written
 //! atomically before the shard is renamed into place, so a complete shard always has its
 //! complete failures file (none when nothing was skipped or repaired).
+//!
+//! Beside it too, `<shard>.source.json` ([`ShardSource`]) records the input it was built from
+//! (file name, length and CRC-32C of the whole file), also written before the shard. A rerun
+//! keeps a finished shard only when its input is still that file: one regenerated under the same
+//! name (a new `opgp synth` into the same folder) is refused instead of silently kept.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -67,6 +72,68 @@ impl FailuresFile {
                 .map_err(|_| corrupt(e)),
         }
     }
+}
+
+/// The input a shard was built from: the contents of `<shard>.source.json`.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardSource {
+    /// The input's file name (not its folder: moving the inputs does not invalidate the cache).
+    pub file_name: String,
+    /// The input's length, bytes.
+    pub bytes: u64,
+    /// CRC-32C (Castagnoli, TFRecord's checksum) of the whole input file.
+    pub crc32c: u32,
+}
+
+impl ShardSource {
+    /// Fingerprints `input` (one streaming read of the whole file).
+    pub fn of(input: &Path) -> Result<Self, CacheError> {
+        use std::io::Read;
+        let err = |source| CacheError::Io { path: input.to_path_buf(), source };
+        let mut file = std::fs::File::open(input).map_err(err)?;
+        let mut buf = vec![0u8; 1 << 20];
+        let (mut bytes, mut crc) = (0u64, 0u32);
+        loop {
+            let n = file.read(&mut buf).map_err(err)?;
+            if n == 0 {
+                break;
+            }
+            crc = crc32c::crc32c_append(crc, &buf[..n]);
+            bytes += n as u64;
+        }
+        let file_name =
+            input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        Ok(Self { file_name, bytes, crc32c: crc })
+    }
+
+    /// Reads `<shard>.source.json`; `None` when absent (a shard built before it existed).
+    pub fn read(path: &Path) -> Result<Option<Self>, CacheError> {
+        let bytes = match std::fs::read(path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(source) => return Err(CacheError::Io { path: path.to_path_buf(), source }),
+        };
+        serde_json::from_slice(&bytes).map(Some).map_err(|e| CacheError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("not a shard source file: {e}"),
+        })
+    }
+
+    fn write(&self, path: &Path) -> Result<(), CacheError> {
+        let json = serde_json::to_vec_pretty(self).map_err(|e| CacheError::Corrupt {
+            path: path.to_path_buf(),
+            reason: format!("encoding the shard source: {e}"),
+        })?;
+        crate::atomic_file::write(path, &json)
+            .map_err(|source| CacheError::Io { path: path.to_path_buf(), source })
+    }
+}
+
+/// `<shard>.source.json` beside `shard`.
+pub fn source_path(shard: &Path) -> PathBuf {
+    let mut p = shard.as_os_str().to_owned();
+    p.push(".source.json");
+    PathBuf::from(p)
 }
 
 /// `<shard>.failures.json` beside `shard`.
@@ -148,7 +215,9 @@ pub fn shard_paths(out: &Path, inputs: &[PathBuf]) -> Result<Vec<PathBuf>, Cache
 }
 
 /// Builds (or keeps) the shard of `input` at `dest`. An existing complete shard with the same
-/// config is kept (resume); one with another config is refused; a damaged one is rebuilt.
+/// config and the same input ([`ShardSource`]) is kept (resume); one with another config or
+/// built from another file of that name is refused; a damaged one, or one without its source
+/// file (built before there were any), is rebuilt.
 /// Scenarios are decoded in order and featurised in parallel batches on the current rayon
 /// pool; `progress` is called with the scenarios done so far.
 pub fn build_shard(
@@ -159,15 +228,28 @@ pub fn build_shard(
     mut progress: impl FnMut(usize),
 ) -> Result<ShardReport, CacheError> {
     let hash = cfg.hash();
+    let source = ShardSource::of(input)?;
+    let spath = source_path(dest);
     if dest.exists() {
         match shard_header(dest) {
-            Ok((h, n)) if h == hash => {
-                return Ok(ShardReport {
-                    resumed: true,
-                    samples: n as usize,
-                    ..Default::default()
-                });
-            }
+            Ok((h, n)) if h == hash => match ShardSource::read(&spath)? {
+                Some(built) if built == source => {
+                    return Ok(ShardReport {
+                        resumed: true,
+                        samples: n as usize,
+                        ..Default::default()
+                    });
+                }
+                Some(built) => {
+                    return Err(CacheError::SourceChanged {
+                        shard: dest.to_path_buf(),
+                        input: input.to_path_buf(),
+                        built: Box::new(built),
+                        now: Box::new(source),
+                    });
+                }
+                None => {} // built before source files existed: rebuilt below
+            },
             Ok((h, _)) => {
                 return Err(CacheError::ConfigMismatch {
                     path: dest.to_path_buf(),
@@ -224,7 +306,8 @@ pub fn build_shard(
     }
     report.corrupt_records = reader.skipped().len();
     report.samples = writer.len();
-    // The failures file first, the shard last: a complete shard has its failures file.
+    // The failures and source files first, the shard last: a complete shard has both.
+    source.write(&spath)?;
     let fpath = failures_path(dest);
     if report.failures.is_empty() && report.repairs.is_empty() {
         match std::fs::remove_file(&fpath) {

@@ -15,7 +15,9 @@ use opgp::womd::tfrecord::{ReaderOptions, expand_paths};
 ///
 /// Each input file becomes one shard `DIR/<file name>.opgc`. Shards are written to a temp file
 /// and renamed when complete, so rerunning after an interruption redoes only missing shards.
-/// A folder built with another feature config is refused. Every scenario is validated first
+/// A folder built with another feature config is refused, and so is a finished shard whose
+/// input has changed since (`DIR/<file name>.opgc.source.json` records the input's length and
+/// CRC-32C). Every scenario is validated first
 /// (10 Hz timestamps, finite and bounded values, positive sizes, a valid SDC): scenarios that
 /// cannot be processed are skipped, and repairs (an agent dropped, a map point removed) made;
 /// both are counted by reason and listed in `DIR/<file name>.opgc.failures.json`

@@ -175,6 +175,58 @@ fn build_shard_counts_failures_and_resumes() {
     assert_eq!(r.get(1).expect("get").scenario_id, "hand_made");
 }
 
+/// A rerun keeps a finished shard only while its input is the same file: an input regenerated
+/// under the same name is refused (naming both lengths and checksums), a shard without its
+/// source file (built before there were any) is rebuilt, and the source file's checksum is the
+/// input's CRC-32C computed here independently.
+#[test]
+fn build_shard_refuses_an_input_changed_since() {
+    use opgp::cache::{ShardSource, build_shard, shard_path, source_path};
+    use opgp::womd::tfrecord::RecordWriter;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let input = dir.path().join("part.tfrecord");
+    let write = |speeds: &[f64]| {
+        let mut w = RecordWriter::new(std::fs::File::create(&input).expect("create"));
+        for &v in speeds {
+            w.write_scenario(&straight_scene(v, vec![])).expect("write");
+        }
+        w.finish().expect("finish");
+    };
+    write(&[6.0]);
+    let out = dir.path().join("cache");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    let (dest, cfg) = (shard_path(&out, &input), FeatureConfig::opgp());
+    let build = || build_shard(&input, &dest, &cfg, Default::default(), |_| {});
+    assert!(!build().expect("build").resumed);
+    let bytes = std::fs::read(&input).expect("read");
+    let recorded = ShardSource::read(&source_path(&dest)).expect("read").expect("written");
+    let expected = ShardSource {
+        file_name: "part.tfrecord".into(),
+        bytes: bytes.len() as u64,
+        crc32c: crc32c::crc32c(&bytes),
+    };
+    assert_eq!(recorded, expected);
+    assert!(build().expect("same input").resumed);
+
+    write(&[6.0, 8.0]); // regenerated: same name, two scenes
+    let before = std::fs::read(&dest).expect("shard");
+    match build() {
+        Err(e @ CacheError::SourceChanged { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains(&format!("{} bytes", bytes.len())), "{msg}");
+            assert!(msg.contains(&format!("{:08x}", expected.crc32c)), "{msg}");
+            assert!(msg.contains("delete the shard"), "{msg}");
+        }
+        other => panic!("a changed input must be refused, got {other:?}"),
+    }
+    assert_eq!(std::fs::read(&dest).expect("shard"), before, "the refused shard is untouched");
+
+    std::fs::remove_file(source_path(&dest)).expect("rm source");
+    let rebuilt = build().expect("rebuild");
+    assert_eq!((rebuilt.resumed, rebuilt.scenarios, rebuilt.samples), (false, 2, 2));
+    assert!(build().expect("resume").resumed);
+}
+
 /// Later anchor steps of a long scene (like the 20 s training split) become extra samples.
 #[test]
 fn extra_anchor_steps() {

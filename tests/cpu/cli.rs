@@ -312,6 +312,53 @@ fn preprocess_refuses_two_inputs_with_the_same_file_name() {
     assert_eq!(written, 0, "nothing written into {}", cache.display());
 }
 
+/// An input regenerated under the same name after its shard was built (a second `opgp synth`
+/// into the same folder) is refused on the rerun in one line naming the shard, instead of the
+/// old shard being kept as "already done"; the shard is left as it was.
+#[test]
+fn preprocess_refuses_an_input_regenerated_since_its_shard() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let input = dir.path().join("in.tfrecord");
+    std::fs::copy(bundled_shard(), &input).expect("copy");
+    let cache = dir.path().join("cache");
+    let args = [
+        "preprocess",
+        "--input",
+        input.to_str().expect("utf-8"),
+        "--out",
+        cache.to_str().expect("utf-8"),
+    ];
+    let (ok, _, err) = opgp(&args);
+    assert!(ok, "{err}");
+    let (ok, out, err) = opgp(&args);
+    assert!(ok && format!("{out}{err}").contains("(1 already done)"), "{out}{err}");
+    let shard = cache.join("in.tfrecord.opgc");
+    let before = std::fs::read(&shard).expect("shard");
+    // The same name, other contents: the first half of the records.
+    let whole = std::fs::read(&input).expect("read");
+    let mut reader =
+        opgp::womd::tfrecord::RecordReader::open(&input, Default::default()).expect("open");
+    let mut scenes = Vec::new();
+    while let Some(r) = reader.next_scenario() {
+        scenes.push(r.expect("record").1);
+    }
+    drop(reader);
+    let mut w = opgp::womd::tfrecord::RecordWriter::new(std::fs::File::create(&input).expect("f"));
+    for s in &scenes[..scenes.len() / 2] {
+        w.write_scenario(s).expect("write");
+    }
+    w.finish().expect("finish");
+    assert_ne!(std::fs::read(&input).expect("read"), whole);
+    let (ok, _, err) = opgp(&args);
+    assert!(!ok, "a changed input must be refused: {err}");
+    let line = err.lines().find(|l| l.contains("was built from another")).unwrap_or_else(|| {
+        panic!("a source-changed line in {err}");
+    });
+    assert!(line.contains("in.tfrecord.opgc") && line.contains("delete the shard"), "{line}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(std::fs::read(&shard).expect("shard"), before, "the shard is untouched");
+}
+
 /// `eval --compare` with a baseline that is not there, or a network in the wrong slot, is one
 /// clear line naming it.
 #[test]
