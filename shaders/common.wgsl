@@ -43,6 +43,7 @@ struct GnParams {
     w_imitation_d: f32,
     w_reverse: f32,
     red_light_offset_m: f32,
+    safety_headway_s: f32,
     lambda_init: f32,
     lambda_up: f32,
     lambda_down: f32,
@@ -52,6 +53,9 @@ struct GnParams {
     cost_tol_abs: f32,
     grad_tol: f32,
     phase: u32,
+    rear_margin_m: f32,
+    rear_weight: f32,
+    _pad0: u32,
 }
 
 // Keep in sync with GnProblem in src/refine/layout.rs.

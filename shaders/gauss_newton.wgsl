@@ -74,6 +74,11 @@ fn frame_step(f: u32) -> i32 {
     return k;
 }
 
+// Mirrors `safety_offset` in src/refine/problem.rs: margin + slack + headway · max(v0, 0).
+fn safety_offset() -> f32 {
+    return params.safety_offset_m + params.safety_headway_s * max(prob.v0, 0.0);
+}
+
 fn red_light_active() -> bool {
     return prob.has_red != 0u && prob.s_red >= prob.s0 + prob.ego_front_m;
 }
@@ -98,6 +103,25 @@ fn safety_frame(base: u32, x: f32, i0: u32) -> vec2<f32> {
     let b = pq[base + i0];
     let dp = a.x - b.x;
     return vec2<f32>(x * dp - (a.y - b.y), dp);
+}
+
+// (c, dc/ds) of the rear window of the frame whose tables start at `base`, the planned rear at
+// b: confident mass within rear_margin_m behind it, penetration s_i - a. Mirrors
+// refine::cpu::gauss_newton::rear_frame.
+fn rear_frame(base: u32, b: f32) -> vec2<f32> {
+    if (params.rear_margin_m <= 0.0) {
+        return vec2<f32>(0.0, 0.0);
+    }
+    let a = b - params.rear_margin_m;
+    let i0 = next[base + stations_behind(a)];
+    let n = stations_behind(b);
+    if (n <= i0) {
+        return vec2<f32>(0.0, 0.0);
+    }
+    let hi = pq[base + n];
+    let lo = pq[base + i0];
+    let dp = hi.x - lo.x;
+    return params.rear_weight * vec2<f32>((hi.y - lo.y) - a * dp, -dp);
 }
 
 // Stencils on the variables k - 3..k, weights included (refine::cpu::gauss_newton::Stencils).
@@ -178,9 +202,12 @@ fn eval_s(lin: bool) -> f32 {
         let f0 = u32(fw.x);
         let alpha = fw.y;
         let sigma = max(s, prob.s0);
-        let x = sigma + prob.ego_front_m + params.safety_offset_m;
-        let e0 = safety_frame(tab_base + f0 * stride, x, starts[f0]);
-        let e1 = safety_frame(tab_base + (f0 + 1u) * stride, x, starts[f0 + 1u]);
+        let x = sigma + prob.ego_front_m + safety_offset();
+        let rear = sigma - prob.ego_rear_m;
+        let b0 = tab_base + f0 * stride;
+        let b1 = tab_base + (f0 + 1u) * stride;
+        let e0 = rear_frame(b0, rear) + safety_frame(b0, x, starts[f0]);
+        let e1 = rear_frame(b1, rear) + safety_frame(b1, x, starts[f0 + 1u]);
         var g4 = 0.0;
         if (s >= prob.s0) {
             g4 = params.w_safety * ((1.0 - alpha) * e0.y + alpha * e1.y);

@@ -49,6 +49,27 @@ pub struct RefinerConfig {
     /// is soft and the station grid quantises the obstacle's edge to one station, so the hinge
     /// starts this much earlier for the promised gap (`safety_margin_m`) to hold.
     pub safety_slack_m: f32,
+    /// Time headway added to the safety margin, seconds: the gap grows by this times the ego's
+    /// current speed along the route (IDM's s₀ + v·T, with v the speed now, so the offset stays
+    /// a constant of the problem and the Jacobian keeps its form). Default 0.0 (the paper keeps
+    /// a fixed gap). Dev split, bundled model: OPGP collisions 5.2 % at 0, 7.1 % at 0.5, 11.1 %
+    /// at 1.0 (L2@1s 0.33 → 0.78 → 2.06 m): a leader already closer than the headway is braked
+    /// for at once, and the logged followers run into the ego (box rule rear-end 25 → 40 → 77).
+    pub safety_headway_s: f32,
+    /// Gap kept to occupancy *behind* the planned rear, metres (ours, not in the paper): the
+    /// safety cost also counts confident mass within this distance behind the planned rear,
+    /// penetration measured from the window's far end, so a follower the prediction shows
+    /// closing in pushes the plan forward. 0 (the default) turns it off. Only mass that
+    /// enters the stretch the ego has left counts: stations start at the ego's position now.
+    /// Dev split: with the bundled model's occupancy 5 or 10 m change no collision (52 of
+    /// 1,000 either way: its follower mass is not confident there); with the logged occupancy
+    /// 5 m cuts grid-rule collisions 21 → 14 (weight 1), 13 (0.1), 18 (0.02), but the box
+    /// rule's at-fault ones rise 25 → 35, 34, 31 (jerk 1.2 → 18.3, 3.4, 2.0 m/s³): it trades
+    /// being rear-ended for driving into what is ahead. Off.
+    pub rear_margin_m: f32,
+    /// Weight of the rear window relative to the front's inside the safety residual. Default
+    /// 1.0.
+    pub rear_weight: f32,
     /// Gap the ego front keeps to a red light's stop line, metres. Default 1.0 (the code stops
     /// the ego *centre* 3 m before the line, which leaves the bumper ≈ 0.6 m past it).
     pub red_light_margin_m: f32,
@@ -121,6 +142,9 @@ impl Default for RefinerConfig {
             epsilon: 2.0,
             safety_margin_m: 1.0,
             safety_slack_m: 0.3,
+            safety_headway_s: 0.0,
+            rear_margin_m: 0.0,
+            rear_weight: 1.0,
             red_light_margin_m: 1.0,
             red_light_slack_m: 0.3,
             frame_dt_s: 1.0,
@@ -181,6 +205,9 @@ impl RefinerConfig {
             ("corridor_margin_m", self.corridor_margin_m),
             ("safety_margin_m", self.safety_margin_m),
             ("safety_slack_m", self.safety_slack_m),
+            ("safety_headway_s", self.safety_headway_s),
+            ("rear_margin_m", self.rear_margin_m),
+            ("rear_weight", self.rear_weight),
             ("red_light_margin_m", self.red_light_margin_m),
             ("red_light_slack_m", self.red_light_slack_m),
             ("w_progress", self.w_progress),
@@ -253,6 +280,9 @@ impl RefinerConfig {
             frame_dt: self.frame_dt_s,
             station_spacing_m: self.station_spacing_m,
             safety_offset_m: self.safety_margin_m + self.safety_slack_m,
+            safety_headway_s: self.safety_headway_s,
+            rear_margin_m: self.rear_margin_m,
+            rear_weight: self.rear_weight,
             w_progress: self.w_progress,
             w_accel: self.w_accel,
             w_jerk: self.w_jerk,
@@ -273,6 +303,7 @@ impl RefinerConfig {
             cost_tol_abs: self.cost_tol_abs,
             grad_tol: self.grad_tol,
             phase: 0,
+            _pad: 0,
         }
     }
 }

@@ -70,6 +70,8 @@ pub struct GnParams {
     pub w_reverse: f32,
     /// red_light_margin_m + red_light_slack_m.
     pub red_light_offset_m: f32,
+    /// The safety gap grows by this times `max(v0, 0)` (a constant per problem).
+    pub safety_headway_s: f32,
     pub lambda_init: f32,
     pub lambda_up: f32,
     pub lambda_down: f32,
@@ -81,8 +83,12 @@ pub struct GnParams {
     /// Phase of the `gauss_newton` dispatch: 0 init, 1 one iteration, 2 finish (set by the host
     /// kernel; ignored by the CPU twin, which loops).
     pub phase: u32,
+    pub rear_margin_m: f32,
+    pub rear_weight: f32,
+    /// Padding to 16 bytes.
+    pub _pad: u32,
 }
-const _: () = assert!(core::mem::size_of::<GnParams>() == 112);
+const _: () = assert!(core::mem::size_of::<GnParams>() == 128);
 
 /// One problem: the ego's Frenet state, its size and the scalars of the costs.
 /// Keep in sync with `struct GnProblem` in `shaders/common.wgsl`.

@@ -89,6 +89,13 @@ pub fn red_light_active(q: &GnProblem) -> bool {
     q.has_red != 0 && q.s_red >= q.s0 + q.ego_front_m
 }
 
+/// How far past the ego front the safety cost starts counting, metres: margin plus slack plus
+/// the time headway at the current speed (`RefinerConfig::safety_headway_s`; a reversing ego
+/// counts no headway). A constant of the problem (mirrored in `shaders/gauss_newton.wgsl`).
+pub fn safety_offset(p: &GnParams, q: &GnProblem) -> f32 {
+    p.safety_offset_m + p.safety_headway_s * q.v0.max(0.0)
+}
+
 /// The plan step at frame `f`'s time (t_{k_f} = f·Δt_frame), or `None` for frame 0 (now, the
 /// ego's current position) and frames past the plan (f32, mirrored in `shaders/common.wgsl`
 /// `frame_step`).
@@ -120,6 +127,26 @@ pub fn frame_starts_f64(v: &ProblemView<'_>, x: &[f64; N_VARS]) -> Vec<usize> {
 /// Stations strictly behind arc length `s`: clamp(⌈s/Δs⌉, 0, S) (f64 reference).
 fn stations_behind_f64(s: f64, ds: f64, n_stations: usize) -> usize {
     (s / ds).ceil().clamp(0.0, n_stations as f64) as usize
+}
+
+/// The rear window of one frame (f64 reference): with the planned rear at `b` and the window
+/// `[a, b)`, `a = b − rear_margin_m`, the confident mass in it counted from the first confident
+/// station at or after `a` (`next`), each station's penetration `s_i − a`: (c, dc/ds), the
+/// slope negative (moving forward relieves it). Zero when the window is empty or off.
+pub fn rear_frame_f64(pq: &[[f32; 2]], next: &[u32], b: f64, margin: f64, ds: f64) -> (f64, f64) {
+    if margin <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let s_n = pq.len() - 1;
+    let a = b - margin;
+    let i0 = next[stations_behind_f64(a, ds, s_n)] as usize;
+    let n = stations_behind_f64(b, ds, s_n);
+    if n <= i0 {
+        return (0.0, 0.0);
+    }
+    let dp = f64::from(pq[n][0]) - f64::from(pq[i0][0]);
+    let dq = f64::from(pq[n][1]) - f64::from(pq[i0][1]);
+    (dq - a * dp, -dp)
 }
 
 /// c_f and dc_f/dx of one frame at front position `x`, the obstacle counted from station `i0`
@@ -180,9 +207,15 @@ fn residuals_and_slopes(
         let (f0, alpha) = frame_weight(k, p.dt, p.frame_dt, p.n_frames);
         let alpha = f64::from(alpha);
         let sigma = s.max(f(q.s0));
-        let xf = sigma + front + f(p.safety_offset_m);
-        let frame =
-            |i: usize| safety_frame_f64(&v.pq[i * stride..(i + 1) * stride], starts[i], xf, ds);
+        let xf = sigma + front + f(safety_offset(p, q));
+        let rear = sigma - f(q.ego_rear_m);
+        let frame = |i: usize| {
+            let (pq, next) = (&v.pq[i * stride..(i + 1) * stride], &v.next[i * stride..]);
+            let (c, dc) = safety_frame_f64(pq, starts[i], xf, ds);
+            let (cr, dcr) = rear_frame_f64(pq, &next[..stride], rear, f(p.rear_margin_m), ds);
+            let w = f(p.rear_weight);
+            (c + w * cr, dc + w * dcr)
+        };
         let ((c0, dc0), (c1, dc1)) = (frame(f0), frame(f0 + 1));
         r[Block::Safety as usize][k] = f(p.w_safety) * ((1.0 - alpha) * c0 + alpha * c1);
         g[Block::Safety as usize][k] =

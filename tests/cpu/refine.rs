@@ -51,7 +51,13 @@ impl Random {
 /// A random problem with a red light, random column masses (a confident stretch in every
 /// frame) and random positions.
 fn random_problem(rng: &mut Rng) -> Random {
-    let cfg = RefinerConfig::default();
+    // A time headway, so the safety offset depends on the problem's speed, and a rear window.
+    let cfg = RefinerConfig {
+        safety_headway_s: rng.f(0.0, 1.5) as f32,
+        rear_margin_m: rng.f(2.0, 12.0) as f32,
+        rear_weight: rng.f(0.05, 1.0) as f32,
+        ..Default::default()
+    };
     let params = cfg.gn_params(1);
     let fp = cfg.frenet_params(1, 0);
     let s_n = cfg.n_stations as usize;
@@ -131,13 +137,20 @@ fn jacobian_matches_finite_difference() {
 fn every_block_is_exercised_by_the_random_problems() {
     let mut rng = Rng(2);
     let mut seen = [false; N_BLOCKS];
+    let mut rear_seen = false;
     for _ in 0..8 {
-        let r = random_problem(&mut rng);
-        for (s, c) in seen.iter_mut().zip(problem::block_costs(&r.view(), &r.x)) {
+        let mut r = random_problem(&mut rng);
+        let costs = problem::block_costs(&r.view(), &r.x);
+        for (s, c) in seen.iter_mut().zip(costs) {
             *s |= c > 0.0;
         }
+        // The rear window is part of the safety block: it must change it somewhere.
+        r.params.rear_margin_m = 0.0;
+        let ahead_only = problem::block_costs(&r.view(), &r.x)[Block::Safety as usize];
+        rear_seen |= ahead_only != costs[Block::Safety as usize];
     }
     assert!(seen.iter().all(|s| *s), "blocks with zero cost everywhere: {seen:?}");
+    assert!(rear_seen, "the rear window never counted any mass");
 }
 
 #[test]
@@ -262,7 +275,17 @@ fn brute_force_masses(cfg: &RefinerConfig, batch: &RefineBatch) -> Vec<f32> {
 fn safety_cost_equals_brute_force_on_a_painted_grid() {
     // A straight route; a car 20-24 m ahead now, one 14-17 m ahead at t = 1 s, a half-certain
     // smear at 30-40 m at t = 2..5 s, and a follower 6-9 m behind the ego in every frame.
-    let cfg = RefinerConfig::default();
+    for (headway, rear, rear_weight) in [(0.0, 0.0, 1.0), (0.6, 0.0, 1.0), (0.0, 6.0, 0.3)] {
+        safety_cost_against_brute_force(RefinerConfig {
+            safety_headway_s: headway,
+            rear_margin_m: rear,
+            rear_weight,
+            ..RefinerConfig::default()
+        });
+    }
+}
+
+fn safety_cost_against_brute_force(cfg: RefinerConfig) {
     let mut batch = batch_of(vec![straight_scene(10.0)]);
     paint(&mut batch, 0, 0..1, 20.0, 24.0, 0.8, 255);
     paint(&mut batch, 0, 1..2, 14.0, 17.0, 1.0, 200);
@@ -311,10 +334,30 @@ fn safety_cost_equals_brute_force_on_a_painted_grid() {
         let mut want = 0.0f64;
         for k in 0..N_STEPS {
             let (f0, alpha) = problem::frame_weight(k, gp.dt, gp.frame_dt, gp.n_frames);
-            let x = f64::from(p[k] + prep.problem.ego_front_m + gp.safety_offset_m);
+            // The offset by hand: margin + slack + headway at the current speed (10 m/s).
+            let offset = cfg.safety_margin_m + cfg.safety_slack_m + cfg.safety_headway_s * 10.0;
+            let x = f64::from(p[k] + prep.problem.ego_front_m + offset);
+            // The rear window [b − margin, b) behind the planned rear b, from its first
+            // confident station on, each station's penetration s_i − (b − margin).
+            // The window's ends are counted in stations as the solver counts them (f32): the
+            // cost jumps where a station crosses the rear, so f64 rounding would move a whole
+            // station's worth.
+            let b32 = p[k] - prep.problem.ego_rear_m;
+            let a32 = b32 - cfg.rear_margin_m;
+            let a = f64::from(a32);
+            let station = |s: f32| (s / 0.1f32).ceil().max(0.0) as usize;
+            let rear = |m: &[f32]| {
+                if cfg.rear_margin_m == 0.0 {
+                    return 0.0;
+                }
+                let (from, to) = (station(a32), station(b32).min(s_n));
+                let Some(i0) = (from..to).find(|&i| m[i] > cfg.epsilon) else { return 0.0 };
+                let c: f64 = (i0..to).map(|i| (i as f64 * 0.1 - a) * f64::from(m[i])).sum();
+                f64::from(cfg.rear_weight) * c
+            };
             let c = |f: usize| {
                 let m = &brute[f * s_n..(f + 1) * s_n];
-                problem::safety_brute_force(m, cfg.epsilon, x, starts[f], 0.1).0
+                problem::safety_brute_force(m, cfg.epsilon, x, starts[f], 0.1).0 + rear(m)
             };
             let r = f64::from(gp.w_safety)
                 * ((1.0 - f64::from(alpha)) * c(f0) + f64::from(alpha) * c(f0 + 1));
@@ -323,9 +366,11 @@ fn safety_cost_equals_brute_force_on_a_painted_grid() {
         let got = f64::from(e.costs[4]);
         assert!(
             (got - want).abs() <= 1e-3 * (1.0 + want),
-            "v = {v}: safety {got} vs brute force {want}"
+            "v = {v}, headway {} s, rear margin {} m: safety {got} vs brute force {want}",
+            cfg.safety_headway_s,
+            cfg.rear_margin_m
         );
-        if v == 0.0 {
+        if v == 0.0 && cfg.safety_headway_s == 0.0 {
             // Standing still, the follower behind never counts; the cars ahead are beyond the
             // front plus margin.
             assert_eq!(got, 0.0, "the follower behind the ego must not cost anything");
@@ -434,6 +479,13 @@ fn static_obstacle_should_stop_behind_it_with_the_margin() {
     assert!(p.frenet[N_STEPS - 1][2].abs() < 0.5, "still moving: {}", p.frenet[N_STEPS - 1][2]);
     assert!(p.total_cost() < p.initial_cost);
     assert!(p.frenet.iter().all(|f| f[2] > -0.2), "reverses");
+    // With a 1 s headway at 10 m/s the ego keeps 10 m more: margin + 10 m, stopped.
+    let far = RefinerConfig { safety_headway_s: 1.0, ..cfg.clone() };
+    let q = refine_one(far, &batch);
+    let gap = edge - front_max(&q);
+    let want = cfg.safety_margin_m + 10.0;
+    assert!(gap >= want && gap < want + 6.0, "headway 1 s: gap {gap} m (want >= {want} m)");
+    assert!(q.frenet[N_STEPS - 1][2].abs() < 0.5, "still moving: {}", q.frenet[N_STEPS - 1][2]);
 }
 
 #[test]
@@ -462,6 +514,33 @@ fn a_follower_closing_in_from_behind_does_not_stop_the_plan() {
         "safety cost {}",
         p.costs[Block::Safety as usize]
     );
+}
+
+#[test]
+fn a_rear_margin_moves_the_plan_ahead_of_a_closing_follower() {
+    // The network plan keeps 6 m/s; a follower at 6.8 m/s whose front is 5 m behind the ego's
+    // rear now would be 1 m from it at t = 5 s. With a 5 m rear margin the follower enters the
+    // window at once, and the refined plan pulls ahead; without it, it costs nothing.
+    let v = 6.0;
+    let mut batch = batch_of(vec![straight_scene(v)]);
+    let follower_front = |t: f32| -2.4 - 5.0 + 6.8 * t;
+    for f in 0..N_FRAMES {
+        let front = follower_front(f as f32);
+        paint(&mut batch, 0, f..f + 1, front - 4.5, front, 1.0, 255);
+    }
+    let gap = |p: &RefinedPlan, f: usize| p.frenet[10 * f - 1][0] - 2.4 - follower_front(f as f32);
+    let plain = refine_one(RefinerConfig::default(), &batch);
+    let cfg = RefinerConfig { rear_margin_m: 5.0, rear_weight: 0.1, ..Default::default() };
+    let rear = refine_one(cfg, &batch);
+    assert_eq!(plain.costs[Block::Safety as usize], 0.0, "off, the follower costs nothing");
+    for f in 1..=5 {
+        let (g0, g1) = (gap(&plain, f), gap(&rear, f));
+        assert!(g1 > g0 + 0.3 * f as f32, "t = {f} s: gap {g1} m with the window, {g0} m without");
+    }
+    assert!(gap(&rear, 5) > 5.0, "only {} m ahead of the follower at 5 s", gap(&rear, 5));
+    // It speeds up (at this mass, to about 14.5 m/s), but stays bounded.
+    let vmax = rear.frenet.iter().map(|s| s[2]).fold(0.0f32, f32::max);
+    assert!(vmax < 18.0, "ran away: {vmax} m/s");
 }
 
 #[test]

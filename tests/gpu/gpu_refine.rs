@@ -56,7 +56,17 @@ fn inputs(batch: RefineBatch) -> Inputs {
 
 /// The GPU pipeline on `inp` with its intermediate tables.
 fn run_gpu(k: &RefineKernels, gpu: &GpuContext, inp: &Inputs) -> GpuOutputs {
-    k.run_with(gpu, &RefinerConfig::default(), &inp.gpu(), true).expect("gpu run")
+    run_gpu_with(k, gpu, &RefinerConfig::default(), inp)
+}
+
+/// [`run_gpu`] under `cfg`.
+fn run_gpu_with(
+    k: &RefineKernels,
+    gpu: &GpuContext,
+    cfg: &RefinerConfig,
+    inp: &Inputs,
+) -> GpuOutputs {
+    k.run_with(gpu, cfg, &inp.gpu(), true).expect("gpu run")
 }
 
 #[test]
@@ -170,20 +180,45 @@ fn gauss_newton_matches_cpu() {
     let Some((gpu, k)) = gpu_or_skip("gauss_newton_matches_cpu") else {
         return;
     };
-    let cfg = RefinerConfig::default();
-    for n in SIZES {
-        let mut inp = inputs(synthetic_batch(n, 31 + n as u64));
-        // A host-rejected problem passes through with its reason.
-        inp.problems[n / 2].status = Termination::NonFiniteInput.code();
-        let out = run_gpu(k, gpu, &inp);
-        let Tables { pq, next, .. } = out.tables.as_ref().expect("tables");
-        let gp = cfg.gn_params(n as u32);
+    // The defaults, and a time headway (the safety offset then differs per problem) with a
+    // rear window.
+    let both =
+        RefinerConfig { safety_headway_s: 0.8, rear_margin_m: 6.0, ..RefinerConfig::default() };
+    for cfg in [RefinerConfig::default(), both] {
+        for n in SIZES {
+            let mut inp = inputs(synthetic_batch(n, 31 + n as u64));
+            // A host-rejected problem passes through with its reason.
+            inp.problems[n / 2].status = Termination::NonFiniteInput.code();
+            let out = run_gpu_with(k, gpu, &cfg, &inp);
+            let Tables { pq, next, .. } = out.tables.as_ref().expect("tables");
+            let gp = cfg.gn_params(n as u32);
+            let mut x = vec![0.0f32; n * N_VARS];
+            let mut s = vec![GnSummary::default(); n];
+            let (targets, init) = (&inp.targets, &inp.x_init);
+            cpu::gauss_newton(&gp, &inp.problems, targets, pq, next, init, &mut x, &mut s);
+            let (h, r) = (cfg.safety_headway_s, cfg.rear_margin_m);
+            let what = format!("gauss_newton B={n}, headway {h} s, rear margin {r} m");
+            assert_gn_close(&what, (&out.x, &out.summary), (&x, &s));
+            assert_eq!(out.summary[n / 2].termination, Termination::NonFiniteInput.code());
+        }
+    }
+    // The rear window alone changes some problem of the largest batch (so the parity above
+    // covered it, not just the headway).
+    let n = SIZES[SIZES.len() - 1];
+    let inp = inputs(synthetic_batch(n, 31 + n as u64));
+    let out = run_gpu(k, gpu, &inp);
+    let Tables { pq, next, .. } = out.tables.as_ref().expect("tables");
+    let cpu_summaries = |cfg: &RefinerConfig| {
         let mut x = vec![0.0f32; n * N_VARS];
         let mut s = vec![GnSummary::default(); n];
-        cpu::gauss_newton(&gp, &inp.problems, &inp.targets, pq, next, &inp.x_init, &mut x, &mut s);
-        assert_gn_close(&format!("gauss_newton B={n}"), (&out.x, &out.summary), (&x, &s));
-        assert_eq!(out.summary[n / 2].termination, Termination::NonFiniteInput.code());
-    }
+        let (gp, p, t, init) = (cfg.gn_params(n as u32), &inp.problems, &inp.targets, &inp.x_init);
+        cpu::gauss_newton(&gp, p, t, pq, next, init, &mut x, &mut s);
+        s
+    };
+    let rear_only = RefinerConfig { rear_margin_m: 6.0, ..RefinerConfig::default() };
+    let (plain, rear) = (cpu_summaries(&RefinerConfig::default()), cpu_summaries(&rear_only));
+    let changed = plain.iter().zip(&rear).filter(|(a, b)| a.initial_cost != b.initial_cost);
+    assert!(changed.count() > 0, "the rear window never saw any mass in B = {n}");
 }
 
 /// Refines `batch` on the CPU twins and on `gpu`; asserts equal terminations and finite GPU

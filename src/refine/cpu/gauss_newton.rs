@@ -27,7 +27,9 @@
 
 use crate::refine::cpu::ceil_f32;
 use crate::refine::layout::{GnParams, GnProblem, GnSummary};
-use crate::refine::problem::{ProblemView, frame_step, frame_weight, red_light_active};
+use crate::refine::problem::{
+    ProblemView, frame_step, frame_weight, red_light_active, safety_offset,
+};
 use crate::refine::{Block, N_BLOCKS, N_VARS, Termination};
 use crate::shapes::N_STEPS;
 
@@ -203,6 +205,29 @@ fn stations_behind(s: f32, ds: f32, n_stations: usize) -> usize {
     ceil_f32(s / ds).clamp(0.0, n_stations as f32) as i32 as usize
 }
 
+/// Frame `f`'s rear window with the planned rear at `b` (`rear_margin_m` behind it): the
+/// confident mass there from the first confident station on, penetration `s_i − a` each:
+/// (c, dc/ds) (mirrors `rear_frame` in the shader; f64 reference
+/// [`crate::refine::problem::rear_frame_f64`]).
+fn rear_frame(v: &ProblemView<'_>, f: usize, b: f32) -> (f32, f32) {
+    let par = v.params;
+    if par.rear_margin_m <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let s_n = par.n_stations as usize;
+    let base = f * (s_n + 1);
+    let a = b - par.rear_margin_m;
+    let i0 = v.next[base + stations_behind(a, par.station_spacing_m, s_n)] as usize;
+    let n = stations_behind(b, par.station_spacing_m, s_n);
+    if n <= i0 {
+        return (0.0, 0.0);
+    }
+    let (hi, lo) = (v.pq[base + n], v.pq[base + i0]);
+    let dp = hi[0] - lo[0];
+    let w = par.rear_weight;
+    (w * ((hi[1] - lo[1]) - a * dp), w * -dp)
+}
+
 /// Where each frame's obstacle starts at positions `p`: the first confident station at or
 /// ahead of the planned rear at the frame's own time, never past where the previous frame's
 /// obstacle started, so a plan that would tunnel through an obstacle still sees it (see
@@ -254,16 +279,21 @@ pub fn eval_s(
             if red && pen > 0.0 { (par.w_red_light * pen, par.w_red_light) } else { (0.0, 0.0) };
         let (f0, alpha) = cb.frames[k];
         let sigma = s.max(q.s0);
-        let x = sigma + q.ego_front_m + par.safety_offset_m;
+        let x = sigma + q.ego_front_m + safety_offset(par, q);
         let n = stations_behind(x, par.station_spacing_m, stride - 1);
+        let rear = sigma - q.ego_rear_m;
+        // The shader adds the two windows as vectors: rear + ahead, in that order.
         let frame = |f: usize| {
+            let (cr, dcr) = rear_frame(v, f, rear);
             let i0 = starts[f];
-            if n <= i0 {
-                return (0.0, 0.0);
-            }
-            let (a, b) = (v.pq[f * stride + n], v.pq[f * stride + i0]);
-            let dp = a[0] - b[0];
-            (x * dp - (a[1] - b[1]), dp)
+            let (c, dc) = if n <= i0 {
+                (0.0, 0.0)
+            } else {
+                let (a, b) = (v.pq[f * stride + n], v.pq[f * stride + i0]);
+                let dp = a[0] - b[0];
+                (x * dp - (a[1] - b[1]), dp)
+            };
+            (cr + c, dcr + dc)
         };
         let ((c0, dc0), (c1, dc1)) = (frame(f0), frame(f0 + 1));
         let g4 = if s >= q.s0 { par.w_safety * ((1.0 - alpha) * dc0 + alpha * dc1) } else { 0.0 };
