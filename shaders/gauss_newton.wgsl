@@ -106,15 +106,16 @@ fn safety_frame(base: u32, x: f32, i0: u32) -> vec2<f32> {
 }
 
 // (c, dc/ds) of the rear window of the frame whose tables start at `base`, the planned rear at
-// b: confident mass within rear_margin_m behind it, penetration s_i - a. Mirrors
+// b: confident mass within rear_margin_m behind it and before station `ahead` (where the
+// obstacle ahead starts), penetration s_i - a, weighted. Mirrors
 // refine::cpu::gauss_newton::rear_frame.
-fn rear_frame(base: u32, b: f32) -> vec2<f32> {
+fn rear_frame(base: u32, b: f32, ahead: u32) -> vec2<f32> {
     if (params.rear_margin_m <= 0.0) {
         return vec2<f32>(0.0, 0.0);
     }
     let a = b - params.rear_margin_m;
     let i0 = next[base + stations_behind(a)];
-    let n = stations_behind(b);
+    let n = min(stations_behind(b), ahead);
     if (n <= i0) {
         return vec2<f32>(0.0, 0.0);
     }
@@ -206,8 +207,8 @@ fn eval_s(lin: bool) -> f32 {
         let rear = sigma - prob.ego_rear_m;
         let b0 = tab_base + f0 * stride;
         let b1 = tab_base + (f0 + 1u) * stride;
-        let e0 = rear_frame(b0, rear) + safety_frame(b0, x, starts[f0]);
-        let e1 = rear_frame(b1, rear) + safety_frame(b1, x, starts[f0 + 1u]);
+        let e0 = rear_frame(b0, rear, starts[f0]) + safety_frame(b0, x, starts[f0]);
+        let e1 = rear_frame(b1, rear, starts[f0 + 1u]) + safety_frame(b1, x, starts[f0 + 1u]);
         var g4 = 0.0;
         if (s >= prob.s0) {
             g4 = params.w_safety * ((1.0 - alpha) * e0.y + alpha * e1.y);

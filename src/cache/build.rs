@@ -6,9 +6,11 @@
 //! complete failures file (none when nothing was skipped or repaired).
 //!
 //! Beside it too, `<shard>.source.json` ([`ShardSource`]) records the input it was built from
-//! (file name, length and CRC-32C of the whole file), also written before the shard. A rerun
-//! keeps a finished shard only when its input is still that file: one regenerated under the same
-//! name (a new `opgp synth` into the same folder) is refused instead of silently kept.
+//! (file name, length and CRC-32C of the whole file), written once the shard is in place (and
+//! removed before a rebuild starts), so only a finished shard has one. A rerun keeps a finished
+//! shard only when its input is still that file, which costs one read of each input (about a
+//! second per GB, against minutes of featurising): one regenerated under the same name (a new
+//! `opgp synth` into the same folder) is refused instead of silently kept.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -217,7 +219,7 @@ pub fn shard_paths(out: &Path, inputs: &[PathBuf]) -> Result<Vec<PathBuf>, Cache
 /// Builds (or keeps) the shard of `input` at `dest`. An existing complete shard with the same
 /// config and the same input ([`ShardSource`]) is kept (resume); one with another config or
 /// built from another file of that name is refused; a damaged one, or one without its source
-/// file (built before there were any), is rebuilt.
+/// file (built before there were any, or a rebuild that died before writing it), is rebuilt.
 /// Scenarios are decoded in order and featurised in parallel batches on the current rayon
 /// pool; `progress` is called with the scenarios done so far.
 pub fn build_shard(
@@ -228,28 +230,29 @@ pub fn build_shard(
     mut progress: impl FnMut(usize),
 ) -> Result<ShardReport, CacheError> {
     let hash = cfg.hash();
-    let source = ShardSource::of(input)?;
     let spath = source_path(dest);
     if dest.exists() {
         match shard_header(dest) {
-            Ok((h, n)) if h == hash => match ShardSource::read(&spath)? {
-                Some(built) if built == source => {
+            Ok((h, n)) if h == hash => {
+                // Only a finished shard has a source file (written after its rename), so one
+                // without it is rebuilt; one with it is kept only for the same input.
+                if let Some(built) = ShardSource::read(&spath)? {
+                    let now = ShardSource::of(input)?;
+                    if built != now {
+                        return Err(CacheError::SourceChanged {
+                            shard: dest.to_path_buf(),
+                            input: input.to_path_buf(),
+                            built: Box::new(built),
+                            now: Box::new(now),
+                        });
+                    }
                     return Ok(ShardReport {
                         resumed: true,
                         samples: n as usize,
                         ..Default::default()
                     });
                 }
-                Some(built) => {
-                    return Err(CacheError::SourceChanged {
-                        shard: dest.to_path_buf(),
-                        input: input.to_path_buf(),
-                        built: Box::new(built),
-                        now: Box::new(source),
-                    });
-                }
-                None => {} // built before source files existed: rebuilt below
-            },
+            }
             Ok((h, _)) => {
                 return Err(CacheError::ConfigMismatch {
                     path: dest.to_path_buf(),
@@ -260,6 +263,10 @@ pub fn build_shard(
             Err(_) => {} // damaged or old: rebuilt below
         }
     }
+    // Rebuilding: a stale source file must not vouch for the old shard if this run dies
+    // before the new one is renamed into place.
+    remove_if_present(&spath)?;
+    let source = ShardSource::of(input)?;
     let mut reader = RecordReader::open(input, options)?;
     let mut writer = ShardWriter::create(dest, cfg)?;
     let mut report = ShardReport::default();
@@ -306,15 +313,11 @@ pub fn build_shard(
     }
     report.corrupt_records = reader.skipped().len();
     report.samples = writer.len();
-    // The failures and source files first, the shard last: a complete shard has both.
-    source.write(&spath)?;
+    // The failures file before the shard, the source file after it: a complete shard has its
+    // failures file, and a shard with a source file is complete.
     let fpath = failures_path(dest);
     if report.failures.is_empty() && report.repairs.is_empty() {
-        match std::fs::remove_file(&fpath) {
-            Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(source) => return Err(CacheError::Io { path: fpath, source }),
-        }
+        remove_if_present(&fpath)?;
     } else {
         let file =
             FailuresFile { skipped: report.failures.clone(), repaired: report.repairs.clone() };
@@ -326,5 +329,14 @@ pub fn build_shard(
             .map_err(|source| CacheError::Io { path: fpath.clone(), source })?;
     }
     report.bytes = writer.finish()?;
+    source.write(&spath)?;
     Ok(report)
+}
+
+fn remove_if_present(path: &Path) -> Result<(), CacheError> {
+    match std::fs::remove_file(path) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(source) => Err(CacheError::Io { path: path.to_path_buf(), source }),
+    }
 }

@@ -61,11 +61,13 @@ pub struct RefinerConfig {
     /// penetration measured from the window's far end, so a follower the prediction shows
     /// closing in pushes the plan forward. 0 (the default) turns it off. Only mass that
     /// enters the stretch the ego has left counts: stations start at the ego's position now.
-    /// Dev split: with the bundled model's occupancy 5 or 10 m change no collision (52 of
-    /// 1,000 either way: its follower mass is not confident there); with the logged occupancy
-    /// 5 m cuts grid-rule collisions 21 → 14 (weight 1), 13 (0.1), 18 (0.02), but the box
-    /// rule's at-fault ones rise 25 → 35, 34, 31 (jerk 1.2 → 18.3, 3.4, 2.0 m/s³): it trades
-    /// being rear-ended for driving into what is ahead. Off.
+    /// The window ends where the obstacle ahead starts, so no station counts in both (between
+    /// frames the planned rear can pass that start). Dev split: with the bundled model's
+    /// occupancy 5 m changes no collision (52 of 1,000 either way: the published
+    /// post-processing keeps vehicle mass only at p ≥ 0.3, and the followers' is fainter);
+    /// with the logged occupancy 5 m cuts grid-rule collisions 21 → 8 (weight 1) or 13 (0.1),
+    /// box-rule rear-end ones 19 → 6 or 9, while the at-fault ones rise 25 → 30 or 34 (jerk
+    /// 1.2 → 5.9 or 3.4 m/s³, L2@5s 4.45 → 4.28 m). Off: it moves nothing the network predicts.
     pub rear_margin_m: f32,
     /// Weight of the rear window relative to the front's inside the safety residual. Default
     /// 1.0.

@@ -131,16 +131,24 @@ fn stations_behind_f64(s: f64, ds: f64, n_stations: usize) -> usize {
 
 /// The rear window of one frame (f64 reference): with the planned rear at `b` and the window
 /// `[a, b)`, `a = b − rear_margin_m`, the confident mass in it counted from the first confident
-/// station at or after `a` (`next`), each station's penetration `s_i − a`: (c, dc/ds), the
-/// slope negative (moving forward relieves it). Zero when the window is empty or off.
-pub fn rear_frame_f64(pq: &[[f32; 2]], next: &[u32], b: f64, margin: f64, ds: f64) -> (f64, f64) {
+/// station at or after `a` (`next`) and before station `ahead` (where the obstacle ahead
+/// starts, so no station counts in both windows), each station's penetration `s_i − a`:
+/// (c, dc/ds), the slope negative (moving forward relieves it), unweighted. Zero when the
+/// window is empty or off.
+pub fn rear_frame_f64(
+    pq: &[[f32; 2]],
+    next: &[u32],
+    (b, ahead): (f64, usize),
+    margin: f64,
+    ds: f64,
+) -> (f64, f64) {
     if margin <= 0.0 {
         return (0.0, 0.0);
     }
     let s_n = pq.len() - 1;
     let a = b - margin;
     let i0 = next[stations_behind_f64(a, ds, s_n)] as usize;
-    let n = stations_behind_f64(b, ds, s_n);
+    let n = stations_behind_f64(b, ds, s_n).min(ahead);
     if n <= i0 {
         return (0.0, 0.0);
     }
@@ -212,7 +220,8 @@ fn residuals_and_slopes(
         let frame = |i: usize| {
             let (pq, next) = (&v.pq[i * stride..(i + 1) * stride], &v.next[i * stride..]);
             let (c, dc) = safety_frame_f64(pq, starts[i], xf, ds);
-            let (cr, dcr) = rear_frame_f64(pq, &next[..stride], rear, f(p.rear_margin_m), ds);
+            let window = (rear, starts[i]);
+            let (cr, dcr) = rear_frame_f64(pq, &next[..stride], window, f(p.rear_margin_m), ds);
             let w = f(p.rear_weight);
             (c + w * cr, dc + w * dcr)
         };

@@ -220,6 +220,8 @@ fn build_shard_refuses_an_input_changed_since() {
         other => panic!("a changed input must be refused, got {other:?}"),
     }
     assert_eq!(std::fs::read(&dest).expect("shard"), before, "the refused shard is untouched");
+    let kept = ShardSource::read(&source_path(&dest)).expect("read").expect("still there");
+    assert_eq!(kept, expected, "and so is its source file");
 
     std::fs::remove_file(source_path(&dest)).expect("rm source");
     let rebuilt = build().expect("rebuild");

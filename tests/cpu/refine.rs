@@ -51,12 +51,17 @@ impl Random {
 /// A random problem with a red light, random column masses (a confident stretch in every
 /// frame) and random positions.
 fn random_problem(rng: &mut Rng) -> Random {
-    // A time headway, so the safety offset depends on the problem's speed, and a rear window.
-    let cfg = RefinerConfig {
-        safety_headway_s: rng.f(0.0, 1.5) as f32,
-        rear_margin_m: rng.f(2.0, 12.0) as f32,
-        rear_weight: rng.f(0.05, 1.0) as f32,
-        ..Default::default()
+    // Half of them with the defaults, half with a time headway (the safety offset then depends
+    // on the problem's speed) and a rear window.
+    let cfg = if rng.f(0.0, 1.0) < 0.5 {
+        RefinerConfig::default()
+    } else {
+        RefinerConfig {
+            safety_headway_s: rng.f(0.0, 1.5) as f32,
+            rear_margin_m: rng.f(2.0, 12.0) as f32,
+            rear_weight: rng.f(0.05, 1.0) as f32,
+            ..Default::default()
+        }
     };
     let params = cfg.gn_params(1);
     let fp = cfg.frenet_params(1, 0);
@@ -346,18 +351,20 @@ fn safety_cost_against_brute_force(cfg: RefinerConfig) {
             let a32 = b32 - cfg.rear_margin_m;
             let a = f64::from(a32);
             let station = |s: f32| (s / 0.1f32).ceil().max(0.0) as usize;
-            let rear = |m: &[f32]| {
+            // It ends where the frame's obstacle ahead starts: no station counts twice.
+            let rear = |m: &[f32], ahead: usize| {
                 if cfg.rear_margin_m == 0.0 {
                     return 0.0;
                 }
-                let (from, to) = (station(a32), station(b32).min(s_n));
+                let (from, to) = (station(a32), station(b32).min(s_n).min(ahead));
                 let Some(i0) = (from..to).find(|&i| m[i] > cfg.epsilon) else { return 0.0 };
                 let c: f64 = (i0..to).map(|i| (i as f64 * 0.1 - a) * f64::from(m[i])).sum();
                 f64::from(cfg.rear_weight) * c
             };
             let c = |f: usize| {
                 let m = &brute[f * s_n..(f + 1) * s_n];
-                problem::safety_brute_force(m, cfg.epsilon, x, starts[f], 0.1).0 + rear(m)
+                let ahead = problem::safety_brute_force(m, cfg.epsilon, x, starts[f], 0.1).0;
+                ahead + rear(m, starts[f])
             };
             let r = f64::from(gp.w_safety)
                 * ((1.0 - f64::from(alpha)) * c(f0) + f64::from(alpha) * c(f0 + 1));

@@ -206,10 +206,12 @@ fn stations_behind(s: f32, ds: f32, n_stations: usize) -> usize {
 }
 
 /// Frame `f`'s rear window with the planned rear at `b` (`rear_margin_m` behind it): the
-/// confident mass there from the first confident station on, penetration `s_i − a` each:
-/// (c, dc/ds) (mirrors `rear_frame` in the shader; f64 reference
+/// confident mass there from the first confident station on, penetration `s_i − a` each, up
+/// to `b` or station `ahead` (where the frame's obstacle ahead starts: between frames the
+/// planned rear can pass it, and each station counts in one window only): (c, dc/ds),
+/// weighted (mirrors `rear_frame` in the shader; f64 reference
 /// [`crate::refine::problem::rear_frame_f64`]).
-fn rear_frame(v: &ProblemView<'_>, f: usize, b: f32) -> (f32, f32) {
+fn rear_frame(v: &ProblemView<'_>, f: usize, b: f32, ahead: usize) -> (f32, f32) {
     let par = v.params;
     if par.rear_margin_m <= 0.0 {
         return (0.0, 0.0);
@@ -218,7 +220,7 @@ fn rear_frame(v: &ProblemView<'_>, f: usize, b: f32) -> (f32, f32) {
     let base = f * (s_n + 1);
     let a = b - par.rear_margin_m;
     let i0 = v.next[base + stations_behind(a, par.station_spacing_m, s_n)] as usize;
-    let n = stations_behind(b, par.station_spacing_m, s_n);
+    let n = stations_behind(b, par.station_spacing_m, s_n).min(ahead);
     if n <= i0 {
         return (0.0, 0.0);
     }
@@ -284,8 +286,8 @@ pub fn eval_s(
         let rear = sigma - q.ego_rear_m;
         // The shader adds the two windows as vectors: rear + ahead, in that order.
         let frame = |f: usize| {
-            let (cr, dcr) = rear_frame(v, f, rear);
             let i0 = starts[f];
+            let (cr, dcr) = rear_frame(v, f, rear, i0);
             let (c, dc) = if n <= i0 {
                 (0.0, 0.0)
             } else {
