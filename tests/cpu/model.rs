@@ -56,6 +56,13 @@ fn configs_parse_and_paper_toml_is_the_default() {
     assert_eq!(tiny.plan.modes, 6);
     assert_eq!(tiny.input, OpgpConfig::paper().input);
     assert_eq!(OpgpConfig::paper().scene_tokens(), 32 + 30 + 15);
+    // The current-step fine-tune starts from the bundled model (`--init`): the same network,
+    // plan head and losses, only [train] differs.
+    let (bundled, c) = (config("../models/small/config.toml"), config("current-step.toml"));
+    let net =
+        |c: &OpgpConfig| (c.input.clone(), c.visual.clone(), c.vector.clone(), c.occupancy.clone());
+    assert_eq!(net(&c), net(&bundled));
+    assert_eq!((&c.plan, &c.loss), (&bundled.plan, &bundled.loss));
     // A config that cannot be built is refused with a message, not a panic.
     let mut bad = OpgpConfig::paper();
     bad.visual.heads = vec![6, 12];
