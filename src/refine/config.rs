@@ -63,8 +63,9 @@ pub struct RefinerConfig {
     /// enters the stretch the ego has left counts: stations start at the ego's position now.
     /// The window ends where the obstacle ahead starts, so no station counts in both (between
     /// frames the planned rear can pass that start). Dev split: with the bundled model's
-    /// occupancy 5 m changes no collision (52 of 1,000 either way: the published
-    /// post-processing keeps vehicle mass only at p ≥ 0.3, and the followers' is fainter);
+    /// occupancy 5 m changes no collision (52 of 1,000 either way; with the vehicle threshold
+    /// at 0.1 or 0.2 too, 6.3 / 5.6 % with and without it: the followers the network predicts
+    /// into the ego seem to stay behind its current position, where no station reaches);
     /// with the logged occupancy 5 m cuts grid-rule collisions 21 → 8 (weight 1) or 13 (0.1),
     /// box-rule rear-end ones 19 → 6 or 9, while the at-fault ones rise 25 → 30 or 34 (jerk
     /// 1.2 → 5.9 or 3.4 m/s³, L2@5s 4.45 → 4.28 m). Off: it moves nothing the network predicts.
