@@ -58,11 +58,7 @@ pub struct FailuresFile {
 impl FailuresFile {
     /// Reads one; `None` when absent. An older build wrote a bare list of failures: read too.
     pub fn read(path: &Path) -> Result<Option<Self>, CacheError> {
-        let bytes = match std::fs::read(path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => return Err(CacheError::Io { path: path.to_path_buf(), source }),
-        };
+        let Some(bytes) = read_if_present(path)? else { return Ok(None) };
         let corrupt = |e: serde_json::Error| CacheError::Corrupt {
             path: path.to_path_buf(),
             reason: format!("not a failures file: {e}"),
@@ -110,25 +106,31 @@ impl ShardSource {
 
     /// Reads `<shard>.source.json`; `None` when absent (a shard built before it existed).
     pub fn read(path: &Path) -> Result<Option<Self>, CacheError> {
-        let bytes = match std::fs::read(path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => return Err(CacheError::Io { path: path.to_path_buf(), source }),
-        };
+        let Some(bytes) = read_if_present(path)? else { return Ok(None) };
         serde_json::from_slice(&bytes).map(Some).map_err(|e| CacheError::Corrupt {
             path: path.to_path_buf(),
             reason: format!("not a shard source file: {e}"),
         })
     }
+}
 
-    fn write(&self, path: &Path) -> Result<(), CacheError> {
-        let json = serde_json::to_vec_pretty(self).map_err(|e| CacheError::Corrupt {
-            path: path.to_path_buf(),
-            reason: format!("encoding the shard source: {e}"),
-        })?;
-        crate::atomic_file::write(path, &json)
-            .map_err(|source| CacheError::Io { path: path.to_path_buf(), source })
+/// The bytes of `path`, `None` when it does not exist.
+fn read_if_present(path: &Path) -> Result<Option<Vec<u8>>, CacheError> {
+    match std::fs::read(path) {
+        Ok(b) => Ok(Some(b)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(source) => Err(CacheError::Io { path: path.to_path_buf(), source }),
     }
+}
+
+/// Writes `value` as pretty JSON to `path` atomically; `what` names it in an encoding error.
+fn write_json(path: &Path, value: &impl Serialize, what: &str) -> Result<(), CacheError> {
+    let json = serde_json::to_vec_pretty(value).map_err(|e| CacheError::Corrupt {
+        path: path.to_path_buf(),
+        reason: format!("encoding {what}: {e}"),
+    })?;
+    crate::atomic_file::write(path, &json)
+        .map_err(|source| CacheError::Io { path: path.to_path_buf(), source })
 }
 
 /// `<shard>.source.json` beside `shard`.
@@ -321,15 +323,10 @@ pub fn build_shard(
     } else {
         let file =
             FailuresFile { skipped: report.failures.clone(), repaired: report.repairs.clone() };
-        let json = serde_json::to_vec_pretty(&file).map_err(|e| CacheError::Corrupt {
-            path: fpath.clone(),
-            reason: format!("encoding the failures: {e}"),
-        })?;
-        crate::atomic_file::write(&fpath, &json)
-            .map_err(|source| CacheError::Io { path: fpath.clone(), source })?;
+        write_json(&fpath, &file, "the failures")?;
     }
     report.bytes = writer.finish()?;
-    source.write(&spath)?;
+    write_json(&spath, &source, "the shard source")?;
     Ok(report)
 }
 

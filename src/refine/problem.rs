@@ -138,7 +138,8 @@ fn stations_behind_f64(s: f64, ds: f64, n_stations: usize) -> usize {
 pub fn rear_frame_f64(
     pq: &[[f32; 2]],
     next: &[u32],
-    (b, ahead): (f64, usize),
+    b: f64,
+    ahead: usize,
     margin: f64,
     ds: f64,
 ) -> (f64, f64) {
@@ -218,10 +219,10 @@ fn residuals_and_slopes(
         let xf = sigma + front + f(safety_offset(p, q));
         let rear = sigma - f(q.ego_rear_m);
         let frame = |i: usize| {
-            let (pq, next) = (&v.pq[i * stride..(i + 1) * stride], &v.next[i * stride..]);
+            let rows = i * stride..(i + 1) * stride;
+            let (pq, next) = (&v.pq[rows.clone()], &v.next[rows]);
             let (c, dc) = safety_frame_f64(pq, starts[i], xf, ds);
-            let window = (rear, starts[i]);
-            let (cr, dcr) = rear_frame_f64(pq, &next[..stride], window, f(p.rear_margin_m), ds);
+            let (cr, dcr) = rear_frame_f64(pq, next, rear, starts[i], f(p.rear_margin_m), ds);
             let w = f(p.rear_weight);
             (c + w * cr, dc + w * dcr)
         };
