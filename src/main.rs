@@ -40,6 +40,11 @@ enum Command {
     Info(cli::info::InfoArgs),
 }
 
+/// mimalloc: every tensor of the network is a large, short-lived allocation; glibc maps and
+/// zero-fills those afresh each time (page faults were ~8 % of a CPU forward pass).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
         // Mesa prints "XDG_RUNTIME_DIR is invalid" on every adapter enumeration without it.

@@ -614,6 +614,39 @@ pub fn batch_gradients_on_device(
     Ok((sum.grads(), values))
 }
 
+/// What [`train_step`] returns: the model after the step and what the step measured.
+pub struct TrainStep {
+    /// The model after the optimiser's update (unchanged where the loss was not finite).
+    pub model: Opgp,
+    /// Loss terms of the batch before the update: total, occupancy, flow, plan, score.
+    pub terms: [f32; 5],
+    /// Global L2 norm of the gradients before clipping.
+    pub grad_norm: f64,
+}
+
+/// One training step, as `opgp train` takes it and `opgp bench train` times it: forward and
+/// loss on each of `devices` (autodiff devices; [`batch_gradients_on_device`]), backward, one
+/// readback of the loss terms and the gradient norm, global-norm clipping to the config's
+/// `grad_clip_norm` and the optimiser's update at `lr`. Where the loss is not finite the
+/// model is returned without an update, for the caller to stop on.
+pub fn train_step(
+    model: Opgp,
+    opt: &mut burn::optim::ModuleOptimizer,
+    cfg: &OpgpConfig,
+    batch: &HostBatch,
+    devices: &[Device],
+    step_seed: u64,
+    lr: f64,
+) -> Result<TrainStep, TrainError> {
+    let (mut grads, terms) = batch_gradients_on_device(&model, cfg, batch, devices, step_seed)?;
+    let (terms, grad_norm) = read_step(&model, &grads, terms)?;
+    if !terms[0].is_finite() {
+        return Ok(TrainStep { model, terms, grad_norm });
+    }
+    clip::clip_to_norm(&model, &mut grads, grad_norm, cfg.train.grad_clip_norm);
+    Ok(TrainStep { model: opt.step(lr, model, grads), terms, grad_norm })
+}
+
 /// Trains as the module docs describe on one device; returns every epoch's metrics
 /// (including those of the epochs before a resume).
 pub fn train(opts: &TrainOptions, device: &Device) -> Result<Vec<EpochMetrics>, TrainError> {
@@ -757,9 +790,10 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
                 .wrapping_add(epoch as u64 + 1)
                 .wrapping_mul(0x9E37_79B9_7F4A_7C15)
                 .wrapping_add(state.step);
-            let (mut grads, terms) =
-                batch_gradients_on_device(&model, cfg, &batch, &replicas, step_seed)?;
-            let (values, norm) = read_step(&model, &grads, terms)?;
+            lr = learning_rate(tc, epoch as f64 + i as f64 / steps_per_epoch as f64);
+            let step = train_step(model, &mut opt, cfg, &batch, &replicas, step_seed, lr)?;
+            model = step.model;
+            let (values, norm) = (step.terms, step.grad_norm);
             if !values[0].is_finite() {
                 return Err(TrainError::Invalid(format!(
                     "training loss is {} at epoch {} step {}; lower the learning rate",
@@ -772,9 +806,6 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
                 *s += f64::from(v);
             }
             norm_sum += norm;
-            clip::clip_to_norm(&model, &mut grads, norm, tc.grad_clip_norm);
-            lr = learning_rate(tc, epoch as f64 + i as f64 / steps_per_epoch as f64);
-            model = opt.step(lr, model, grads);
             state.step += 1;
             bar.set_message(format!("loss {:.4}", values[0]));
             bar.inc(1);

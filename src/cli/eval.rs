@@ -381,7 +381,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let compute = Compute::resolve(args.device).context("choosing the device")?;
     let device = match &compute {
         Compute::Gpu(g) => format!("gpu: {}", g.summary()),
-        Compute::Cpu => "cpu".to_string(),
+        Compute::Cpu(_) => "cpu".to_string(),
     };
     // The global pool (not `install`): a stage 1 need not be `Send`.
     if let Some(n) = args.jobs {
