@@ -81,7 +81,7 @@ fn bench(c: &mut Criterion) {
     });
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray())
         .expect("the bundled model loads");

@@ -37,7 +37,7 @@ fn bench(c: &mut Criterion) {
     let refiner = Refiner::new(RefinerConfig::default(), None).expect("refiner");
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let net = NetworkStage1::load(&asset(BUNDLED_MODEL), burn::tensor::Device::ndarray())
         .expect("the bundled model loads");

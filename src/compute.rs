@@ -207,6 +207,20 @@ impl Compute {
         }
     }
 
+    /// How many parts a CPU batch is cut into, each in a thread of its own, for the network
+    /// (inference: `eval::NetworkStage1::in_parts`; training: data-parallel replicas of
+    /// `train::batch_gradients`): the cores available with burn-flex, whose elementwise
+    /// kernels use one core each (only its matrix products are multi-threaded); 1 with
+    /// burn-ndarray (kept as it ran before) and on the GPU.
+    pub fn parallel_parts(&self) -> usize {
+        match self {
+            Self::Cpu(CpuBackend::Flex) => {
+                std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+            }
+            Self::Cpu(CpuBackend::Ndarray) | Self::Gpu(_) => 1,
+        }
+    }
+
     /// One line for logs and reports: which backend runs the network and the refiner.
     pub fn describe(&self) -> String {
         match self {

@@ -37,7 +37,10 @@ use serde::{Deserialize, Serialize};
 use crate::cache::{CacheError, CacheReader};
 use crate::features::FeatureConfig;
 use crate::metrics::occupancy::{PrAuc, SoftIou};
-use crate::model::{HostBatch, ModelError, Opgp, OpgpConfig, TrainConfig, Trainable, opgp_loss};
+use crate::model::{
+    HostBatch, LossDenominators, ModelError, Opgp, OpgpConfig, TrainConfig, Trainable, opgp_loss,
+    opgp_loss_with,
+};
 
 pub mod checkpoint;
 pub mod clip;
@@ -510,18 +513,18 @@ pub fn validate_run(
 
 /// Gradients (on the first device) and loss values (total, occupancy, flow, plan, score) of
 /// one training batch, data-parallel over `devices` (autodiff devices; `model` lives on the
-/// first). The batch is cut into contiguous parts, one per device (fewer devices are used
-/// for a smaller batch); replica d runs on its part with its loss scaled by its share
-/// n_d / n, so the summed gradient is Σ_d (n_d / n)·∇L_d. That is exactly the whole batch's
-/// gradient for the terms normalised per sample (focal occupancy over every cell, mode
-/// score) and for the plan term when every sample has the same number of valid future steps
-/// (its normaliser); the flow term, normalised by the flow cells of each part, and the
-/// occupancy term normalised by positive cells get a close one. With one device this is
-/// plain forward and backward on `model`, in this thread.
+/// first; the same device may appear several times, as on the CPU, where the replicas then
+/// run on its cores in parallel). The batch is cut into contiguous parts, one per device
+/// (fewer devices are used for a smaller batch); every part's loss divides by the whole
+/// batch's denominators ([`LossDenominators`]: positive cells, flow cells, valid steps,
+/// samples), so the parts' losses add up to the whole batch's loss and their summed
+/// gradient is its gradient, up to float rounding. With one device this is plain forward
+/// and backward on `model`, in this thread.
 ///
-/// burn keeps one random generator per process, so replicas take turns for the forward
-/// pass (where dropout draws), each reseeding it with `step_seed` and its index first:
-/// the masks do not depend on thread timing. The backward passes run in parallel.
+/// burn keeps one random generator per process, so with dropout the replicas take turns for
+/// the forward pass (where dropout draws), each reseeding it with `step_seed` and its index
+/// first: the masks do not depend on thread timing. The backward passes run in parallel, and
+/// without dropout the forward passes too.
 pub fn batch_gradients(
     model: &Opgp,
     cfg: &OpgpConfig,
@@ -551,28 +554,36 @@ pub fn batch_gradients_on_device(
     let step = |replica: &Opgp,
                 part: &HostBatch,
                 device: &Device,
-                share: f32,
+                den: Option<&LossDenominators>,
                 reseed: Option<u64>|
      -> Result<(GradientsParams, Tensor<1>), TrainError> {
         let input = part.input.to_tensors(cfg, device)?;
         let targets = part.targets.to_tensors(cfg, device)?;
         let terms = {
-            let _turn = forward_turn.lock().unwrap_or_else(|e| e.into_inner());
+            // Dropout is the only draw from burn's generator in a forward pass: without it
+            // the replicas need not take turns.
+            let _turn =
+                (cfg.dropout > 0.0).then(|| forward_turn.lock().unwrap_or_else(|e| e.into_inner()));
             if let Some(seed) = reseed {
                 device.seed(seed);
             }
-            opgp_loss(&replica.forward(&input), &targets, &cfg.loss)
+            let out = replica.forward(&input);
+            match den {
+                Some(den) => opgp_loss_with(&out, &targets, &cfg.loss, &den.to_device(device)),
+                None => opgp_loss(&out, &targets, &cfg.loss),
+            }
         };
-        let stacked = terms.stacked();
-        let values = if share == 1.0 { stacked } else { stacked.mul_scalar(share) };
-        let total = if share == 1.0 { terms.total } else { terms.total.mul_scalar(share) };
-        Ok((GradientsParams::from_grads(total.backward(), replica), values))
+        let values = terms.stacked();
+        Ok((GradientsParams::from_grads(terms.total.backward(), replica), values))
     };
     let n = batch.len();
     let parts = devices.len().min(n).max(1);
     if parts == 1 {
-        return step(model, batch, main, 1.0, None);
+        return step(model, batch, main, None, None);
     }
+    // The whole batch's denominators, from its targets (no gradient flows through them).
+    let den = LossDenominators::of(&batch.targets.to_tensors(cfg, main)?, &cfg.loss);
+    let den = &den;
     let per = n.div_ceil(parts);
     let pieces: Vec<HostBatch> =
         (0..n).step_by(per).map(|a| batch.slice(a..(a + per).min(n))).collect();
@@ -584,10 +595,9 @@ pub fn batch_gradients_on_device(
                 .enumerate()
                 .map(|(d, (part, device))| {
                     let replica = model.clone().fork(device);
-                    let share = part.len() as f32 / n as f32;
                     let seed = step_seed.wrapping_add((d as u64) << 32);
                     let step = &step;
-                    scope.spawn(move || step(&replica, part, device, share, Some(seed)))
+                    scope.spawn(move || step(&replica, part, device, Some(den), Some(seed)))
                 })
                 .collect();
             handles

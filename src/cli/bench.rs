@@ -96,6 +96,8 @@ pub struct TrainBenchReport {
     pub config: String,
     /// B.
     pub batch: usize,
+    /// Data-parallel replicas the batch was cut into (the CPU's cores with flex).
+    pub replicas: usize,
     /// Input grid side.
     pub grid: usize,
     /// 1 / median seconds per step.
@@ -121,6 +123,8 @@ pub struct ForwardBenchReport {
     pub config: String,
     /// B.
     pub batch: usize,
+    /// Parts the batch was cut into, run in parallel threads (the CPU's cores with flex).
+    pub parts: usize,
     /// Input grid side.
     pub grid: usize,
     /// Whether burn's fusion and autotune are compiled in (`gpu-fast`).
@@ -210,7 +214,8 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
     let (input, targets) = synthetic_batch(&cfg, batch, a.seed);
     let host = HostBatch { input, targets };
     let mut opt = AdamWConfig::new().with_weight_decay(cfg.train.weight_decay as f32).init();
-    let devices = [device];
+    // As `opgp train` runs it: data-parallel replicas on the CPU's cores with flex.
+    let devices = vec![device; compute.parallel_parts().min(batch)];
     let mut step = 0u64;
     let pass = || -> anyhow::Result<f64> {
         let m = model.take().ok_or_else(|| anyhow::anyhow!("a previous step failed"))?;
@@ -232,6 +237,7 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
         adapter: compute.gpu().map(|g| g.info.name.clone()),
         config: label,
         batch,
+        replicas: devices.len(),
         grid: cfg.input.grid,
         steps_per_s: 1.0 / seconds_per_step,
         samples_per_s: batch as f64 / seconds_per_step,
@@ -242,9 +248,10 @@ fn train(a: TrainBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "train: {} config, B={}, grid {} on {} ({}){}: {:.2} steps/s, {:.1} samples/s ({:.3} s per step, median of {})",
+            "train: {} config, B={} ({} replicas), grid {} on {} ({}){}: {:.2} steps/s, {:.1} samples/s ({:.3} s per step, median of {})",
             report.config,
             report.batch,
+            report.replicas,
             report.grid,
             report.device,
             report.backend,
@@ -274,13 +281,20 @@ fn forward(a: ForwardBenchArgs) -> anyhow::Result<()> {
     device.seed(a.seed);
     let model = Opgp::new(&cfg, &device)?;
     let (hi, _) = synthetic_batch(&cfg, a.batch, a.seed);
-    let input = hi.to_tensors(&cfg, &device)?;
+    // On the CPU the batch is cut into parts run in parallel threads, as `opgp eval` runs it
+    // (`Compute::parallel_parts`).
+    let parts = compute.parallel_parts().min(a.batch);
+    let per = a.batch.div_ceil(parts);
+    let inputs = (0..a.batch)
+        .step_by(per)
+        .map(|s| hi.slice(s..(s + per).min(a.batch)).to_tensors(&cfg, &device))
+        .collect::<Result<Vec<_>, _>>()?;
     let pass = || -> anyhow::Result<f64> {
         let t = Instant::now();
-        let out = model.forward(&input);
+        let outs = opgp::model::forward_parts(&model, &inputs);
         // burn is lazy: wait for the pass's last kernel.
         device.sync().map_err(|e| anyhow::anyhow!("waiting for the device: {e:?}"))?;
-        drop(out);
+        drop(outs);
         Ok(t.elapsed().as_secs_f64())
     };
     let runs_s = timed_runs(a.warmup, a.repeats, pass)?;
@@ -291,6 +305,7 @@ fn forward(a: ForwardBenchArgs) -> anyhow::Result<()> {
         adapter: compute.gpu().map(|g| g.info.name.clone()),
         config: label,
         batch: a.batch,
+        parts: inputs.len(),
         grid: cfg.input.grid,
         fusion_autotune: opgp::gpu::burn_interop::FUSION_AND_AUTOTUNE,
         samples_per_s: a.batch as f64 / seconds_per_batch,
@@ -301,9 +316,10 @@ fn forward(a: ForwardBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "forward: {} config, B={}, grid {} on {} ({}){}: {:.1} samples/s ({:.3} s per batch, median of {})",
+            "forward: {} config, B={} ({} parts), grid {} on {} ({}){}: {:.1} samples/s ({:.3} s per batch, median of {})",
             report.config,
             report.batch,
+            report.parts,
             report.grid,
             report.device,
             report.backend,

@@ -17,7 +17,7 @@ use opgp::eval::selection::PlanSelection;
 use opgp::eval::{
     BUNDLED_DIM_MODEL, BUNDLED_MODEL, BUNDLED_OCCUPANCY_ONLY_MODEL, CompareModels, CompareOptions,
     ConstantVelocity, EvalConfig, EvalInput, EvalOptions, EvalReport, NetworkStage1, ShardSpec,
-    Stage1, compare,
+    Stage1, TimingsReport, compare,
 };
 use opgp::features::FeatureConfig;
 use opgp::model::PlanHeadKind;
@@ -291,7 +291,7 @@ fn network_of(
     // On the GPU the outputs stay on the device for stage 2, and transfers are counted.
     Ok(match compute.gpu() {
         Some(g) => Box::new(net.on_gpu(g.transfers.clone())),
-        None => Box::new(net),
+        None => Box::new(net.in_parts(compute.parallel_parts())),
     })
 }
 
@@ -424,13 +424,20 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         .with_closed_loop(p.closed_loop.as_ref())
         .with_transfers(p.transfers.as_ref());
     let t = &p.timings;
+    let timings = TimingsReport::new(t, args.batch, p.closed_loop.as_ref().map(|c| &c.timings));
     eprintln!(
-        "shard {}/{}: {} scenes ({} resumed items); stage 1 {:.1} samples/s ({:.2} s), stage 2 {:.1} scenes/s ({:.2} s), features {:.2} s, metrics {:.2} s",
+        "shard {}/{}: {} scenes ({} resumed items) in {:.1} s; stage 1 (B={}{}): {:.1} samples/s ({:.2} s), stage 2 {:.1} scenes/s ({:.2} s), features {:.2} s, metrics {:.2} s",
         shard.index,
         shard.count,
         report.scenes,
         outcome.resumed_items,
-        t.stage1_samples as f64 / t.stage1_s.max(1e-9),
+        t.total_s,
+        args.batch,
+        match compute.parallel_parts() {
+            1 => String::new(),
+            n => format!(", {n} parts"),
+        },
+        timings.stage1_samples_per_s.unwrap_or(0.0),
         t.stage1_s,
         t.stage2_problems as f64 / t.stage2_s.max(1e-9),
         t.stage2_s,
@@ -457,9 +464,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         eprintln!("partial result: {}", path.display());
     }
     if shard.count == 1 {
+        // report.json is a pure function of the results (a resumed run writes the same
+        // bytes); the run's timings go beside it.
         let json = args.out.join("report.json");
         opgp::atomic_file::write(&json, report.to_json().as_bytes())
             .with_context(|| format!("writing {}", json.display()))?;
+        let tj = args.out.join("timings.json");
+        opgp::atomic_file::write(&tj, serde_json::to_string(&timings)?.as_bytes())
+            .with_context(|| format!("writing {}", tj.display()))?;
         let md = args.out.join("report.md");
         opgp::atomic_file::write(&md, report.to_markdown().as_bytes())
             .with_context(|| format!("writing {}", md.display()))?;
@@ -502,7 +514,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         }
     }
     if args.json {
-        println!("{}", report.to_json());
+        println!("{}", report.to_json_with_timings(&timings)?);
     } else {
         print!("{}", report.to_markdown());
     }

@@ -48,15 +48,19 @@ pub struct TrainArgs {
     /// Override the config's seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// auto (wgpu on a hardware GPU, else ndarray), cpu (ndarray) or gpu (wgpu, any adapter).
+    /// auto (wgpu on a hardware GPU, else the CPU), cpu (burn-flex; burn-ndarray with
+    /// OPGP_CPU_BACKEND=ndarray) or gpu (wgpu, any adapter).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
     /// Train data-parallel on this many devices: the first N discrete GPUs with the gpu
-    /// backend (WGPU_ADAPTER_NAME does not pick them), N replicas sharing the cores with cpu
-    /// (no faster; for checking). Each batch is split between them and the summed gradient
-    /// steps the optimiser on the first.
-    #[arg(long, default_value_t = 1, value_name = "N")]
-    pub devices: usize,
+    /// backend (WGPU_ADAPTER_NAME does not pick them), N replicas on the cores with cpu.
+    /// Each batch is split between them (every part normalised by the whole batch, so the
+    /// summed gradient is the batch's) and the summed gradient steps the optimiser on the
+    /// first. Default: one per core on the CPU with flex (its elementwise kernels use one
+    /// core each), else 1. Give it to reproduce a loss curve on a machine with another
+    /// core count: the split changes float rounding.
+    #[arg(long, value_name = "N")]
+    pub devices: Option<usize>,
 }
 
 /// `--validate-only`: the run's validation metrics on `val_cache`, one JSON line.
@@ -94,7 +98,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let features = folder_config(&cache)?.unwrap_or_else(FeatureConfig::opgp);
     let compute = Compute::resolve(args.device)?;
-    let devices = compute.burn_devices(args.devices)?;
+    let devices = compute.burn_devices(args.devices.unwrap_or_else(|| compute.parallel_parts()))?;
     eprintln!(
         "training on {}{}",
         compute.describe(),

@@ -47,7 +47,7 @@ pub use compare::{CompareModels, CompareOptions, CompareReport, compare};
 pub use config::EvalConfig;
 pub use network::{BUNDLED_DIM_MODEL, BUNDLED_MODEL, BUNDLED_OCCUPANCY_ONLY_MODEL, NetworkStage1};
 pub use partial::{Partial, merge_partials};
-pub use report::{EvalReport, PlanningRow};
+pub use report::{EvalReport, PlanningRow, TimingsReport};
 pub use run::{EvalInput, EvalOptions, EvalOutcome, evaluate};
 pub use selection::PlanSelection;
 pub use shard::ShardSpec;

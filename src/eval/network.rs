@@ -43,6 +43,9 @@ pub struct NetworkStage1 {
     run: PathBuf,
     /// Set on the GPU: where transfers are counted, and the outputs stay on the device.
     transfers: Option<Arc<TransferCounter>>,
+    /// On the CPU: how many parts a batch is cut into, each run from samples to host outputs
+    /// in a thread of its own ([`Self::in_parts`]).
+    parts: usize,
 }
 
 impl NetworkStage1 {
@@ -50,7 +53,7 @@ impl NetworkStage1 {
     /// `checkpoint/model.bpk`) onto `device`.
     pub fn load(run: &Path, device: Device) -> Result<Self, TrainError> {
         let (model, config) = load_run(run, &device)?;
-        Ok(Self { model, config, device, run: run.to_path_buf(), transfers: None })
+        Ok(Self { model, config, device, run: run.to_path_buf(), transfers: None, parts: 1 })
     }
 
     /// Marks the device as the GPU context's burn-wgpu device (`Compute::burn_device`): the
@@ -58,6 +61,16 @@ impl NetworkStage1 {
     /// counted on `transfers` (the context's counter).
     pub fn on_gpu(self, transfers: Arc<TransferCounter>) -> Self {
         Self { transfers: Some(transfers), ..self }
+    }
+
+    /// On the CPU: cut every batch into `parts` (at most one per sample), each run from the
+    /// samples to the host outputs (batch building, forward pass, sigmoid, readback) in a
+    /// thread of its own ([`crate::compute::Compute::parallel_parts`]). Each sample's
+    /// outputs do not depend on the others of its batch, so only float rounding in the
+    /// matrix products can differ from one pass (`tests/cpu/cpu_backends.rs` bounds it).
+    /// Ignored on the GPU.
+    pub fn in_parts(self, parts: usize) -> Self {
+        Self { parts: parts.max(1), ..self }
     }
 
     /// The network's config.
@@ -110,26 +123,88 @@ fn input_bytes(hi: &HostInput) -> u64 {
     4 * n as u64
 }
 
+impl NetworkStage1 {
+    /// `run` on contiguous parts of `samples` in parallel threads (one part where
+    /// [`Self::in_parts`] asked for none, on the GPU, or for a single sample), in order.
+    fn on_parts<T: Send>(
+        &self,
+        samples: &[Sample],
+        run: impl Fn(&[Sample]) -> Result<T, EvalError> + Sync,
+    ) -> Result<Vec<T>, EvalError> {
+        let parts = if self.transfers.is_some() { 1 } else { self.parts.min(samples.len()) };
+        if parts <= 1 {
+            return Ok(vec![run(samples)?]);
+        }
+        let per = samples.len().div_ceil(parts);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = samples.chunks(per).map(|c| scope.spawn(|| run(c))).collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(EvalError::stage1(self.name(), "a stage-1 worker thread panicked"))
+                    })
+                })
+                .collect()
+        })
+    }
+
+    /// Stage 1 of `samples` in one pass, every output read back (the CPU path).
+    fn predict_host(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
+        let name = self.name();
+        let (_, out) = self.forward(samples)?;
+        let Some(plan) = out.plan else {
+            return Err(no_planning_head(&name));
+        };
+        let g = self.config.input.output_grid;
+        let flow = match out.flow {
+            Some(f) => host(&name, f, None)?,
+            None => Vec::new(),
+        };
+        Ok(Stage1Output::from_flat(
+            self.config.plan.modes,
+            g,
+            g,
+            host(&name, sigmoid(out.occupancy), None)?,
+            &host(&name, plan.plans, None)?,
+            host(&name, plan.scores, None)?,
+        )?
+        .with_flow(flow))
+    }
+}
+
+/// The error of a network without a planning head asked for plans.
+fn no_planning_head(name: &str) -> EvalError {
+    EvalError::stage1(
+        name,
+        "this network has no planning head (plan.head = \"none\", occupancy only): \
+         it can only be scored for occupancy (`opgp eval --compare` uses it so)",
+    )
+}
+
 impl Stage1 for NetworkStage1 {
     fn name(&self) -> String {
         self.run.display().to_string()
     }
 
     fn predict_occupancy(&self, samples: &[Sample]) -> Result<Vec<f32>, EvalError> {
-        let (_, out) = self.forward(samples)?;
-        host(&self.name(), sigmoid(out.occupancy), self.transfers.as_deref())
+        let parts = self.on_parts(samples, |part| {
+            let (_, out) = self.forward(part)?;
+            host(&self.name(), sigmoid(out.occupancy), self.transfers.as_deref())
+        })?;
+        Ok(parts.concat())
     }
 
     fn predict(&self, samples: &[Sample]) -> Result<Stage1Output, EvalError> {
+        if self.transfers.is_none() {
+            let parts = self.on_parts(samples, |part| self.predict_host(part))?;
+            return Stage1Output::concat(parts);
+        }
         let name = self.name();
         let counter = self.transfers.as_deref();
         let (input, out) = self.forward(samples)?;
         let Some(plan) = out.plan else {
-            return Err(EvalError::stage1(
-                &name,
-                "this network has no planning head (plan.head = \"none\", occupancy only): \
-                 it can only be scored for occupancy (`opgp eval --compare` uses it so)",
-            ));
+            return Err(no_planning_head(&name));
         };
         let g = self.config.input.output_grid;
         let occupancy = sigmoid(out.occupancy);

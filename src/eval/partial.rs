@@ -17,6 +17,9 @@ pub const PARTIAL_FORMAT: u32 = 4;
 /// Wall-clock seconds by stage (summed over batches; merged parts add up).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Timings {
+    /// The whole run (summed over resumed runs; files from before this field read as 0).
+    #[serde(default)]
+    pub total_s: f64,
     /// Reading and featurising (or decoding cached samples).
     pub features_s: f64,
     /// Stage 1.
@@ -34,6 +37,7 @@ pub struct Timings {
 impl Timings {
     /// Adds another part's timings.
     pub fn merge(&mut self, o: &Self) {
+        self.total_s += o.total_s;
         self.features_s += o.features_s;
         self.stage1_s += o.stage1_s;
         self.stage2_s += o.stage2_s;

@@ -364,6 +364,57 @@ pub struct EvalReport {
     pub gpu: Option<GpuReport>,
 }
 
+/// Where an evaluation's wall-clock time went (`timings` in `opgp eval --json`, and
+/// `OUT/timings.json`). Not part of [`EvalReport`], which is a pure function of the results (merged
+/// shards give the same bytes as one run); the eval command adds it beside them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TimingsReport {
+    /// The whole run: reading, features, both stages, metrics, partial-result writes (and the
+    /// closed loop with `--closed-loop`), summed over resumed runs.
+    pub total_s: f64,
+    /// Reading and featurising (or decoding cached samples).
+    pub features_s: f64,
+    /// Stage 1, from samples to host outputs (batch building, the network, readback).
+    pub stage1_s: f64,
+    /// Samples through stage 1 per second of `stage1_s`, as `opgp bench forward` reports
+    /// its `samples_per_s` (null when none went through).
+    pub stage1_samples_per_s: Option<f64>,
+    /// Stage 2 (building the refine batch and refining).
+    pub stage2_s: f64,
+    /// Metrics.
+    pub metrics_s: f64,
+    /// Scenes per batch (`--batch`).
+    pub batch: usize,
+    /// Closed loop (`--closed-loop` only): simulated scene-steps per second of its own time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_steps_per_s: Option<f64>,
+    /// Closed loop (`--closed-loop` only): its own seconds, within `total_s`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closed_loop_s: Option<f64>,
+}
+
+impl TimingsReport {
+    /// From a run's timings, its batch size and, for `--closed-loop`, the closed loop's.
+    pub fn new(
+        t: &super::partial::Timings,
+        batch: usize,
+        closed_loop: Option<&super::closed_loop::ClosedLoopTimings>,
+    ) -> Self {
+        let rate = |n: u64, s: f64| (n > 0 && s > 0.0).then(|| n as f64 / s);
+        Self {
+            total_s: t.total_s,
+            features_s: t.features_s,
+            stage1_s: t.stage1_s,
+            stage1_samples_per_s: rate(t.stage1_samples, t.stage1_s),
+            stage2_s: t.stage2_s,
+            metrics_s: t.metrics_s,
+            batch,
+            scene_steps_per_s: closed_loop.and_then(|c| rate(c.scene_steps, c.total_s)),
+            closed_loop_s: closed_loop.map(|c| c.total_s),
+        }
+    }
+}
+
 /// Host ↔ device bytes of a GPU run per evaluated scene, counted where buffers are written
 /// and read (`gpu::TransferCounter`; see [`super::partial::Transfers`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -462,6 +513,18 @@ impl EvalReport {
     /// One-line JSON.
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"))
+    }
+
+    /// One-line JSON with the run's `timings` beside the results.
+    pub fn to_json_with_timings(
+        &self,
+        timings: &TimingsReport,
+    ) -> Result<String, serde_json::Error> {
+        let mut v = serde_json::to_value(self)?;
+        if let serde_json::Value::Object(m) = &mut v {
+            m.insert("timings".into(), serde_json::to_value(timings)?);
+        }
+        serde_json::to_string(&v)
     }
 
     /// Table I and Table II in Markdown, with the paper's rows.

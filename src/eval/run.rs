@@ -199,7 +199,14 @@ pub fn evaluate_with_progress(
     };
     let resumed_items = state.items_done;
     if !state.complete {
-        let mut run = Run { stage1, refiner, options, state: &mut state, path: path.as_deref() };
+        let mut run = Run {
+            stage1,
+            refiner,
+            options,
+            state: &mut state,
+            path: path.as_deref(),
+            mark: Instant::now(),
+        };
         match input {
             EvalInput::TfRecord { files, features } => run.tfrecords(files, features, progress)?,
             EvalInput::Cache { path: cache, features } => run.cache(cache, features, progress)?,
@@ -219,6 +226,8 @@ struct Run<'a> {
     options: &'a EvalOptions,
     state: &'a mut Partial,
     path: Option<&'a Path>,
+    /// When the time up to the last saved batch was added to `timings.total_s`.
+    mark: Instant,
 }
 
 impl Run<'_> {
@@ -355,6 +364,9 @@ impl Run<'_> {
             tm.stage2_problems += scored.scenes.len() as u64;
         }
         self.state.items_done += items;
+        let now = Instant::now();
+        self.state.timings.total_s += (now - self.mark).as_secs_f64();
+        self.mark = now;
         if let Some(p) = self.path {
             self.state.write(p)?;
         }

@@ -72,6 +72,35 @@ impl Stage1Output {
         Ok(Self { modes, height, width, occupancy, plans, scores, flow: Vec::new(), device: None })
     }
 
+    /// The outputs of consecutive parts of one batch as one output, in order (host outputs
+    /// only: parts with device tensors are an error). Errors on parts with different grids
+    /// or mode counts, or on none.
+    pub fn concat(parts: Vec<Self>) -> Result<Self, EvalError> {
+        let mut parts = parts.into_iter();
+        let Some(mut all) = parts.next() else {
+            return Err(EvalError::Shape("no stage-1 outputs to join".into()));
+        };
+        for p in parts {
+            if (p.modes, p.height, p.width) != (all.modes, all.height, all.width) {
+                return Err(EvalError::Shape(format!(
+                    "joining stage-1 outputs of k = {} on {}x{} and k = {} on {}x{}",
+                    all.modes, all.height, all.width, p.modes, p.height, p.width
+                )));
+            }
+            if p.device.is_some() || all.device.is_some() {
+                return Err(EvalError::Shape("device outputs cannot be joined".into()));
+            }
+            if p.flow.is_empty() != all.flow.is_empty() {
+                return Err(EvalError::Shape("joining outputs with and without flow".into()));
+            }
+            all.occupancy.extend_from_slice(&p.occupancy);
+            all.plans.extend_from_slice(&p.plans);
+            all.scores.extend_from_slice(&p.scores);
+            all.flow.extend_from_slice(&p.flow);
+        }
+        Ok(all)
+    }
+
     /// The same output with its device tensors (see [`Self::device`]).
     pub fn with_device(self, device: super::stage2_device::DeviceStage1) -> Self {
         Self { device: Some(device), ..self }

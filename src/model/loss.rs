@@ -146,24 +146,24 @@ impl LossTerms {
     }
 }
 
-/// Mean over all elements, reducing one axis at a time (whole-tensor reductions over
-/// > 65,536 elements are wrong on lavapipe, DESIGN.md "GPU").
-fn mean_5d(x: Tensor<5>) -> Tensor<1> {
-    let [a, b, c, d, e] = x.dims();
-    let n = (a * b * c * d * e) as f32;
-    x.reshape([a * b * c, d * e]).sum_dim(1).sum_dim(0).reshape([1]).div_scalar(n)
-}
-
+/// Sum over all elements, reducing one axis at a time (whole-tensor reductions over
+/// > 65,536 elements are wrong on lavapipe, docs/DEVELOPMENT.md "GPU facts").
 fn sum_5d(x: Tensor<5>) -> Tensor<1> {
     let [a, b, c, d, e] = x.dims();
     x.reshape([a * b * c, d * e]).sum_dim(1).sum_dim(0).reshape([1])
 }
 
-/// Occupancy focal loss, weighted: per class reduced as `cfg.occupancy_normalisation` says,
-/// then `occupancy_weight · (mean of the observed classes + the occluded class)`.
-fn occupancy_loss(logits: Tensor<5>, targets: &ModelTargets, cfg: &LossConfig) -> Tensor<1> {
+/// Occupancy focal loss, weighted: per class reduced as `cfg.occupancy_normalisation` says
+/// (each class's sum over `den`, [`LossDenominators::occupancy`]), then
+/// `occupancy_weight · (mean of the observed classes + the occluded class)`.
+fn occupancy_loss(
+    logits: Tensor<5>,
+    targets: &ModelTargets,
+    cfg: &LossConfig,
+    den: &Tensor<1>,
+) -> Tensor<1> {
     let k = logits.dims()[1];
-    let not_ego: Tensor<5> = (targets.ego_mask.clone().neg().add_scalar(1.0)).unsqueeze_dim(1);
+    let not_ego = not_ego(targets);
     let target = targets.occupancy.clone() * not_ego.clone();
     let per_class: Vec<Tensor<1>> = (0..k)
         .map(|c| {
@@ -174,26 +174,109 @@ fn occupancy_loss(logits: Tensor<5>, targets: &ModelTargets, cfg: &LossConfig) -
                 cfg.focal_gamma,
             );
             let l = if cfg.exclude_ego_cells { l * not_ego.clone() } else { l };
-            match (cfg.occupancy_normalisation, cfg.exclude_ego_cells) {
-                (OccupancyNormalisation::Positives, _) => {
-                    sum_5d(l) / sum_5d(target.clone().narrow(1, c, 1)).clamp_min(1.0)
-                }
-                (OccupancyNormalisation::Mean, true) => {
-                    sum_5d(l) / sum_5d(not_ego.clone()).clamp_min(1.0)
-                }
-                (OccupancyNormalisation::Mean, false) => mean_5d(l),
-            }
+            sum_5d(l) / den.clone().narrow(0, c, 1)
         })
         .collect();
     let observed = Tensor::cat(per_class[..k - 1].to_vec(), 0).mean_dim(0);
     (observed + per_class[k - 1].clone()).mul_scalar(cfg.occupancy_weight)
 }
 
-/// Flow smooth-L1 over cells where the target flow is non-zero, per flow cell.
-fn flow_loss(flow: Tensor<5>, target: Tensor<5>) -> Tensor<1> {
-    let exists = target.clone().abs().sum_dim(1).greater_elem(0.0).float(); // [B, 1, T, H, W]
-    let l = smooth_l1(flow * exists.clone() - target);
-    sum_5d(l) / sum_5d(exists).clamp_min(1.0)
+/// `1 − ego mask`, `[B, 1, T, H, W]`: the cells the occupancy loss may count.
+fn not_ego(targets: &ModelTargets) -> Tensor<5> {
+    (targets.ego_mask.clone().neg().add_scalar(1.0)).unsqueeze_dim(1)
+}
+
+/// Cells with a flow target, `[B, 1, T, H, W]` (1 where the target is non-zero).
+fn flow_exists(target: Tensor<5>) -> Tensor<5> {
+    target.abs().sum_dim(1).greater_elem(0.0).float()
+}
+
+/// The denominators of every batch-normalised loss term, from a batch's targets: each term
+/// is a sum over the batch divided by one of these. A batch split into parts (data-parallel
+/// training, [`crate::train::batch_gradients`]) gives each part the whole batch's
+/// denominators ([`opgp_loss_with`]), so the parts' losses and gradients add up to the whole
+/// batch's, whatever the split.
+#[derive(Debug, Clone)]
+pub struct LossDenominators {
+    /// Per occupancy class `[K]`: its positive cells (`positives`), the cells outside the ego
+    /// (`mean` with `exclude_ego_cells`) or all cells (`mean`), at least 1.
+    pub occupancy: Tensor<1>,
+    /// `[1]`: cells with a flow target, at least 1 (1 without a flow target).
+    pub flow: Tensor<1>,
+    /// `[1]`: valid future (step, coordinate) pairs, at least 1.
+    pub plan: Tensor<1>,
+    /// `[1]`: valid (keypoint step, coordinate) pairs, at least 1 (1 without keypoints).
+    pub keypoints: Tensor<1>,
+    /// `[1]`: samples (the score cross-entropy is a mean over them).
+    pub samples: Tensor<1>,
+}
+
+impl LossDenominators {
+    /// The denominators of `targets` as one batch.
+    pub fn of(targets: &ModelTargets, cfg: &LossConfig) -> Self {
+        let device = targets.occupancy.device();
+        let [b, k, t, h, w] = targets.occupancy.dims();
+        let not_ego = not_ego(targets);
+        let occupancy = match (cfg.occupancy_normalisation, cfg.exclude_ego_cells) {
+            (OccupancyNormalisation::Positives, _) => {
+                let target = targets.occupancy.clone() * not_ego;
+                let per: Vec<Tensor<1>> =
+                    (0..k).map(|c| sum_5d(target.clone().narrow(1, c, 1))).collect();
+                Tensor::cat(per, 0)
+            }
+            (OccupancyNormalisation::Mean, true) => sum_5d(not_ego).repeat_dim(0, k),
+            (OccupancyNormalisation::Mean, false) => {
+                Tensor::full([k], (b * t * h * w) as f32, &device)
+            }
+        }
+        .clamp_min(1.0);
+        let flow = match &targets.flow {
+            Some(f) => sum_5d(flow_exists(f.clone())).clamp_min(1.0),
+            None => Tensor::ones([1], &device),
+        };
+        let valid = targets.ego_future_valid.clone();
+        let plan = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
+        let keypoints = if cfg.keypoint_steps.is_empty() {
+            Tensor::ones([1], &device)
+        } else {
+            valid
+                .select(1, keypoint_index(cfg, &device))
+                .sum_dim(1)
+                .sum_dim(0)
+                .reshape([1])
+                .mul_scalar(3.0)
+                .clamp_min(1.0)
+        };
+        Self { occupancy, flow, plan, keypoints, samples: Tensor::full([1], b as f32, &device) }
+    }
+
+    /// The same denominators on `device` (a replica's).
+    pub fn to_device(&self, device: &burn::tensor::Device) -> Self {
+        Self {
+            occupancy: self.occupancy.clone().to_device(device),
+            flow: self.flow.clone().to_device(device),
+            plan: self.plan.clone().to_device(device),
+            keypoints: self.keypoints.clone().to_device(device),
+            samples: self.samples.clone().to_device(device),
+        }
+    }
+}
+
+/// The keypoint steps of `cfg` as an index tensor.
+fn keypoint_index(cfg: &LossConfig, device: &burn::tensor::Device) -> Tensor<1, Int> {
+    let idx: Vec<i64> = cfg.keypoint_steps.iter().map(|&i| i as i64).collect();
+    Tensor::<1, Int>::from_data(
+        burn::tensor::TensorData::new(idx, [cfg.keypoint_steps.len()]),
+        device,
+    )
+}
+
+/// Flow smooth-L1 over cells where the target flow is non-zero, per flow cell (`den`:
+/// [`LossDenominators::flow`]).
+fn flow_loss(flow: Tensor<5>, target: Tensor<5>, den: Tensor<1>) -> Tensor<1> {
+    let exists = flow_exists(target.clone());
+    let l = smooth_l1(flow * exists - target);
+    sum_5d(l) / den
 }
 
 /// Imitation loss: (plan term, score term), both weighted.
@@ -202,6 +285,7 @@ fn plan_loss(
     scores: Tensor<2>,
     targets: &ModelTargets,
     cfg: &LossConfig,
+    den: &LossDenominators,
 ) -> (Tensor<1>, Tensor<1>) {
     let [b, k, s, _] = plans.dims();
     let device = plans.device();
@@ -218,24 +302,13 @@ fn plan_loss(
     let gt = targets.ego_future.clone().narrow(2, 0, 3);
     let diff = best - gt;
     let diff = wrap_heading(diff);
-    let err = smooth_l1(diff) * valid.clone().unsqueeze_dim::<3>(2); // [B, S, 3]
-    let n_valid = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
-    let mut plan_term = err.clone().sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n_valid;
+    let err = smooth_l1(diff) * valid.unsqueeze_dim::<3>(2); // [B, S, 3]
+    let mut plan_term =
+        err.clone().sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / den.plan.clone();
     if !cfg.keypoint_steps.is_empty() {
-        let idx: Vec<i64> = cfg.keypoint_steps.iter().map(|&i| i as i64).collect();
-        let idx = Tensor::<1, Int>::from_data(
-            burn::tensor::TensorData::new(idx, [cfg.keypoint_steps.len()]),
-            &device,
-        );
-        let kv = valid
-            .select(1, idx.clone())
-            .sum_dim(1)
-            .sum_dim(0)
-            .reshape([1])
-            .mul_scalar(3.0)
-            .clamp_min(1.0);
-        let kp = err.select(1, idx).sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / kv;
-        plan_term = plan_term + kp.mul_scalar(cfg.keypoint_weight);
+        let idx = keypoint_index(cfg, &device);
+        let kp = err.select(1, idx).sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]);
+        plan_term = plan_term + (kp / den.keypoints.clone()).mul_scalar(cfg.keypoint_weight);
     }
     // Cross-entropy with label smoothing ε: target (1 − ε)·q + ε/K, q one-hot on the right
     // mode or (soft_min_fde) a softmax of −FDE / T.
@@ -254,7 +327,8 @@ fn plan_loss(
         }
     };
     let q = q.mul_scalar(1.0 - eps).add_scalar(eps / k as f32);
-    let ce = (q * log_softmax(scores, 1)).sum_dim(1).mean_dim(0).reshape([1]).neg();
+    let ce = (q * log_softmax(scores, 1)).sum_dim(1).sum_dim(0).reshape([1]).neg();
+    let ce = ce / den.samples.clone();
     (plan_term.mul_scalar(cfg.plan_weight), ce.mul_scalar(cfg.score_weight))
 }
 
@@ -278,25 +352,49 @@ pub fn gaussian_nll(
     gt: Tensor<3>,
     valid: Tensor<2>,
 ) -> Tensor<1> {
+    let n = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
+    gaussian_nll_sum(mean, log_scale, gt, valid) / n
+}
+
+/// [`gaussian_nll`]'s sum over the valid (step, coordinate) pairs, before the mean.
+fn gaussian_nll_sum(
+    mean: Tensor<3>,
+    log_scale: Tensor<3>,
+    gt: Tensor<3>,
+    valid: Tensor<2>,
+) -> Tensor<1> {
     let diff = mean - gt.narrow(2, 0, 3);
     let diff = wrap_heading(diff);
     let log_scale = log_scale.clamp(LOG_SCALE_RANGE.0, LOG_SCALE_RANGE.1);
     let z = diff / log_scale.clone().exp();
     let half_log_tau = 0.5 * std::f32::consts::TAU.ln();
     let nll = (z.square().mul_scalar(0.5) + log_scale).add_scalar(half_log_tau);
-    let nll = nll * valid.clone().unsqueeze_dim::<3>(2);
-    let n = valid.sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
-    nll.sum_dim(2).sum_dim(1).sum_dim(0).reshape([1]) / n
+    let nll = nll * valid.unsqueeze_dim::<3>(2);
+    nll.sum_dim(2).sum_dim(1).sum_dim(0).reshape([1])
 }
 
 /// All losses of a forward pass against its targets. Without a planning head the plan and
 /// score terms are zero; the DIM head's plan term is `plan_weight ·` [`gaussian_nll`] and its
 /// score term zero.
 pub fn opgp_loss(out: &OpgpOutput, targets: &ModelTargets, cfg: &LossConfig) -> LossTerms {
+    opgp_loss_with(out, targets, cfg, &LossDenominators::of(targets, cfg))
+}
+
+/// [`opgp_loss`] with the batch-normalised terms divided by `den` instead of this batch's own
+/// denominators: with the whole batch's, the losses of a batch's parts add up to the whole
+/// batch's loss ([`LossDenominators`]).
+pub fn opgp_loss_with(
+    out: &OpgpOutput,
+    targets: &ModelTargets,
+    cfg: &LossConfig,
+    den: &LossDenominators,
+) -> LossTerms {
     let device = out.occupancy.device();
-    let occupancy = occupancy_loss(out.occupancy.clone(), targets, cfg);
+    let occupancy = occupancy_loss(out.occupancy.clone(), targets, cfg, &den.occupancy);
     let flow = match (&out.flow, &targets.flow) {
-        (Some(f), Some(t)) => flow_loss(f.clone(), t.clone()).mul_scalar(cfg.flow_weight),
+        (Some(f), Some(t)) => {
+            flow_loss(f.clone(), t.clone(), den.flow.clone()).mul_scalar(cfg.flow_weight)
+        }
         _ => Tensor::zeros([1], &device),
     };
     let (plan, score) = match &out.plan {
@@ -304,15 +402,15 @@ pub fn opgp_loss(out: &OpgpOutput, targets: &ModelTargets, cfg: &LossConfig) -> 
         Some(p) => match &p.log_scale {
             Some(log_scale) => {
                 let [b, _, s, _] = p.plans.dims();
-                let nll = gaussian_nll(
+                let nll = gaussian_nll_sum(
                     p.plans.clone().narrow(1, 0, 1).reshape([b, s, 3]),
                     log_scale.clone().narrow(1, 0, 1).reshape([b, s, 3]),
                     targets.ego_future.clone(),
                     targets.ego_future_valid.clone(),
-                );
+                ) / den.plan.clone();
                 (nll.mul_scalar(cfg.plan_weight), Tensor::zeros([1], &device))
             }
-            None => plan_loss(p.plans.clone(), p.scores.clone(), targets, cfg),
+            None => plan_loss(p.plans.clone(), p.scores.clone(), targets, cfg, den),
         },
     };
     let total = occupancy.clone() + flow.clone() + plan.clone() + score.clone();

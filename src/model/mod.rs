@@ -38,8 +38,8 @@ pub use config::{
 };
 pub use input::{HostBatch, HostInput, HostTargets, ModelInput, ModelTargets, synthetic_batch};
 pub use loss::{
-    LossTerms, focal_loss, gaussian_nll, min_fde_mode, opgp_loss, smooth_l1, winner_take_all,
-    wrap_angle,
+    LossDenominators, LossTerms, focal_loss, gaussian_nll, min_fde_mode, opgp_loss, opgp_loss_with,
+    smooth_l1, winner_take_all, wrap_angle,
 };
 pub use plan_head::{PlanOutput, PlanStart, integrate_route, integrate_unicycle};
 
@@ -258,4 +258,21 @@ impl Opgp {
             msg: e.to_string(),
         })
     }
+}
+
+/// The forward pass of `model` over consecutive parts of one batch, each in a thread of its
+/// own (one part runs in this thread). burn-flex runs its elementwise kernels on one core,
+/// so on the CPU a batch in parts keeps every core busy; each sample's outputs do not depend
+/// on the rest of its batch.
+pub fn forward_parts(model: &Opgp, parts: &[ModelInput]) -> Vec<OpgpOutput> {
+    if let [one] = parts {
+        return vec![model.forward(one)];
+    }
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = parts.iter().map(|p| scope.spawn(|| model.forward(p))).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
 }

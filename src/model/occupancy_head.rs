@@ -159,16 +159,25 @@ impl OccupancyDecoder {
         let f = self.final_up;
         let k = fk / (f * f);
         // Depth to space, channels first: [B·T, h, w, fy, fx, K] → [B·T, K, h, fy, w, fx]
-        // → [B, T, K, h·f, w·f] → [B, K, T, H, W] (ndarray tensors have at most 6 axes).
+        // → [B, T, K, h·f, w·f] (ndarray tensors have at most 6 axes), contiguous, so that the
+        // pixel skip adds to it without strided reads; [B, K, T, H, W] is a view of it.
         let y: Tensor<6> = y.reshape([b * t, h, w, f, f, k]);
-        let mut y: Tensor<5> =
-            y.permute([0, 5, 1, 3, 2, 4]).reshape([b, t, k, h * f, w * f]).swap_dims(1, 2);
+        let mut y: Tensor<5> = y.permute([0, 5, 1, 3, 2, 4]).reshape([b, t, k, h * f, w * f]);
         if let Some(skip) = &self.pixel_skip {
-            // [B, H, W, T·K] (channel t·K + c) → [B, K, T, H, W].
-            let [_, hp, wp, _] = pixels.dims();
-            let s: Tensor<5> = skip.forward(pixels).reshape([b, hp, wp, t, k]);
-            y = y + s.permute([0, 4, 3, 1, 2]);
+            // The skip channels first straight from the matrix product, [T·K, E] × [E, H·W]
+            // per sample (channel t·K + c), instead of [H·W, T·K] and a 5-D permute: the
+            // measured cost of the permute and the strided add was ~18 % of a CPU forward
+            // pass (`cargo bench --bench model`, `layers/pixel_skip`).
+            let [_, hp, wp, e] = pixels.dims();
+            let weight = skip.weight.val().transpose().unsqueeze_dim::<3>(0); // [1, T·K, E]
+            let px = pixels.reshape([b, hp * wp, e]).swap_dims(1, 2); // [B, E, H·W]
+            let mut s = weight.matmul(px); // [B, T·K, H·W]
+            if let Some(bias) = &skip.bias {
+                s = s + bias.val().reshape([1, t * k, 1]);
+            }
+            y = y + s.reshape([b, t, k, hp, wp]);
         }
+        let y = y.swap_dims(1, 2);
         OccupancyOutput {
             logits: y.clone().narrow(1, 0, self.classes),
             flow: self.flow.then(|| y.narrow(1, self.classes, 2)),

@@ -125,6 +125,65 @@ fn bench_forward_reports_one_json_object() {
     assert!(!ok && stderr.contains("--batch must be at least 1"), "{stderr}");
 }
 
+/// `opgp bench train`: one JSON object whose rates are the median step's, the default CPU
+/// backend (flex, one replica per core, at most one per sample) and ndarray when
+/// `OPGP_CPU_BACKEND` asks for it; an unknown backend is refused in one line.
+#[test]
+fn bench_train_reports_steps_and_samples_per_second() {
+    let cfg = format!("{}/assets/configs/tiny.toml", env!("CARGO_MANIFEST_DIR"));
+    let args = [
+        "bench",
+        "train",
+        "--config",
+        &cfg,
+        "--device",
+        "cpu",
+        "--batch",
+        "2",
+        "--warmup",
+        "0",
+        "--repeats",
+        "3",
+        "--json",
+    ];
+    let run = |backend: Option<&str>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_opgp"));
+        c.args(args);
+        match backend {
+            Some(b) => c.env(opgp::compute::CPU_BACKEND_ENV, b),
+            None => c.env_remove(opgp::compute::CPU_BACKEND_ENV),
+        };
+        let out = c.output().expect("run opgp");
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), stderr)
+    };
+    for (backend, name) in [(None, "flex"), (Some("ndarray"), "ndarray")] {
+        let (ok, stdout, stderr) = run(backend);
+        assert!(ok, "{stderr}");
+        let v = last_json(&stdout);
+        assert_eq!(v["backend"], name);
+        assert_eq!(v["batch"], 2);
+        let replicas = v["replicas"].as_u64().expect("replicas");
+        let cores = std::thread::available_parallelism().map(|n| n.get() as u64).unwrap_or(1);
+        let want = if name == "flex" { cores.min(2) } else { 1 };
+        assert_eq!(replicas, want, "{name}");
+        let mut runs: Vec<f64> =
+            v["runs_s"].as_array().expect("runs").iter().filter_map(|x| x.as_f64()).collect();
+        assert_eq!(runs.len(), 3);
+        runs.sort_by(f64::total_cmp);
+        let close = |key: &str, want: f64| {
+            let got = v[key].as_f64().expect("a number");
+            assert!((got - want).abs() <= 1e-12 * want.abs(), "{key}: {got} vs {want}");
+        };
+        close("seconds_per_step", runs[1]);
+        close("steps_per_s", 1.0 / runs[1]);
+        close("samples_per_s", 2.0 / runs[1]);
+    }
+    let (ok, _, stderr) = run(Some("cuda"));
+    assert!(!ok && stderr.contains("expected flex or ndarray"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+}
+
 /// The device script parses and refuses unknown arguments (it runs for real only on a GPU
 /// machine; `--dry-run` exercises it on the software adapter, see docs/DEVELOPMENT.md).
 #[test]

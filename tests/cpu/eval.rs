@@ -586,7 +586,7 @@ fn refinement_collides_less_than_vanilla_il_on_the_bundled_data() {
     let model = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL);
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let net = NetworkStage1::load(&model, burn::tensor::Device::ndarray())
         .expect("the bundled model loads");

@@ -3,7 +3,7 @@
 //! training, evaluation and the CLI. Real-data tests skip where `../shared/womd` is absent.
 #![allow(
     deprecated,
-    reason = "burn 0.22 deprecates Device::ndarray for flex, which we do not build"
+    reason = "burn 0.22 deprecates Device::ndarray for flex; the backend tests compare the two"
 )]
 
 #[path = "../common/mod.rs"]
@@ -13,6 +13,7 @@ mod cache;
 mod cli;
 mod closed_loop;
 mod compare;
+mod cpu_backends;
 mod eval;
 mod features;
 mod hostile;

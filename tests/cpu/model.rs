@@ -132,9 +132,10 @@ fn padded_agents_and_map_points_do_not_change_outputs() {
     );
 }
 
-/// Trains on 8 fixed synthetic samples (full batch) and returns the loss per step.
+/// Trains on 8 fixed synthetic samples (full batch) on the default CPU backend (flex) and
+/// returns the loss per step.
 fn train_losses(cfg: &OpgpConfig, seed: u64, steps: usize, lr: f64) -> Vec<f32> {
-    let device = Device::ndarray().autodiff();
+    let device = opgp::compute::CpuBackend::default().device().autodiff();
     device.seed(seed);
     let mut model = Opgp::new(cfg, &device).expect("valid");
     let (hi, ht) = synthetic_batch(cfg, 8, 11);

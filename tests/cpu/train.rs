@@ -146,16 +146,17 @@ fn same_seed_same_curve_and_resume_continues_where_it_stopped() {
     let opts = |out: &str, epochs: usize, resume: bool| {
         tiny_options(&cache, &dir.path().join(out), epochs, 3, resume)
     };
-    #[allow(
-        deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
-    )]
-    let device = burn::tensor::Device::ndarray();
+    // The default CPU backend (flex), with the replicas `opgp train` uses on two cores.
+    let device = opgp::compute::Compute::cpu().burn_device().expect("cpu device");
     let a = train(&opts("a", 2, false), &device).expect("train a");
     let b = train(&opts("b", 2, false), &device).expect("train b");
     let losses =
         |h: &[opgp::train::EpochMetrics]| h.iter().map(|m| m.train_loss).collect::<Vec<_>>();
     assert_eq!(losses(&a), losses(&b), "same seed, same loss curve");
+    let pair = [device.clone(), device.clone()];
+    let p = train_on(&opts("p", 2, false), &pair).expect("train p, two replicas");
+    let q = train_on(&opts("q", 2, false), &pair).expect("train q, two replicas");
+    assert_eq!(losses(&p), losses(&q), "same seed, same loss curve on two replicas");
     assert!(a[1].train_loss < a[0].train_loss, "the loss falls: {:?}", losses(&a));
     // One epoch, stop, resume to two: the same curve as the uninterrupted run.
     train(&opts("c", 1, false), &device).expect("train c, epoch 1");
@@ -185,47 +186,41 @@ fn flat_grads(model: &Opgp, grads: &GradientsParams) -> Vec<f32> {
     v.1
 }
 
-/// Data parallelism: two replicas on a batch of three different samples (split 2 + 1) give
-/// the single-device gradient and losses (each part's loss scaled by its share; an unscaled
-/// sum, a wrong split or a replica fed the whole batch would not), with the flow term off,
-/// the one loss whose normaliser is per part.
+/// Data parallelism: two and three replicas on a batch of three different samples (split
+/// 2 + 1 and 1 + 1 + 1) give the single-device gradient and losses, every term included (each
+/// part normalised by the whole batch's denominators; a wrong split, a replica fed the whole
+/// batch or a part normalised by its own positives would not), on the default CPU backend.
 #[test]
 fn data_parallel_gradients_equal_the_single_device_gradients() {
     let _rng = rng_lock();
-    let mut cfg = tiny();
-    cfg.loss.flow_weight = 0.0;
+    let cfg = tiny();
     let all = samples(3);
     assert_eq!(all.len(), 3);
-    assert!(
-        all.iter().all(|s| s.ego_future_valid.iter().all(|&v| v != 0)),
-        "equal plan normalisers"
-    );
     let refs: Vec<&Sample> = all.iter().collect();
     let batch = training_batch(&refs, &cfg.input).expect("batch");
-    #[allow(
-        deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
-    )]
-    let cpu = burn::tensor::Device::ndarray();
+    let cpu = opgp::compute::Compute::cpu().burn_device().expect("cpu device");
     let ad = cpu.clone().autodiff();
     ad.seed(7);
     let model = Opgp::new(&cfg, &ad).expect("model");
     let (g1, v1) =
         batch_gradients(&model, &cfg, &batch, std::slice::from_ref(&ad), 0).expect("one device");
-    let (g2, v2) =
-        batch_gradients(&model, &cfg, &batch, &[ad.clone(), ad.clone()], 0).expect("two devices");
-    let (a, b) = (flat_grads(&model, &g1), flat_grads(&model, &g2));
-    assert_eq!(a.len(), b.len());
+    let a = flat_grads(&model, &g1);
     assert!(a.len() > 10_000, "{} gradient values", a.len());
     let scale = a.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let worst = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
-    assert!(scale > 0.0 && worst <= 1e-4 * scale, "max |Δgrad| {worst} vs max |grad| {scale}");
-    for (x, y) in v1.iter().zip(&v2) {
-        assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "losses {v1:?} vs {v2:?}");
+    for n in [2, 3] {
+        let (g2, v2) =
+            batch_gradients(&model, &cfg, &batch, &vec![ad.clone(); n], 0).expect("replicas");
+        let b = flat_grads(&model, &g2);
+        assert_eq!(a.len(), b.len());
+        let worst = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(scale > 0.0 && worst <= 1e-4 * scale, "{n}: max |Δgrad| {worst} vs {scale}");
+        for (x, y) in v1.iter().zip(&v2) {
+            assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "{n}: losses {v1:?} vs {v2:?}");
+        }
     }
     // `train_on` two devices: the same schedule, a falling loss, and deterministic even with
-    // dropout. (Its curve is close to, not equal to, the one-device curve: the flow loss is
-    // normalised per part, and dropout draws other masks.)
+    // dropout. (Its curve is close to, not equal to, the one-device curve: dropout draws
+    // other masks.)
     let dir = tempfile::tempdir().expect("tempdir");
     let cache = dir.path().join("cache");
     write_cache(&cache, &samples(6));
@@ -278,7 +273,7 @@ fn bundled_model_beats_the_constant_velocity_baseline() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let device = burn::tensor::Device::ndarray();
     let net = NetworkStage1::load(&root.join(opgp::eval::BUNDLED_MODEL), device)
@@ -329,7 +324,7 @@ fn global_norm_clipping_matches_torch_by_hand() {
     use opgp::train::clip::{clip_grad_norm, global_grad_norm};
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let device = burn::tensor::Device::ndarray();
     // Linear 2 → 1: weight [2, 1], bias [1].
@@ -416,7 +411,7 @@ fn resume_falls_back_to_the_previous_checkpoint() {
     };
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let device = burn::tensor::Device::ndarray();
     let losses =
@@ -468,7 +463,7 @@ fn validation_metrics_match_a_recount_from_the_outputs() {
     };
     #[allow(
         deprecated,
-        reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+        reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
     )]
     let device = burn::tensor::Device::ndarray();
     train(&opts, &device).expect("train");

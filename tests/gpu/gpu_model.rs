@@ -46,7 +46,7 @@ fn tiny() -> OpgpConfig {
 
 #[allow(
     deprecated,
-    reason = "burn 0.22 marks ndarray deprecated in favour of flex, which we do not build"
+    reason = "burn 0.22 marks ndarray deprecated in favour of flex; these tests keep running on it"
 )]
 fn cpu() -> Device {
     Device::ndarray()
