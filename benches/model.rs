@@ -2,8 +2,8 @@
 //! inference and one AdamW training step (forward, loss, backward, update), in samples/s, for
 //! `tiny.toml` and `paper.toml`; and the `layers` rows, each layer we wrote around an
 //! ndarray limitation against burn's own op on flex, forward + backward (what training pays):
-//! - `conv3x3`: `ConvSame` (channels last, 9 shifted matmuls) vs `conv2d` (NCHW, flex's
-//!   im2col + gemm) with the permutes a channels-last model needs;
+//! - `conv3x3`: `ConvSame`'s two forms, 9 shifted matmuls (channels last) vs burn's `conv2d`
+//!   (NCHW, flex's im2col + gemm) with the permutes a channels-last model needs;
 //! - `upsample`: `upsample_bilinear_2x_nhwc` (two matmuls) vs `interpolate` (bilinear,
 //!   align corners);
 //! - `pixel_skip`: the occupancy head's full-resolution skip as a channels-first matmul vs a
@@ -19,8 +19,8 @@ use std::time::Duration;
 use burn::module::Module;
 use burn::nn::LinearConfig;
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::module::{conv2d, interpolate};
-use burn::tensor::ops::{ConvOptions, InterpolateMode, InterpolateOptions};
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Distribution, Tensor};
 use criterion::{Criterion, Throughput};
 use opgp::compute::CpuBackend;
@@ -103,21 +103,11 @@ fn bench_layers(c: &mut Criterion, smoke: bool) {
     // A 3 × 3, 64 → 32 convolution of the occupancy pyramid (paper configs: kernel 3), on
     // the per-frame maps of a batch of 8 (B·T = 40).
     let conv = ConvSame::new(64, 32, 3, &device);
-    g.bench_function("conv3x3/conv_same", |b| {
-        b.iter(|| black_box(fwd_bwd(&device, [n, r, r, 64], &|x| conv.forward(x))))
+    g.bench_function("conv3x3/shifted_matmuls", |b| {
+        b.iter(|| black_box(fwd_bwd(&device, [n, r, r, 64], &|x| conv.forward_shifted(x))))
     });
-    let w = Tensor::<4>::random([32, 64, 3, 3], Distribution::Normal(0.0, 0.05), &device)
-        .require_grad();
-    let bias = Tensor::<1>::zeros([32], &device).require_grad();
-    let opts = ConvOptions::new([1, 1], [1, 1], [1, 1], 1);
     g.bench_function("conv3x3/burn_conv2d", |b| {
-        b.iter(|| {
-            black_box(fwd_bwd(&device, [n, r, r, 64], &|x| {
-                let y =
-                    conv2d(x.permute([0, 3, 1, 2]), w.clone(), Some(bias.clone()), opts.clone());
-                y.permute([0, 2, 3, 1])
-            }))
-        })
+        b.iter(|| black_box(fwd_bwd(&device, [n, r, r, 64], &|x| conv.forward_conv2d(x))))
     });
     // The ×2 bilinear resize of the pyramid's middle level: [40, 16, 16, 64] → 32².
     let h = r / 2;

@@ -15,6 +15,14 @@ use std::str::FromStr;
 
 use crate::gpu::{GpuContext, GpuError, GpuOptions};
 
+/// Whether `device` is burn-flex's (plain or autodiff): layers with a faster flex path
+/// ([`crate::model::layers::ConvSame`]) ask.
+pub fn is_flex(device: &burn::tensor::Device) -> bool {
+    // burn's device equality compares the hardware and ignores the autodiff wrapper.
+    let flex = burn::tensor::Device::flex();
+    *device == flex || *device == flex.clone().autodiff()
+}
+
 /// Why no compute device could be chosen.
 #[derive(Debug, thiserror::Error)]
 pub enum ComputeError {

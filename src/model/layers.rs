@@ -165,8 +165,13 @@ pub fn segment_max_pool(
     (pooled, pad)
 }
 
-/// k × k convolution, stride 1, zero "same" padding, channels last, as a sum of k² shifted
-/// matmuls (im2col by concatenating along the channel axis was 8× slower on ndarray).
+/// k × k convolution, stride 1, zero "same" padding, channels last. On burn-flex it is
+/// burn's `conv2d` (im2col + gemm) between two permutes; elsewhere a sum of k² shifted
+/// matmuls (burn-ndarray's conv2d backward is ~30× its forward, and im2col by concatenating
+/// along the channel axis was 8× slower there). Measured forward + backward of a 3 × 3,
+/// 64 → 32 conv on 40 maps of 32² on flex (`cargo bench --bench model`, `layers/conv3x3`):
+/// 217 ms via conv2d, 358 ms as shifted matmuls. The weight layout (and checkpoints) are the
+/// same either way.
 #[derive(Module, Debug)]
 pub struct ConvSame {
     /// Weight `[k²·Cin, Cout]`, rows ordered (dy, dx, cin); bias `[Cout]`.
@@ -200,6 +205,40 @@ impl ConvSame {
     /// # Shapes
     /// - x: `[N, H, W, Cin]` → `[N, H, W, Cout]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let k = self.kernel;
+        if k == 1 {
+            return self.linear.forward(x);
+        }
+        if crate::compute::is_flex(&x.device()) {
+            self.forward_conv2d(x)
+        } else {
+            self.forward_shifted(x)
+        }
+    }
+
+    /// [`Self::forward`] through burn's `conv2d` (NCHW) between two permutes: the flex path.
+    ///
+    /// # Shapes
+    /// - x: `[N, H, W, Cin]` → `[N, H, W, Cout]`
+    pub fn forward_conv2d(&self, x: Tensor<4>) -> Tensor<4> {
+        let k = self.kernel;
+        let c = x.dims()[3];
+        let cout = self.linear.weight.dims()[1];
+        // Rows (dy, dx, cin) → [Cout, Cin, ky, kx].
+        let weight = self.linear.weight.val().reshape([k, k, c, cout]).permute([3, 2, 0, 1]);
+        let bias = self.linear.bias.as_ref().map(|b| b.val());
+        let p = k / 2;
+        let options = burn::tensor::ops::ConvOptions::new([1, 1], [p, p], [1, 1], 1);
+        let y = burn::tensor::module::conv2d(x.permute([0, 3, 1, 2]), weight, bias, options);
+        y.permute([0, 2, 3, 1])
+    }
+
+    /// [`Self::forward`] as a sum of k² shifted matmuls over the zero-padded map: the path of
+    /// every backend but flex.
+    ///
+    /// # Shapes
+    /// - x: `[N, H, W, Cin]` → `[N, H, W, Cout]`
+    pub fn forward_shifted(&self, x: Tensor<4>) -> Tensor<4> {
         let k = self.kernel;
         if k == 1 {
             return self.linear.forward(x);

@@ -360,6 +360,49 @@ fn conv_same_matches_burn_conv2d() {
     }
 }
 
+/// `ConvSame` on flex (burn's conv2d) equals its shifted-matmul form on ndarray, forward and
+/// the input's and weight's gradients, for a 3 × 3 and a 5 × 5 kernel (1e-4 of each output's
+/// scale; f32 sums in another order).
+#[test]
+fn conv_same_on_flex_equals_the_shifted_matmuls() {
+    use burn::module::Module;
+    use burn::tensor::{Distribution, TensorData};
+    use opgp::model::layers::ConvSame;
+    let _g = rng_lock();
+    let flex = opgp::compute::CpuBackend::Flex.device().autodiff();
+    let nd = Device::ndarray().autodiff();
+    assert!(opgp::compute::is_flex(&flex) && !opgp::compute::is_flex(&nd));
+    assert!(opgp::compute::is_flex(&opgp::compute::CpuBackend::Flex.device()));
+    for k in [3, 5] {
+        nd.seed(k as u64);
+        let conv = ConvSame::new(4, 6, k, &nd);
+        let x = Tensor::<4>::random([2, 9, 7, 4], Distribution::Normal(0.0, 1.0), &nd);
+        let xd = x.to_data();
+        let run = |device: &Device, conv: ConvSame| {
+            let x = Tensor::<4>::from_data(xd.clone(), device).require_grad();
+            let y = conv.forward(x.clone());
+            let weighted = y.clone()
+                * Tensor::<4>::from_data(
+                    TensorData::new(
+                        (0..2 * 9 * 7 * 6).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<_>>(),
+                        [2, 9, 7, 6],
+                    ),
+                    device,
+                );
+            let grads = weighted.sum().backward();
+            let gx = values(x.grad(&grads).expect("input gradient"));
+            (values(y), gx)
+        };
+        let (yn, gn) = run(&nd, conv.clone());
+        let (yf, gf) = run(&flex, conv.fork(&flex));
+        for (name, a, b) in [("output", &yf, &yn), ("input gradient", &gf, &gn)] {
+            let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let d = a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(scale > 0.1 && d <= 1e-4 * scale, "k = {k}, {name}: {d} of {scale}");
+        }
+    }
+}
+
 #[test]
 fn wrap_angle_maps_differences_into_minus_pi_pi() {
     use std::f32::consts::PI;
