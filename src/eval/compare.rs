@@ -40,7 +40,7 @@ use super::config::OccupancySource;
 use super::exact::Discordance;
 use super::report::{
     LogRow, OccupancyRow, PAPER_TABLE_I, PAPER_TABLE_II, PairedRow, PairedTable, PlanningRow,
-    occupancy_rows, with_ci,
+    fixed, occupancy_rows, with_ci,
 };
 use super::run::{EvalInput, featurise, preprocess_failures, read_cached, refine_and_score};
 use super::stage1::{
@@ -465,8 +465,8 @@ impl CompareRun<'_> {
         }
         let planning = ComparePlanning {
             vanilla_il: PlanningRow {
-                top1_min_fde_rate: Some(base.acc.top1_min_fde.rate()),
-                chosen_min_fde_rate: Some(base.acc.chosen_min_fde.rate()),
+                top1_min_fde_rate: base.acc.top1_min_fde.rate(),
+                chosen_min_fde_rate: base.acc.chosen_min_fde.rate(),
                 ..row(Arm::Opgp, Plan::Stage1)
             },
             dim: row(Arm::Dim, Plan::Stage1),
@@ -567,8 +567,10 @@ impl CompareReport {
         }
         for (key, label, _, _) in ROWS {
             let Some(r) = self.planning_row(key) else { continue };
-            let pct = |m: &str, v: f64| with_ci(100.0 * v, r.ci(m).map(|c| c.map(|x| 100.0 * x)));
-            let val = |m: &str, v: f64| with_ci(v, r.ci(m));
+            let pct = |m: &str, v: Option<f64>| {
+                with_ci(v.map(|v| 100.0 * v), r.ci(m).map(|c| c.map(|x| 100.0 * x)))
+            };
+            let val = |m: &str, v: Option<f64>| with_ci(v, r.ci(m));
             let paired = c.paired.get(key).map_or(String::new(), |t| {
                 format!(
                     "{} / {}, p = {}",
@@ -611,7 +613,9 @@ impl CompareReport {
             ("persistence", &o.persistence),
         ] {
             let cell = |class: &str| {
-                rows.get(class).map_or("".into(), |r| format!("{:.3} / {:.3}", r.auc, r.soft_iou))
+                rows.get(class).map_or("".into(), |r| {
+                    format!("{} / {}", fixed(r.auc, 3), fixed(r.soft_iou, 3))
+                })
             };
             let _ = writeln!(
                 s,

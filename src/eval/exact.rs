@@ -62,9 +62,10 @@ impl Moments {
         self.sum_sq += o.sum_sq;
     }
 
-    /// The mean (0 when empty).
-    pub fn mean(&self) -> f64 {
-        fixed_mean(self.sum, self.n)
+    /// The mean; `None` when empty (a mean over zero values is not 0: reports print `null`
+    /// / `–`).
+    pub fn mean(&self) -> Option<f64> {
+        (self.n > 0).then(|| fixed_mean(self.sum, self.n))
     }
 
     /// Student's t 95 % interval of the mean ([`t_interval_95`]).
@@ -95,9 +96,9 @@ impl Count {
         self.n += o.n;
     }
 
-    /// k / n (0 when n = 0).
-    pub fn rate(&self) -> f64 {
-        if self.n == 0 { 0.0 } else { self.k as f64 / self.n as f64 }
+    /// k / n; `None` when n = 0 (0 of 0 is no rate, not 0 %: reports print `null` / `–`).
+    pub fn rate(&self) -> Option<f64> {
+        (self.n > 0).then(|| self.k as f64 / self.n as f64)
     }
 
     /// Wilson's 95 % interval ([`wilson_95`]).

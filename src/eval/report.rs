@@ -17,47 +17,48 @@ use serde::{Deserialize, Serialize};
 use super::accumulate::{EvalAccumulator, FrameScore, OCCUPANCY_CLASSES, OccupancyTable};
 use super::exact::{Count, Discordance, ExactComfort, ExactPlanning, unscored};
 
-/// One row of Table I. Rates are fractions; `ci95` holds the 95 % interval of every rate
+/// One row of Table I. Rates are fractions, `None` (JSON `null`, Markdown `–`) over zero
+/// scenes, and so is a mean over zero values; `ci95` holds the 95 % interval of every rate
 /// (Wilson) and mean (Student's t, from Σx and Σx²) under the metric's own name; `unscored`
 /// counts, per metric and reason, the scenes that have no value for it (they are not in that
 /// metric's denominator).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanningRow {
     /// Scenes with a collision (grid rule, paper-comparable) / scenes.
-    pub collision_rate: f64,
+    pub collision_rate: Option<f64>,
     /// Scenes with a collision (box rule: the ego box against every logged agent box at
     /// every 0.1 s step) / scenes.
-    pub collision_rate_box: f64,
+    pub collision_rate_box: Option<f64>,
     /// Box-rule collisions whose first contact is *not* a follower driving into the ego's rear
     /// (`metrics::planning::BoxContact`) / scenes: the collisions the plan drove into. In
     /// open loop the logged followers do not react, so a plan slower than the log is run
     /// into from behind; this rate leaves those out.
     #[serde(default)]
-    pub collision_rate_box_at_fault: f64,
+    pub collision_rate_box_at_fault: Option<f64>,
     /// Off route where the log is on route / log on route.
-    pub off_route_rate: f64,
+    pub off_route_rate: Option<f64>,
     /// Through a red light where the log is not / log not through a red light.
-    pub red_light_rate: f64,
+    pub red_light_rate: Option<f64>,
     /// Mean |longitudinal jerk|, m/s³.
-    pub jerk: f64,
+    pub jerk: Option<f64>,
     /// Mean |longitudinal acceleration|, m/s².
-    pub acc: f64,
+    pub acc: Option<f64>,
     /// Mean |lateral acceleration|, DIPP's definition, m/s².
-    pub lat_acc: f64,
+    pub lat_acc: Option<f64>,
     /// Mean |acceleration · normal| (with the centripetal part), m/s².
-    pub lat_acc_normal: f64,
+    pub lat_acc_normal: Option<f64>,
     /// Mean L2 error at 1 s, m.
-    pub l2_1s: f64,
+    pub l2_1s: Option<f64>,
     /// Mean L2 error at 3 s, m.
-    pub l2_3s: f64,
+    pub l2_3s: Option<f64>,
     /// Mean L2 error at 5 s, m.
-    pub l2_5s: f64,
+    pub l2_5s: Option<f64>,
     /// Mean displacement error over the valid steps, m.
-    pub ade: f64,
+    pub ade: Option<f64>,
     /// Off route / scenes.
-    pub off_route_rate_all: f64,
+    pub off_route_rate_all: Option<f64>,
     /// Through a red light / scenes.
-    pub red_light_rate_all: f64,
+    pub red_light_rate_all: Option<f64>,
     /// Scenes.
     pub scenes: u64,
     /// Scenes with a collision (grid rule).
@@ -100,7 +101,8 @@ fn add_unscored(
 }
 
 impl PlanningRow {
-    /// Means, rates and intervals of exact sums (0 where a denominator is 0).
+    /// Means, rates and intervals of exact sums (`None`, and no interval, where a
+    /// denominator is 0).
     pub fn of(p: &ExactPlanning) -> Self {
         let all = |k: u64| Count { k, n: p.n };
         let rates = [
@@ -121,10 +123,10 @@ impl PlanningRow {
             .chain(std::iter::once((&"ade", &p.ade)))
             .chain(COMFORT.iter().zip(&p.comfort));
         let mut ci95 = BTreeMap::new();
-        for (name, c) in &rates {
+        for (name, c) in rates.iter().filter(|(_, c)| c.n > 0) {
             ci95.insert(name.to_string(), c.ci95());
         }
-        for (name, m) in means {
+        for (name, m) in means.filter(|(_, m)| m.n > 0) {
             ci95.insert(name.to_string(), m.ci95());
         }
         let mut unscored = BTreeMap::new();
@@ -176,13 +178,13 @@ impl PlanningRow {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LogRow {
     /// Mean |longitudinal jerk|, m/s³.
-    pub jerk: f64,
+    pub jerk: Option<f64>,
     /// Mean |longitudinal acceleration|, m/s².
-    pub acc: f64,
+    pub acc: Option<f64>,
     /// Mean |lateral acceleration|, DIPP's definition, m/s².
-    pub lat_acc: f64,
+    pub lat_acc: Option<f64>,
     /// Mean |acceleration · normal|, m/s².
-    pub lat_acc_normal: f64,
+    pub lat_acc_normal: Option<f64>,
     /// Scenes scored (logged future valid at all 50 steps).
     pub scenes: u64,
     /// 95 % intervals (Student's t).
@@ -205,7 +207,12 @@ impl LogRow {
             lat_acc: c.comfort[2].mean(),
             lat_acc_normal: c.comfort[3].mean(),
             scenes: c.comfort[0].n,
-            ci95: COMFORT.iter().zip(&c.comfort).map(|(n, m)| (n.to_string(), m.ci95())).collect(),
+            ci95: COMFORT
+                .iter()
+                .zip(&c.comfort)
+                .filter(|(_, m)| m.n > 0)
+                .map(|(n, m)| (n.to_string(), m.ci95()))
+                .collect(),
             unscored,
         }
     }
@@ -266,14 +273,15 @@ pub struct FamilyRow {
 /// One class of Table II.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct OccupancyRow {
-    /// Mean PR-AUC over the frames with true occupancy (Waymo's rule).
-    pub auc: f64,
+    /// Mean PR-AUC over the frames with true occupancy (Waymo's rule); `None` when no frame
+    /// has any.
+    pub auc: Option<f64>,
     /// Mean soft-IoU over the same frames.
-    pub soft_iou: f64,
-    /// PR-AUC per frame t = 1..5 s (0 where the frame has no true occupancy).
-    pub auc_per_frame: Vec<f64>,
+    pub soft_iou: Option<f64>,
+    /// PR-AUC per frame t = 1..5 s (`None` where the frame has no true occupancy).
+    pub auc_per_frame: Vec<Option<f64>>,
     /// Soft-IoU per frame.
-    pub soft_iou_per_frame: Vec<f64>,
+    pub soft_iou_per_frame: Vec<Option<f64>>,
     /// Frames counted in the means.
     pub frames_counted: usize,
 }
@@ -281,17 +289,14 @@ pub struct OccupancyRow {
 impl OccupancyRow {
     /// Values of one class's per-frame sums.
     pub fn of(frames: &[FrameScore]) -> Self {
-        let auc_per_frame: Vec<f64> =
-            frames.iter().map(|f| if f.nonempty { f.auc.value() } else { 0.0 }).collect();
-        let soft_iou_per_frame: Vec<f64> =
-            frames.iter().map(|f| if f.nonempty { f.iou.value() } else { 0.0 }).collect();
+        let auc_per_frame: Vec<Option<f64>> =
+            frames.iter().map(|f| f.nonempty.then(|| f.auc.value())).collect();
+        let soft_iou_per_frame: Vec<Option<f64>> =
+            frames.iter().map(|f| f.nonempty.then(|| f.iou.value())).collect();
         let counted: Vec<usize> = (0..frames.len()).filter(|&k| frames[k].nonempty).collect();
-        let mean = |v: &[f64]| {
-            if counted.is_empty() {
-                0.0
-            } else {
-                counted.iter().map(|&k| v[k]).sum::<f64>() / counted.len() as f64
-            }
+        let mean = |v: &[Option<f64>]| {
+            (!counted.is_empty())
+                .then(|| counted.iter().filter_map(|&k| v[k]).sum::<f64>() / counted.len() as f64)
         };
         Self {
             auc: mean(&auc_per_frame),
@@ -324,8 +329,8 @@ pub struct RefineSummary {
     pub rejected: u64,
     /// Stopped because the damping ran out (best iterate kept).
     pub stalled: u64,
-    /// Mean Gauss-Newton iterations per scene.
-    pub mean_iterations: f64,
+    /// Mean Gauss-Newton iterations per scene (`None` without scenes).
+    pub mean_iterations: Option<f64>,
 }
 
 /// What `opgp eval --json` and `opgp merge --json` print: a pure function of the accumulator
@@ -362,6 +367,33 @@ pub struct EvalReport {
     /// Host ↔ device traffic of a GPU run (set by the caller from the partial's transfers).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gpu: Option<GpuReport>,
+    /// Measurements of the process that made the report (`opgp eval` sets them; the library
+    /// and `opgp merge` leave them out, so merged shards still print one run's bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timings: Option<RunTimings>,
+}
+
+/// `timings` of `opgp eval`'s JSON report.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunTimings {
+    /// Peak resident memory of the process so far, KiB (`VmHWM` of `/proc/self/status`;
+    /// `None` where there is no such file). Flat in the number of scenes: the input is
+    /// streamed and every accumulator is bounded (the soak benchmark, `scripts/soak.sh`).
+    pub vm_hwm_kib: Option<u64>,
+}
+
+impl RunTimings {
+    /// The measurements of this process now.
+    pub fn now() -> Self {
+        Self { vm_hwm_kib: vm_hwm_kib() }
+    }
+}
+
+/// `VmHWM` (peak resident set) of this process from `/proc/self/status`, KiB.
+pub fn vm_hwm_kib() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 /// Host ↔ device bytes of a GPU run per evaluated scene, counted where buffers are written
@@ -369,21 +401,21 @@ pub struct EvalReport {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GpuReport {
     /// Everything written to the device per scene: stage 1's inputs and stage 2.
-    pub bytes_to_device_per_scene: f64,
+    pub bytes_to_device_per_scene: Option<f64>,
     /// Everything read back per scene: stage 1's outputs and stage 2's results.
-    pub bytes_from_device_per_scene: f64,
+    pub bytes_from_device_per_scene: Option<f64>,
     /// Stage 2's share of `bytes_to_device_per_scene`.
-    pub stage2_bytes_to_device_per_scene: f64,
+    pub stage2_bytes_to_device_per_scene: Option<f64>,
     /// Stage 2's share of `bytes_from_device_per_scene`.
-    pub stage2_bytes_from_device_per_scene: f64,
+    pub stage2_bytes_from_device_per_scene: Option<f64>,
     /// The totals the means come from.
     pub totals: super::partial::Transfers,
 }
 
 impl GpuReport {
-    /// Per-scene means of `t` over `scenes` evaluated scenes (0 when there are none).
+    /// Per-scene means of `t` over `scenes` evaluated scenes (`None` when there are none).
     pub fn new(t: &super::partial::Transfers, scenes: u64) -> Self {
-        let per = |b: u64| if scenes == 0 { 0.0 } else { b as f64 / scenes as f64 };
+        let per = |b: u64| (scenes > 0).then(|| b as f64 / scenes as f64);
         Self {
             bytes_to_device_per_scene: per(t.stage1.to_device + t.stage2.to_device),
             bytes_from_device_per_scene: per(t.stage1.from_device + t.stage2.from_device),
@@ -402,8 +434,8 @@ impl EvalReport {
         Self {
             planning: PlanningTable {
                 vanilla_il: PlanningRow {
-                    top1_min_fde_rate: Some(acc.top1_min_fde.rate()),
-                    chosen_min_fde_rate: Some(acc.chosen_min_fde.rate()),
+                    top1_min_fde_rate: acc.top1_min_fde.rate(),
+                    chosen_min_fde_rate: acc.chosen_min_fde.rate(),
                     ..PlanningRow::of(&acc.vanilla_il)
                 },
                 opgp: PlanningRow::of(&acc.opgp),
@@ -437,11 +469,7 @@ impl EvalReport {
                 max_iterations: r.max_iterations,
                 rejected: r.rejected,
                 stalled: r.stalled,
-                mean_iterations: if acc.scenes == 0 {
-                    0.0
-                } else {
-                    r.iterations as f64 / acc.scenes as f64
-                },
+                mean_iterations: (acc.scenes > 0).then(|| r.iterations as f64 / acc.scenes as f64),
             },
             most_changed: acc
                 .most_changed
@@ -450,6 +478,7 @@ impl EvalReport {
                 .collect(),
             closed_loop: None,
             gpu: None,
+            timings: None,
         }
     }
 
@@ -497,8 +526,10 @@ impl EvalReport {
             if let Some(r) = self.occupancy.get(name) {
                 let _ = writeln!(
                     s,
-                    "| {name} (this run) | {:.3} | {:.3} | {} |",
-                    r.auc, r.soft_iou, r.frames_counted
+                    "| {name} (this run) | {} | {} | {} |",
+                    fixed(r.auc, 3),
+                    fixed(r.soft_iou, 3),
+                    r.frames_counted
                 );
             }
         }
@@ -508,11 +539,11 @@ impl EvalReport {
         if let Some(g) = &self.gpu {
             let _ = writeln!(
                 s,
-                "\nGPU transfers per scene: {:.0} B to the device, {:.0} B back (stage 2: {:.0} B up, {:.0} B down; stage-2 occupancy made on the device in {} of {} batches).",
-                g.bytes_to_device_per_scene,
-                g.bytes_from_device_per_scene,
-                g.stage2_bytes_to_device_per_scene,
-                g.stage2_bytes_from_device_per_scene,
+                "\nGPU transfers per scene: {} B to the device, {} B back (stage 2: {} B up, {} B down; stage-2 occupancy made on the device in {} of {} batches).",
+                fixed(g.bytes_to_device_per_scene, 0),
+                fixed(g.bytes_from_device_per_scene, 0),
+                fixed(g.stage2_bytes_to_device_per_scene, 0),
+                fixed(g.stage2_bytes_from_device_per_scene, 0),
                 g.totals.stage2_device_batches,
                 g.totals.stage2_device_batches + g.totals.stage2_host_batches
             );
@@ -542,8 +573,10 @@ impl EvalReport {
         }
         let p = &self.planning;
         for (name, r) in [("Vanilla-IL", &p.vanilla_il), ("OPGP", &p.opgp)] {
-            let pct = |m: &str, v: f64| with_ci(100.0 * v, r.ci(m).map(|c| c.map(|x| 100.0 * x)));
-            let val = |m: &str, v: f64| with_ci(v, r.ci(m));
+            let pct = |m: &str, v: Option<f64>| {
+                with_ci(v.map(|v| 100.0 * v), r.ci(m).map(|c| c.map(|x| 100.0 * x)))
+            };
+            let val = |m: &str, v: Option<f64>| with_ci(v, r.ci(m));
             let _ = writeln!(
                 s,
                 "| {name} (this run) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
@@ -574,13 +607,13 @@ impl EvalReport {
         );
         let _ = writeln!(
             s,
-            "Box-rule collisions whose first contact is a follower driving into the ego's rear (the logged followers do not react to a plan slower than the log): Vanilla-IL {} of {}, OPGP {} of {}; at fault (the rest): Vanilla-IL {:.1} %, OPGP {:.1} %.",
+            "Box-rule collisions whose first contact is a follower driving into the ego's rear (the logged followers do not react to a plan slower than the log): Vanilla-IL {} of {}, OPGP {} of {}; at fault (the rest): Vanilla-IL {} %, OPGP {} %.",
             p.vanilla_il.collisions_box_rear_end,
             p.vanilla_il.collisions_box,
             p.opgp.collisions_box_rear_end,
             p.opgp.collisions_box,
-            100.0 * p.vanilla_il.collision_rate_box_at_fault,
-            100.0 * p.opgp.collision_rate_box_at_fault
+            percent(p.vanilla_il.collision_rate_box_at_fault, 1),
+            percent(p.opgp.collision_rate_box_at_fault, 1)
         );
         let (c, b) = (&p.paired.collision, &p.paired.collision_box);
         let _ = writeln!(
@@ -623,26 +656,41 @@ impl EvalReport {
                 let (i, o) = (&f.vanilla_il, &f.opgp);
                 let _ = writeln!(
                     s,
-                    "| {name} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.2} / {:.2} |",
+                    "| {name} | {} | {} / {} | {} / {} | {} / {} |",
                     f.scenes,
-                    100.0 * i.collision_rate,
-                    100.0 * o.collision_rate,
-                    100.0 * i.collision_rate_box,
-                    100.0 * o.collision_rate_box,
-                    i.l2_5s,
-                    o.l2_5s
+                    percent(i.collision_rate, 1),
+                    percent(o.collision_rate, 1),
+                    percent(i.collision_rate_box, 1),
+                    percent(o.collision_rate_box, 1),
+                    fixed(i.l2_5s, 2),
+                    fixed(o.l2_5s, 2)
                 );
             }
         }
     }
 }
 
-/// `value ± half-width` of a 95 % interval (3 decimals), or the value alone.
-pub(crate) fn with_ci(v: f64, ci: Option<[f64; 2]>) -> String {
-    match ci {
-        Some([lo, hi]) => format!("{v:.3} ± {:.3}", 0.5 * (hi - lo)),
-        None => format!("{v:.3}"),
+/// What Markdown prints for a rate or mean over zero items (JSON has `null`).
+pub const NO_VALUE: &str = "–";
+
+/// `value ± half-width` of a 95 % interval (3 decimals), or the value alone; [`NO_VALUE`]
+/// without a value.
+pub(crate) fn with_ci(v: Option<f64>, ci: Option<[f64; 2]>) -> String {
+    match (v, ci) {
+        (None, _) => NO_VALUE.to_string(),
+        (Some(v), Some([lo, hi])) => format!("{v:.3} ± {:.3}", 0.5 * (hi - lo)),
+        (Some(v), None) => format!("{v:.3}"),
     }
+}
+
+/// `v` with `decimals` decimals, or [`NO_VALUE`].
+pub(crate) fn fixed(v: Option<f64>, decimals: usize) -> String {
+    v.map_or_else(|| NO_VALUE.to_string(), |v| format!("{v:.decimals$}"))
+}
+
+/// A fraction as a percentage with `decimals` decimals, or [`NO_VALUE`].
+pub(crate) fn percent(v: Option<f64>, decimals: usize) -> String {
+    fixed(v.map(|v| 100.0 * v), decimals)
 }
 
 fn counts_text(label: &str, counts: &BTreeMap<String, u64>) -> String {

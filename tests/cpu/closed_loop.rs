@@ -399,7 +399,7 @@ fn accumulator_sums_are_exact_and_paired_counts_hand_derived() {
     for x in [1.0, 2.0, 3.0, 4.0] {
         s.add(x);
     }
-    close(s.mean(), 2.5, 1e-12, "mean");
+    close(s.mean().expect("four values"), 2.5, 1e-12, "mean");
     // Sample sd of 1..4 = √(5/3); t(0.975, 3) = 3.182446305284263.
     let half = 3.182446305284263 * (5.0f64 / 3.0).sqrt() / 2.0;
     let ci = s.ci95();

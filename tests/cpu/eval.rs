@@ -107,14 +107,15 @@ fn exact_planning_sums_are_hand_derived_and_order_free() {
     let mut a = ExactPlanning::default();
     ms.iter().for_each(|x| a.add(x));
     let r = PlanningRow::of(&a);
-    assert_eq!(r.l2_1s, 2.0);
-    assert_eq!(r.l2_3s, 3.0);
-    assert_eq!(r.l2_5s, 6.5, "NaN (invalid ground truth) is left out: (5 + 8) / 2");
-    assert_eq!(r.collision_rate, 1.0 / 3.0);
+    assert_eq!(r.l2_1s, Some(2.0));
+    assert_eq!(r.l2_3s, Some(3.0));
+    assert_eq!(r.l2_5s, Some(6.5), "NaN (invalid ground truth) is left out: (5 + 8) / 2");
+    assert_eq!(r.collision_rate, Some(1.0 / 3.0));
     // Red light only where the log does not run it: 1 of the 2 such scenes.
-    assert_eq!(r.red_light_rate, 0.5);
-    assert_eq!(r.red_light_rate_all, 2.0 / 3.0);
-    assert!((r.jerk - 0.2).abs() < 1e-7, "jerk {}", r.jerk);
+    assert_eq!(r.red_light_rate, Some(0.5));
+    assert_eq!(r.red_light_rate_all, Some(2.0 / 3.0));
+    let jerk = r.jerk.expect("scored scenes");
+    assert!((jerk - 0.2).abs() < 1e-7, "jerk {jerk}");
     // Any grouping of the same scenes gives identical sums (unlike f64 addition).
     let mut b = ExactPlanning::default();
     let (mut p, mut q) = (ExactPlanning::default(), ExactPlanning::default());
@@ -177,9 +178,10 @@ fn occupancy_table_matches_independent_pr_auc_and_hand_soft_iou() {
     let v = OccupancyRow::of(&t.classes[0]);
     assert_eq!(v.frames_counted, 1, "only t = 1 s has true vehicle occupancy");
     // soft-IoU = I / (T + P − I) = 1 / (2 + 1.5 − 1).
-    assert!((v.soft_iou - 0.4).abs() < 1e-12, "{}", v.soft_iou);
+    let (soft_iou, auc) = (v.soft_iou.expect("one frame"), v.auc.expect("one frame"));
+    assert!((soft_iou - 0.4).abs() < 1e-12, "{soft_iou}");
     // checks/lib/prauc.py (independent Keras PR-AUC) on the same 16384 cells.
-    assert!((v.auc - 0.500_305_512_551_824_6).abs() < 1e-9, "{}", v.auc);
+    assert!((auc - 0.500_305_512_551_824_6).abs() < 1e-9, "{auc}");
     for c in 1..4 {
         assert_eq!(OccupancyRow::of(&t.classes[c]).frames_counted, 0);
     }
@@ -319,7 +321,7 @@ fn transfers_survive_partial_files_and_merge_into_per_scene_figures() {
         assert!((got - want).abs() <= 1e-12 * want, "gpu.{key}: {got} vs {want}");
     }
     let g = report.gpu.as_ref().expect("gpu section");
-    assert_eq!(g.stage2_bytes_to_device_per_scene, 18_007.0 / 24.0);
+    assert_eq!(g.stage2_bytes_to_device_per_scene, Some(18_007.0 / 24.0));
     assert_eq!(v["gpu"]["totals"]["stage2_device_batches"].as_u64(), Some(4));
     assert!(report.to_markdown().contains("GPU transfers per scene"));
     parts[0].transfers = None;
@@ -600,13 +602,10 @@ fn refinement_collides_less_than_vanilla_il_on_the_bundled_data() {
     let acc = &run.partial.accumulator;
     assert_eq!(acc.scenes, 24);
     let (il, op) = (PlanningRow::of(&acc.vanilla_il), PlanningRow::of(&acc.opgp));
-    assert!(
-        op.collision_rate < il.collision_rate,
-        "collisions: OPGP {} vs Vanilla-IL {}",
-        op.collision_rate,
-        il.collision_rate
-    );
-    assert!(op.l2_5s <= 1.25 * il.l2_5s, "L2 at 5 s: OPGP {} vs Vanilla-IL {}", op.l2_5s, il.l2_5s);
+    let rate = |r: &PlanningRow| r.collision_rate.expect("24 scenes");
+    let l2 = |r: &PlanningRow| r.l2_5s.expect("24 scenes");
+    assert!(rate(&op) < rate(&il), "collisions: OPGP {} vs Vanilla-IL {}", rate(&op), rate(&il));
+    assert!(l2(&op) <= 1.25 * l2(&il), "L2 at 5 s: OPGP {} vs Vanilla-IL {}", l2(&op), l2(&il));
 }
 
 /// Constant velocity fanned into three modes: the plan scaled by 0 (standing), 1 and 1.1,

@@ -90,9 +90,12 @@ fn a_non_finite_plan_is_a_collision_and_off_route_and_is_not_scored() {
     a.add(&evaluate(&PlanningSample { plan: &gt, ..sample_of(&gt, &valid) }));
     let r = PlanningRow::of(&a);
     assert_eq!((r.invalid_plans, r.collisions, r.collisions_box), (1, 1, 1));
-    assert_eq!((r.collision_rate, r.off_route_rate_all), (0.5, 0.5));
+    assert_eq!((r.collision_rate, r.off_route_rate_all), (Some(0.5), Some(0.5)));
     // Its errors and comfort are left out of the means, and counted as unscored.
-    assert!(r.l2_5s == 0.0 && r.jerk < 0.01, "the valid plan is the log: 0 error, no jerk");
+    assert!(
+        r.l2_5s == Some(0.0) && r.jerk.is_some_and(|j| j < 0.01),
+        "the valid plan is the log: 0 error, no jerk"
+    );
     assert_eq!(r.unscored["l2_5s"]["invalid_plan"], 1);
     assert_eq!(r.unscored["jerk"]["invalid_plan"], 1);
 }
@@ -136,9 +139,9 @@ fn intervals_are_wilson_and_t_from_the_sums() {
         a.add(&m);
     }
     let r = PlanningRow::of(&a);
-    assert_eq!(r.collision_rate_box, 0.5);
+    assert_eq!(r.collision_rate_box, Some(0.5));
     assert_eq!(r.ci95["collision_rate_box"], wilson_95(2, 4));
-    assert!((r.l2_5s - 1.5).abs() < 1e-9);
+    assert!((r.l2_5s.expect("scored") - 1.5).abs() < 1e-9);
     // Σx = 6, Σx² = 14 for the values 0, 1, 2, 3.
     let [lo, hi] = r.ci95["l2_5s"];
     let [wlo, whi] = t_interval_95(4, 6.0, 14.0);
@@ -243,11 +246,11 @@ fn accumulator_rates_and_merge() {
     assert_eq!(all, seq);
     let r = PlanningRow::of(&all);
     assert!(
-        (r.off_route_rate_all - 2.0 / 3.0).abs() < 1e-9
-            && (r.off_route_rate - 2.0 / 3.0).abs() < 1e-9
+        (r.off_route_rate_all.expect("scenes") - 2.0 / 3.0).abs() < 1e-9
+            && (r.off_route_rate.expect("scenes") - 2.0 / 3.0).abs() < 1e-9
     );
     // Every ground truth runs the light, so the relative red-light rate has no denominator: 0.
-    assert_eq!((r.red_light_rate_all, r.red_light_rate), (1.0, 0.0));
+    assert_eq!((r.red_light_rate_all, r.red_light_rate), (Some(1.0), Some(0.0)));
 }
 
 #[test]
@@ -298,5 +301,5 @@ fn first_box_contact_tells_a_follower_driving_in_from_one_the_plan_drove_into() 
     }
     let r = PlanningRow::of(&acc);
     assert_eq!((r.collisions_box, r.collisions_box_rear_end), (2, 1));
-    assert_eq!(r.collision_rate_box_at_fault, 1.0 / 3.0);
+    assert_eq!(r.collision_rate_box_at_fault, Some(1.0 / 3.0));
 }

@@ -321,19 +321,20 @@ fn gpu_eval_counts_transfers_and_shards_carry_them_exactly() {
     let g = report.gpu.as_ref().expect("gpu section");
     let scenes = report.scenes as f64;
     assert!(scenes > 0.0);
-    assert_eq!(g.stage2_bytes_to_device_per_scene, sum.stage2.to_device as f64 / scenes);
-    assert_eq!(g.stage2_bytes_from_device_per_scene, sum.stage2.from_device as f64 / scenes);
+    assert_eq!(g.stage2_bytes_to_device_per_scene, Some(sum.stage2.to_device as f64 / scenes));
+    assert_eq!(g.stage2_bytes_from_device_per_scene, Some(sum.stage2.from_device as f64 / scenes));
     assert_eq!(
         g.bytes_to_device_per_scene,
-        (sum.stage1.to_device + sum.stage2.to_device) as f64 / scenes
+        Some((sum.stage1.to_device + sum.stage2.to_device) as f64 / scenes)
     );
     assert_eq!(
         g.bytes_from_device_per_scene,
-        (sum.stage1.from_device + sum.stage2.from_device) as f64 / scenes
+        Some((sum.stage1.from_device + sum.stage2.from_device) as f64 / scenes)
     );
     let json: serde_json::Value = serde_json::from_str(&report.to_json()).expect("json");
     let printed = json["gpu"]["stage2_bytes_to_device_per_scene"].as_f64().expect("in the JSON");
-    assert!((printed - g.stage2_bytes_to_device_per_scene).abs() <= 1e-9 * printed);
+    let expected = g.stage2_bytes_to_device_per_scene.expect("scenes");
+    assert!((printed - expected).abs() <= 1e-9 * printed);
     // A CPU run has no such section.
     let cpu = Refiner::new(RefinerConfig::default(), None).expect("refiner");
     let o = EvalOptions { batch_items: 8, ..EvalOptions::default() };

@@ -11,31 +11,33 @@ use serde::{Deserialize, Serialize};
 
 use super::accumulate::{MEANS, MethodSums, RATES};
 use super::{ClosedLoopAccumulator, ClosedLoopConfig, METHODS, Method};
+use crate::eval::report::{fixed, percent};
 
-/// One method's closed-loop metrics (definitions in [`crate::sim::metrics`]).
+/// One method's closed-loop metrics (definitions in [`crate::sim::metrics`]); a rate or mean
+/// over zero scenes is `None` (JSON `null`, Markdown `–`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ClosedLoopRow {
     /// Scenes where the ego's box overlaps another object's.
-    pub overlap_rate: f64,
+    pub overlap_rate: Option<f64>,
     /// Scenes where the ego's box crosses a road edge.
-    pub offroad_rate: f64,
+    pub offroad_rate: Option<f64>,
     /// Scenes where the ego gets more than 5 m from the route path.
-    pub offroute_rate: f64,
+    pub offroute_rate: Option<f64>,
     /// Scenes where the ego crosses a red light's stop line.
-    pub red_light_rate: f64,
+    pub red_light_rate: Option<f64>,
     /// Route progress over the log's, mean over the scenes where the log advances at least
     /// `min_log_progress_m` (null when there is none).
     pub progress_ratio: Option<f64>,
     /// Scenes with a step outside |a| ≤ 6 m/s², |κ| ≤ 0.3 1/m.
-    pub kinematic_infeasibility_rate: f64,
+    pub kinematic_infeasibility_rate: Option<f64>,
     /// Mean distance to the logged ego, m.
-    pub log_divergence_m: f64,
+    pub log_divergence_m: Option<f64>,
     /// Mean |longitudinal jerk|, m/s³.
-    pub jerk: f64,
+    pub jerk: Option<f64>,
     /// Mean |longitudinal acceleration|, m/s².
-    pub acc: f64,
+    pub acc: Option<f64>,
     /// Mean |lateral acceleration|, m/s².
-    pub lat_acc: f64,
+    pub lat_acc: Option<f64>,
     /// Mean time of the first overlap over the scenes that overlap, s (null: none).
     pub time_to_first_overlap_s: Option<f64>,
     /// Scenes.
@@ -53,13 +55,13 @@ impl ClosedLoopRow {
     pub fn of(m: &MethodSums) -> Self {
         let rate = |name: &str| RATES.iter().position(|(n, _)| *n == name).map(|i| m.rates[i]);
         let mean = |name: &str| MEANS.iter().position(|(n, _)| *n == name).map(|i| m.means[i]);
-        let r = |name| rate(name).map_or(0.0, |s| s.rate());
-        let mu = |name| mean(name).map_or(0.0, |s| s.mean());
+        let r = |name| rate(name).and_then(|s| s.rate());
+        let mu = |name| mean(name).and_then(|s| s.mean());
         let mut ci95 = BTreeMap::new();
-        for (i, (name, _)) in RATES.iter().enumerate() {
+        for (i, (name, _)) in RATES.iter().enumerate().filter(|(i, _)| m.rates[*i].n > 0) {
             ci95.insert(name.to_string(), m.rates[i].ci95());
         }
-        for (i, (name, _)) in MEANS.iter().enumerate() {
+        for (i, (name, _)) in MEANS.iter().enumerate().filter(|(i, _)| m.means[*i].n > 0) {
             ci95.insert(name.to_string(), m.means[i].ci95());
         }
         let first = mean("time_to_first_overlap_s").unwrap_or_default();
@@ -68,13 +70,13 @@ impl ClosedLoopRow {
             offroad_rate: r("offroad_rate"),
             offroute_rate: r("offroute_rate"),
             red_light_rate: r("red_light_rate"),
-            progress_ratio: mean("progress_ratio").filter(|m| m.n > 0).map(|m| m.mean()),
+            progress_ratio: mean("progress_ratio").and_then(|m| m.mean()),
             kinematic_infeasibility_rate: r("kinematic_infeasibility_rate"),
             log_divergence_m: mu("log_divergence_m"),
             jerk: mu("jerk"),
             acc: mu("acc"),
             lat_acc: mu("lat_acc"),
-            time_to_first_overlap_s: (first.n > 0).then(|| first.mean()),
+            time_to_first_overlap_s: first.mean(),
             scenes: m.rates.first().map_or(0, |s| s.n),
             overlaps: rate("overlap_rate").map_or(0, |s| s.k),
             progress_scenes: mean("progress_ratio").map_or(0, |s| s.n),
@@ -200,25 +202,26 @@ impl ClosedLoopReport {
         let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
         for m in METHODS {
             let r = self.row(m);
-            let ci = |k: &str| r.ci95.get(k).copied().unwrap_or([0.0, 0.0]);
-            let o = ci("overlap_rate");
+            let overlap = match (r.overlap_rate, r.ci95.get("overlap_rate")) {
+                (Some(v), Some(o)) => {
+                    format!("{:.1} [{:.1}, {:.1}]", 100.0 * v, 100.0 * o[0], 100.0 * o[1])
+                }
+                (v, _) => percent(v, 1),
+            };
             let _ = writeln!(
                 s,
-                "| {} | {:.1} [{:.1}, {:.1}] | {:.1} | {:.1} | {:.1} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
+                "| {} | {overlap} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 m.label(),
-                100.0 * r.overlap_rate,
-                100.0 * o[0],
-                100.0 * o[1],
-                100.0 * r.offroad_rate,
-                100.0 * r.offroute_rate,
-                100.0 * r.red_light_rate,
-                r.progress_ratio.map_or("-".to_string(), |p| format!("{p:.3}")),
-                100.0 * r.kinematic_infeasibility_rate,
-                r.log_divergence_m,
-                r.jerk,
-                r.acc,
-                r.lat_acc,
-                r.time_to_first_overlap_s.map_or("-".to_string(), |t| format!("{t:.1}"))
+                percent(r.offroad_rate, 1),
+                percent(r.offroute_rate, 1),
+                percent(r.red_light_rate, 1),
+                fixed(r.progress_ratio, 3),
+                percent(r.kinematic_infeasibility_rate, 1),
+                fixed(r.log_divergence_m, 2),
+                fixed(r.jerk, 2),
+                fixed(r.acc, 2),
+                fixed(r.lat_acc, 2),
+                fixed(r.time_to_first_overlap_s, 1)
             );
         }
         let _ = write!(s, "\nOPGP vs Vanilla-IL on the same scenes (McNemar's exact test):");
