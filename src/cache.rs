@@ -44,6 +44,10 @@ const INDEX_ENTRY: usize = 24;
 /// Cache errors.
 #[derive(Debug, Error)]
 pub enum CacheError {
+    /// Ctrl-C or SIGTERM: the shard in progress was dropped (its temp file removed); the
+    /// finished shards stay and a rerun resumes after them.
+    #[error(transparent)]
+    Interrupted(#[from] crate::interrupt::Interrupted),
     /// File-system error.
     #[error("{path}: {source}")]
     Io {
@@ -145,6 +149,8 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CacheError + '_ {
 pub struct ShardWriter {
     path: PathBuf,
     tmp: PathBuf,
+    /// Removes `tmp` if the writer is dropped unfinished (an error, an interrupt).
+    guard: crate::atomic_file::TempFile,
     out: BufWriter<File>,
     index: Vec<(u64, u64, u32)>,
     pos: u64,
@@ -156,6 +162,7 @@ impl ShardWriter {
     /// Starts `path` (written to `path.tmp` until finished).
     pub fn create(path: &Path, cfg: &FeatureConfig) -> Result<Self, CacheError> {
         let tmp = crate::atomic_file::temp_path(path);
+        let guard = crate::atomic_file::TempFile::new(tmp.clone());
         let file = File::create(&tmp).map_err(io(&tmp))?;
         let mut out = BufWriter::new(file);
         let json = serde_json::to_vec(cfg).unwrap_or_default();
@@ -165,6 +172,7 @@ impl ShardWriter {
         Ok(Self {
             path: path.to_path_buf(),
             tmp,
+            guard,
             out,
             index: Vec::new(),
             pos,
@@ -217,7 +225,7 @@ impl ShardWriter {
             .map_err(|e| CacheError::Io { path: self.tmp.clone(), source: e.into_error() })?;
         file.sync_all().map_err(io(&self.tmp))?;
         drop(file);
-        fs::rename(&self.tmp, &self.path).map_err(io(&self.path))?;
+        self.guard.persist(&self.path).map_err(io(&self.path))?;
         Ok(index_offset + (self.index.len() * INDEX_ENTRY) as u64)
     }
 }

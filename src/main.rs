@@ -53,6 +53,10 @@ fn main() -> std::process::ExitCode {
     }
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
+    // Ctrl-C / SIGTERM stop the long loops between batches (see `opgp::interrupt`).
+    if let Err(e) = opgp::interrupt::install() {
+        eprintln!("warning: Ctrl-C will not stop cleanly: {e}");
+    }
     let result = match cli.command {
         Command::Inspect(a) => cli::inspect::run(a),
         Command::Info(a) => cli::info::run(a),
@@ -70,9 +74,32 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            // One line with the whole cause chain: "what failed: why: deeper why".
-            eprintln!("error: {e:#}");
+            let line = cause_line(&e);
+            if let Some(stop) = opgp::interrupt::requested() {
+                // The loop saved its last batch before returning: say so once, exit 128 + N.
+                eprintln!("{line}; what was finished is saved: rerun the same command to resume");
+                return std::process::ExitCode::from(stop.exit_status());
+            }
+            eprintln!("error: {line}");
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// One line with the whole cause chain, "what failed: why: deeper why", each cause once: an
+/// error whose message already ends with its source's (`"{path}: {source}"`) would otherwise
+/// print the OS error twice.
+fn cause_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let m = cause.to_string();
+        if m.is_empty() || line.ends_with(&m) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&m);
+    }
+    line
 }

@@ -49,6 +49,11 @@ use loader::{Batches, LoaderOptions};
 /// Why training stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
+    /// Ctrl-C or SIGTERM between steps: the checkpoint of the last finished epoch is kept
+    /// (saved atomically at its end); `--resume` redoes the interrupted epoch to the same
+    /// numbers.
+    #[error(transparent)]
+    Interrupted(#[from] crate::interrupt::Interrupted),
     /// The network or a batch.
     #[error(transparent)]
     Model(#[from] ModelError),
@@ -783,6 +788,7 @@ pub fn train_on(opts: &TrainOptions, devices: &[Device]) -> Result<Vec<EpochMetr
         let mut lr = tc.lr;
         let batches = Batches::new(split.train_reader.clone(), order, &cfg.input, &loader);
         for (i, batch) in batches.enumerate() {
+            crate::interrupt::check()?;
             let batch = batch?;
             // Several devices reseed burn's generator per step and replica (see batch_gradients).
             let step_seed = tc

@@ -273,6 +273,8 @@ pub fn build_shard(
     let mut writer = ShardWriter::create(dest, cfg)?;
     let mut report = ShardReport::default();
     loop {
+        // Between batches: dropping the writer removes its temp file, finished shards stay.
+        crate::interrupt::check()?;
         let mut batch = Vec::new();
         while batch.len() < 64 {
             match reader.next_scenario() {

@@ -49,14 +49,17 @@ pub enum Baseline {
 /// an interrupted shard continues where it stopped.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    /// Training run folder (or checkpoint file) of the network. Without it, `--baseline`.
+    /// Training run folder (or checkpoint file) of the network. Default: the bundled model
+    /// (assets/models/small, found beside the current folder or where the binary was built);
+    /// an error if it is missing, never a silent fallback to a baseline.
     #[arg(long, value_name = "RUN")]
     pub checkpoint: Option<PathBuf>,
-    /// Network-free stage 1 to use when no checkpoint is given.
+    /// Network-free stage 1 instead of a network (`cv`: constant velocity).
     #[arg(long, value_enum, conflicts_with = "checkpoint")]
     pub baseline: Option<Baseline>,
-    /// WOMD TFRecord files or globs (quote globs), or one sample-cache folder from
-    /// `opgp preprocess`. Default: assets/data/val/*.tfrecord plus the real scenario in
+    /// WOMD TFRecord files, globs (quote globs) or folders (a folder means its `*.tfrecord*`
+    /// files, sorted), or one sample-cache folder from `opgp preprocess` (a folder holding
+    /// `*.opgc` shards). Default: assets/data/val/*.tfrecord plus the real scenario in
     /// ../shared/womd when present.
     #[arg(long, num_args = 1.., value_name = "FILES|CACHE")]
     pub data: Vec<String>,
@@ -81,6 +84,10 @@ pub struct EvalArgs {
     /// Scenarios (or cached samples) per batch.
     #[arg(long, default_value_t = 8, value_name = "N")]
     pub batch: usize,
+    /// Accept an input with no scenes: report them with every rate and mean `null` (JSON) or
+    /// `–` (Markdown) and exit 0. Without it, zero scenes evaluated is an error (exit 1).
+    #[arg(long)]
+    pub allow_empty: bool,
     /// Ignore this shard's earlier partial result and start over.
     #[arg(long)]
     pub fresh: bool,
@@ -208,7 +215,13 @@ fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
     let data = if data.is_empty() { default_data() } else { data.to_vec() };
     if let [one] = data.as_slice() {
         let p = Path::new(one);
-        if p.is_dir() || p.extension().is_some_and(|e| e == opgp::cache::EXTENSION) {
+        // A folder is a cache when it holds shards (or is empty of TFRecords and has a cache
+        // config); otherwise its TFRecord files are the data (`expand_paths`).
+        let is_cache_dir = p.is_dir()
+            && (!opgp::cache::shard_files(p)?.is_empty()
+                || (opgp::womd::tfrecord::folder_records(p).is_err()
+                    && p.join("features.json").is_file()));
+        if is_cache_dir || p.extension().is_some_and(|e| e == opgp::cache::EXTENSION) {
             let dir = if p.is_dir() { p } else { p.parent().unwrap_or(Path::new(".")) };
             let features = opgp::cache::folder_config(dir)?.unwrap_or_else(FeatureConfig::opgp);
             return Ok(EvalInput::Cache { path: p.to_path_buf(), features });
@@ -216,6 +229,21 @@ fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
     }
     let files = expand_paths(&data).context("finding the evaluation data")?;
     Ok(EvalInput::TfRecord { files, features: FeatureConfig::opgp() })
+}
+
+/// The error of a run that evaluated no scenes: what was read, why nothing counted, and the
+/// flag that accepts it.
+pub fn no_scenes(data: &[String], skipped: &std::collections::BTreeMap<String, u64>) -> String {
+    let what = if data.is_empty() { DEFAULT_DATA.to_string() } else { data.join(" ") };
+    let why = if skipped.is_empty() {
+        "it holds no scenario records".to_string()
+    } else {
+        let parts: Vec<String> = skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
+        format!("every scene was skipped ({})", parts.join(", "))
+    };
+    format!(
+        "no scenes evaluated from {what}: {why}; a report over zero scenes has no rates (pass --allow-empty to write one anyway, with null rates)"
+    )
 }
 
 /// Stage 1 from the arguments.
@@ -228,16 +256,17 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
                     ckpt.display()
                 );
             }
-            run_folder_of(ckpt)
+            run_folder_of(&super::bundled(ckpt))
         }
         (None, Some(Baseline::Cv)) => return Ok(Box::new(ConstantVelocity)),
         (None, None) => {
-            let bundled = PathBuf::from(BUNDLED_MODEL);
+            // Constant velocity only when asked for: a missing model is an error.
+            let bundled = super::bundled(Path::new(BUNDLED_MODEL));
             if !bundled.join("config.toml").is_file() {
-                eprintln!(
-                    "note: no --checkpoint and no bundled model at {BUNDLED_MODEL}: stage 1 is the constant-velocity baseline"
+                bail!(
+                    "no bundled model at {BUNDLED_MODEL} (nor at {}): give --checkpoint RUN, or --baseline cv for the constant-velocity baseline",
+                    Path::new(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL).display()
                 );
-                return Ok(Box::new(ConstantVelocity));
             }
             bundled
         }
@@ -314,16 +343,17 @@ fn run_compare(
     compute: &Compute,
     device: String,
 ) -> anyhow::Result<()> {
+    let run_of = |p: &Path| run_folder_of(&super::bundled(p));
     let opgp = network_of(
-        &run_folder_of(args.checkpoint.as_deref().unwrap_or(Path::new(BUNDLED_MODEL))),
+        &run_of(args.checkpoint.as_deref().unwrap_or(Path::new(BUNDLED_MODEL))),
         compute,
         &[PlanHeadKind::Modes],
     )
     .context("the OPGP network (--checkpoint)")?;
-    let dim = network_of(&run_folder_of(&args.dim_checkpoint), compute, &[PlanHeadKind::Dim])
+    let dim = network_of(&run_of(&args.dim_checkpoint), compute, &[PlanHeadKind::Dim])
         .context("the DIM baseline (--dim-checkpoint)")?;
     let occupancy_only =
-        network_of(&run_folder_of(&args.occupancy_only_checkpoint), compute, &[PlanHeadKind::None])
+        network_of(&run_of(&args.occupancy_only_checkpoint), compute, &[PlanHeadKind::None])
             .context("the occupancy-only baseline (--occupancy-only-checkpoint)")?;
     let models = CompareModels {
         opgp: opgp.as_ref(),
@@ -342,6 +372,9 @@ fn run_compare(
     let report = compare(input, &models, compute.gpu(), &options, &mut |n| bar.set_position(n))
         .context("comparing the baselines")?;
     bar.finish_and_clear();
+    if report.compare.scenes == 0 && !args.allow_empty {
+        bail!("{}", no_scenes(&args.data, &report.compare.skipped));
+    }
     let t = &report.compare.timings;
     eprintln!(
         "compared on {} scenes in {:.1} s (features {:.1} s, stage 1 {}, stage 2 and metrics {:.1} s)",
@@ -378,6 +411,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let shard =
         ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;
     let input = input_of(&args.data)?;
+    // One writer per shard of an output folder; taken before anything is written there.
+    let lock_name = if args.compare {
+        "eval-compare".to_string()
+    } else {
+        format!("eval-{}", shard.file_name().trim_end_matches(".json"))
+    };
+    let _lock = opgp::out_lock::lock(&args.out, &lock_name)?;
     let compute = Compute::resolve(args.device).context("choosing the device")?;
     let device = match &compute {
         Compute::Gpu(g) => format!("gpu: {}", g.summary()),
@@ -420,9 +460,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     let p = &outcome.partial;
-    let report = EvalReport::new(&p.accumulator, &p.device, &p.stage1)
+    let mut report = EvalReport::new(&p.accumulator, &p.device, &p.stage1)
         .with_closed_loop(p.closed_loop.as_ref())
         .with_transfers(p.transfers.as_ref());
+    report.timings = Some(opgp::eval::report::RunTimings::now());
     let t = &p.timings;
     eprintln!(
         "shard {}/{}: {} scenes ({} resumed items); stage 1 {:.1} samples/s ({:.2} s), stage 2 {:.1} scenes/s ({:.2} s), features {:.2} s, metrics {:.2} s",
@@ -455,6 +496,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     if let Some(path) = &outcome.path {
         eprintln!("partial result: {}", path.display());
+    }
+    if report.scenes == 0 && !args.allow_empty {
+        if shard.count == 1 {
+            bail!("{}", no_scenes(&args.data, &report.skipped));
+        }
+        // Other shards may hold the scenes: `opgp merge` refuses an empty total.
+        eprintln!("warning: shard {}/{} evaluated no scenes", shard.index, shard.count);
     }
     if shard.count == 1 {
         let json = args.out.join("report.json");

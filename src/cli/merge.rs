@@ -27,6 +27,10 @@ pub struct MergeArgs {
     /// Merge even when shards are missing or unfinished (the numbers then cover only them).
     #[arg(long)]
     pub allow_incomplete: bool,
+    /// Accept parts with no scenes in total (every rate and mean `null` / `–`); without it
+    /// an empty merge is an error.
+    #[arg(long)]
+    pub allow_empty: bool,
 }
 
 /// Part files of one argument: the file, or the folder's `part-*.json`, sorted.
@@ -53,6 +57,14 @@ fn part_files(p: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
 /// Runs the subcommand.
 pub fn run(args: MergeArgs) -> anyhow::Result<()> {
+    // One writer of the folder --out is written into (readers of the parts are not blocked).
+    let _lock = match &args.out {
+        Some(out) => {
+            let dir = out.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+            Some(opgp::out_lock::lock(dir, "merge")?)
+        }
+        None => None,
+    };
     let mut parts = Vec::new();
     for a in &args.parts {
         for f in part_files(a)? {
@@ -75,6 +87,10 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
     let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
         .with_closed_loop(merged.closed_loop.as_ref())
         .with_transfers(merged.transfers.as_ref());
+    if report.scenes == 0 && !args.allow_empty {
+        let data: Vec<String> = args.parts.iter().map(|p| p.display().to_string()).collect();
+        bail!("{}", super::eval::no_scenes(&data, &report.skipped));
+    }
     if let Some(out) = &args.out {
         opgp::atomic_file::write(out, report.to_json().as_bytes())
             .with_context(|| format!("writing {}", out.display()))?;

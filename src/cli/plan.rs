@@ -39,8 +39,9 @@ pub struct PlanArgs {
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let compute = Compute::resolve(args.device)?;
     let device = compute.burn_device()?;
-    let net = NetworkStage1::load(&args.checkpoint, device)
-        .with_context(|| format!("loading the network from {}", args.checkpoint.display()))?;
+    let checkpoint = super::bundled(&args.checkpoint);
+    let net = NetworkStage1::load(&checkpoint, device)
+        .with_context(|| format!("loading the network from {}", checkpoint.display()))?;
     let refiner = Refiner::new(RefinerConfig::default(), compute.gpu())?;
     let scenario = super::scenario_at(&args.input, args.index)?;
     let features = FeatureConfig::opgp();

@@ -24,7 +24,8 @@ use opgp::womd::tfrecord::{ReaderOptions, expand_paths};
 /// (`{"skipped": [...], "repaired": [...]}`); they do not stop the run.
 #[derive(clap::Args, Debug)]
 pub struct PreprocessArgs {
-    /// WOMD TFRecord files or globs (quote globs).
+    /// WOMD TFRecord files, globs (quote globs) or folders (a folder means its `*.tfrecord*`
+    /// files, sorted; an error when it has none).
     #[arg(long, required = true, num_args = 1.., value_name = "FILES|GLOB")]
     pub input: Vec<String>,
     /// Output cache folder (created).
@@ -55,6 +56,10 @@ pub struct PreprocessArgs {
     /// the preset's or the config file's value; part of the cache's config hash.
     #[arg(long, value_name = "N")]
     pub anchor_stride: Option<usize>,
+    /// Accept inputs that give no samples at all (an empty cache); without it that is an
+    /// error (exit 1) for an unsharded run.
+    #[arg(long)]
+    pub allow_empty: bool,
 }
 
 /// (I, N) from `--shard`, or from the environment with `--num-shards`.
@@ -121,6 +126,9 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
     let all = expand_paths(&args.input)?;
     // Checked over every input, not just this shard's, so all shards of a job agree.
     let dests = shard_paths(&args.out, &all)?;
+    // One writer per shard of the cache folder (shards of one job write different files),
+    // taken once the inputs are known to be usable and before anything is written.
+    let _lock = opgp::out_lock::lock(&args.out, &format!("preprocess-{shard}-of-{num_shards}"))?;
     let files: Vec<(PathBuf, PathBuf)> = all
         .into_iter()
         .zip(dests)
@@ -186,6 +194,13 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
     }
     for (reason, n) in &repaired {
         eprintln!("  repaired: {n} x {reason}");
+    }
+    if samples == 0 && num_shards == 1 && !args.allow_empty {
+        anyhow::bail!(
+            "no samples made from {} ({scenarios} scenarios read): the cache in {} is empty (pass --allow-empty to accept that)",
+            args.input.join(" "),
+            args.out.display()
+        );
     }
     Ok(())
 }

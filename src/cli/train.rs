@@ -80,6 +80,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let (Some(config_file), Some(cache)) = (args.config.clone(), args.cache.clone()) else {
         anyhow::bail!("--config and --cache are required to train");
     };
+    // One trainer per run folder (two would interleave checkpoints).
+    let _lock = opgp::out_lock::lock(&args.out, "train")?;
     let mut config = if args.resume && args.out.join("config.toml").is_file() {
         // A resumed run keeps the config it started with.
         OpgpConfig::from_file(args.out.join("config.toml"))?

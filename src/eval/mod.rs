@@ -60,6 +60,9 @@ use thiserror::Error;
 /// without a route) are not errors: they are counted in [`EvalAccumulator::skipped`].
 #[derive(Debug, Error)]
 pub enum EvalError {
+    /// Ctrl-C or SIGTERM after a batch: its partial result was saved; a rerun resumes.
+    #[error(transparent)]
+    Interrupted(#[from] crate::interrupt::Interrupted),
     /// Stage 1 (the network) failed on a batch.
     #[error("stage 1 ({model}) failed: {source}")]
     Stage1 {

@@ -358,6 +358,8 @@ impl Run<'_> {
         if let Some(p) = self.path {
             self.state.write(p)?;
         }
+        // Ctrl-C / SIGTERM: stop here, with this batch (closed loop included) saved.
+        crate::interrupt::check()?;
         Ok(())
     }
 }

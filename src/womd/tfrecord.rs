@@ -516,18 +516,23 @@ impl Iterator for ScenarioStream {
     }
 }
 
-/// Expands each pattern: an existing path is taken as is; otherwise it is a glob (`*`, `?`,
+/// Expands each pattern: a folder means its TFRecord files ([`folder_records`], sorted; an
+/// error when it has none), an existing file is taken as is; otherwise it is a glob (`*`, `?`,
 /// `[..]`), whose matches are sorted. A pattern that matches nothing is an error, so a typo
 /// never silently reads zero files.
 pub fn expand_paths(patterns: &[impl AsRef<str>]) -> Result<Vec<PathBuf>, TfRecordError> {
     let mut out = Vec::new();
     for p in patterns {
         let p = p.as_ref();
+        let err = |reason: String| TfRecordError::Pattern { pattern: p.to_string(), reason };
+        if Path::new(p).is_dir() {
+            out.extend(folder_records(Path::new(p)).map_err(|e| err(e.to_string()))?);
+            continue;
+        }
         if Path::new(p).exists() {
             out.push(PathBuf::from(p));
             continue;
         }
-        let err = |reason: String| TfRecordError::Pattern { pattern: p.to_string(), reason };
         let mut matches: Vec<PathBuf> = glob::glob(p)
             .map_err(|e| err(format!("bad glob: {e}")))?
             .filter_map(Result::ok)
@@ -540,6 +545,29 @@ pub fn expand_paths(patterns: &[impl AsRef<str>]) -> Result<Vec<PathBuf>, TfReco
         out.extend(matches);
     }
     Ok(out)
+}
+
+/// The TFRecord files of a folder: its files whose name contains `.tfrecord` (`*.tfrecord*`:
+/// `x.tfrecord`, `x.tfrecord-00000-of-01000` as WOMD names them), sorted by name, not
+/// recursing; an error when there are none (a folder read as zero scenes would be a silent
+/// wrong answer).
+pub fn folder_records(dir: &Path) -> io::Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|f| {
+            f.is_file()
+                && f.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains(".tfrecord"))
+        })
+        .collect();
+    if v.is_empty() {
+        return Err(io::Error::new(
+            io::ErrorKind::NotFound,
+            "a folder with no TFRecord files (*.tfrecord*) in it",
+        ));
+    }
+    v.sort();
+    Ok(v)
 }
 
 /// Writes TFRecord records to any sink.

@@ -67,6 +67,9 @@ fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).expect("read dir").map(|e| e.expect("entry")) {
             let p = e.path();
+            if opgp::out_lock::is_lock_file(&p) {
+                continue; // holds the writer's pid: not an output
+            }
             if p.is_dir() {
                 stack.push(p);
             } else {

@@ -13,6 +13,7 @@ mod cache;
 mod cli;
 mod closed_loop;
 mod compare;
+mod edges;
 mod eval;
 mod features;
 mod hostile;
