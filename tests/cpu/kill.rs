@@ -287,3 +287,60 @@ fn train_killed_and_resumed_gives_the_uninterrupted_weights() {
     );
     assert_eq!(temporaries(&cut), Vec::<PathBuf>::new());
 }
+
+/// Ctrl-C during `opgp train` (after its first epoch's checkpoint): exit 130 and one line; the
+/// checkpoint of the last finished epoch is what is on disk (saved atomically at the epoch's
+/// end), and `--resume` redoes the interrupted epoch to the uninterrupted run's loss curve and
+/// bit-identical weights.
+#[test]
+fn train_interrupted_by_sigint_resumes_to_the_uninterrupted_weights() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let inputs = synth(&dir.path().join("in"), "10", "1");
+    let cache = dir.path().join("cache");
+    let status = opgp()
+        .arg("preprocess")
+        .arg("--input")
+        .args(&inputs)
+        .arg("--out")
+        .arg(&cache)
+        .status()
+        .expect("preprocess");
+    assert!(status.success());
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
+    let run = |out: &Path| {
+        let mut c = opgp();
+        c.arg("train").arg("--config").arg(&config).arg("--cache").arg(&cache);
+        c.arg("--out").arg(out).args(["--epochs", "4", "--device", "cpu", "--resume"]);
+        c
+    };
+    let (full, cut) = (dir.path().join("full"), dir.path().join("cut"));
+    full_run(&mut run(&full));
+    let child = run(&cut).stderr(Stdio::piped()).spawn().expect("start opgp");
+    let state = cut.join("checkpoint").join("state.json");
+    let t = Instant::now();
+    while !state.exists() && t.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let sent = Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    assert!(sent.expect("kill").success());
+    let out = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert_eq!(err.lines().filter(|l| l.contains("interrupted by SIGINT")).count(), 1, "{err}");
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).expect("state")).expect("json");
+    let epochs = saved["epochs_done"].as_u64().expect("epochs_done");
+    assert!((1..4).contains(&epochs), "{epochs} epochs saved");
+    full_run(&mut run(&cut));
+    assert_eq!(curve(&cut), curve(&full), "resumed loss curve differs");
+    let _rng = common_rng::rng_lock();
+    let weights = |run: &Path| {
+        let (model, _) = opgp::train::load_run(run, &burn::tensor::Device::ndarray())
+            .expect("final checkpoint loads");
+        flat_weights(&model)
+    };
+    let (a, b) = (weights(&cut), weights(&full));
+    assert!(a.len() > 1000 && a.len() == b.len(), "{} weights", a.len());
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "weights differ");
+    assert_eq!(temporaries(&cut), Vec::<PathBuf>::new());
+}
