@@ -84,8 +84,9 @@ pub struct EvalArgs {
     /// Scenarios (or cached samples) per batch.
     #[arg(long, default_value_t = 8, value_name = "N")]
     pub batch: usize,
-    /// Accept an input with no scenes: report them with every rate and mean `null` (JSON) or
-    /// `–` (Markdown) and exit 0. Without it, zero scenes evaluated is an error (exit 1).
+    /// Accept an input without a single scenario: report it with every rate and mean `null`
+    /// (JSON) or `–` (Markdown) and exit 0. Without it that is an error (exit 1). Scenes
+    /// that were all skipped are reported (with their reasons) either way.
     #[arg(long)]
     pub allow_empty: bool,
     /// Ignore this shard's earlier partial result and start over.
@@ -231,19 +232,30 @@ fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
     Ok(EvalInput::TfRecord { files, features: FeatureConfig::opgp() })
 }
 
-/// The error of a run that evaluated no scenes: what was read, why nothing counted, and the
-/// flag that accepts it.
-pub fn no_scenes(data: &[String], skipped: &std::collections::BTreeMap<String, u64>) -> String {
+/// Whether a run over `scenes` evaluated and `skipped` counted scenes must stop (unless
+/// `--allow-empty`): an input without a single scene. Scenes that were all skipped are a
+/// report of their own (the counted reasons, every rate `null`), with a warning.
+pub fn refuse_empty(
+    data: &[String],
+    scenes: u64,
+    skipped: &std::collections::BTreeMap<String, u64>,
+    allow_empty: bool,
+) -> anyhow::Result<()> {
     let what = if data.is_empty() { DEFAULT_DATA.to_string() } else { data.join(" ") };
-    let why = if skipped.is_empty() {
-        "it holds no scenario records".to_string()
-    } else {
-        let parts: Vec<String> = skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
-        format!("every scene was skipped ({})", parts.join(", "))
-    };
-    format!(
-        "no scenes evaluated from {what}: {why}; a report over zero scenes has no rates (pass --allow-empty to write one anyway, with null rates)"
-    )
+    if scenes > 0 || allow_empty {
+        return Ok(());
+    }
+    if skipped.is_empty() {
+        bail!(
+            "no scenes in {what}: it holds no scenario records, and a report over zero scenes has no rates (pass --allow-empty to write one anyway, with null rates)"
+        );
+    }
+    let parts: Vec<String> = skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
+    eprintln!(
+        "warning: no scene of {what} could be evaluated ({} skipped): every rate and mean is null",
+        parts.join(", ")
+    );
+    Ok(())
 }
 
 /// Stage 1 from the arguments.
@@ -372,9 +384,7 @@ fn run_compare(
     let report = compare(input, &models, compute.gpu(), &options, &mut |n| bar.set_position(n))
         .context("comparing the baselines")?;
     bar.finish_and_clear();
-    if report.compare.scenes == 0 && !args.allow_empty {
-        bail!("{}", no_scenes(&args.data, &report.compare.skipped));
-    }
+    refuse_empty(&args.data, report.compare.scenes, &report.compare.skipped, args.allow_empty)?;
     let t = &report.compare.timings;
     eprintln!(
         "compared on {} scenes in {:.1} s (features {:.1} s, stage 1 {}, stage 2 and metrics {:.1} s)",
@@ -497,10 +507,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if let Some(path) = &outcome.path {
         eprintln!("partial result: {}", path.display());
     }
-    if report.scenes == 0 && !args.allow_empty {
-        if shard.count == 1 {
-            bail!("{}", no_scenes(&args.data, &report.skipped));
-        }
+    if shard.count == 1 {
+        refuse_empty(&args.data, report.scenes, &report.skipped, args.allow_empty)?;
+    } else if report.scenes == 0 {
         // Other shards may hold the scenes: `opgp merge` refuses an empty total.
         eprintln!("warning: shard {}/{} evaluated no scenes", shard.index, shard.count);
     }

@@ -27,8 +27,8 @@ pub struct MergeArgs {
     /// Merge even when shards are missing or unfinished (the numbers then cover only them).
     #[arg(long)]
     pub allow_incomplete: bool,
-    /// Accept parts with no scenes in total (every rate and mean `null` / `–`); without it
-    /// an empty merge is an error.
+    /// Accept parts without a single scene in total (every rate and mean `null` / `–`);
+    /// without it that is an error (parts whose scenes were all skipped are reported).
     #[arg(long)]
     pub allow_empty: bool,
 }
@@ -87,10 +87,8 @@ pub fn run(args: MergeArgs) -> anyhow::Result<()> {
     let report = EvalReport::new(&merged.accumulator, &merged.device, &merged.stage1)
         .with_closed_loop(merged.closed_loop.as_ref())
         .with_transfers(merged.transfers.as_ref());
-    if report.scenes == 0 && !args.allow_empty {
-        let data: Vec<String> = args.parts.iter().map(|p| p.display().to_string()).collect();
-        bail!("{}", super::eval::no_scenes(&data, &report.skipped));
-    }
+    let data: Vec<String> = args.parts.iter().map(|p| p.display().to_string()).collect();
+    super::eval::refuse_empty(&data, report.scenes, &report.skipped, args.allow_empty)?;
     if let Some(out) = &args.out {
         opgp::atomic_file::write(out, report.to_json().as_bytes())
             .with_context(|| format!("writing {}", out.display()))?;

@@ -74,7 +74,7 @@ fn no_scenes_is_an_error_and_allow_empty_reports_nulls() {
     assert!(!ok, "an empty input exited 0: {err}");
     let lines = error_lines(&err);
     assert_eq!(lines.len(), 1, "{err}");
-    assert!(lines[0].contains("no scenes") && lines[0].contains("--allow-empty"), "{err}");
+    assert!(lines[0].contains("no scenes in") && lines[0].contains("--allow-empty"), "{err}");
     assert!(lines[0].contains("empty.tfrecord"), "names the input: {err}");
     assert!(!out.join("report.json").exists(), "no report of zero scenes without the flag");
 
