@@ -53,8 +53,15 @@ fn main() -> std::process::ExitCode {
     }
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
-    // Ctrl-C / SIGTERM stop the long loops between batches (see `opgp::interrupt`).
-    if let Err(e) = opgp::interrupt::install() {
+    // Ctrl-C / SIGTERM stop the long loops that save between batches (see
+    // `opgp::interrupt`); every other command keeps the default (the first Ctrl-C ends it).
+    let saves_between_batches = match &cli.command {
+        Command::Eval(a) => !a.compare,
+        Command::Train(a) => !a.validate_only,
+        Command::Preprocess(_) => true,
+        _ => false,
+    };
+    if saves_between_batches && let Err(e) = opgp::interrupt::install() {
         eprintln!("warning: Ctrl-C will not stop cleanly: {e}");
     }
     let result = match cli.command {

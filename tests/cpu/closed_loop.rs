@@ -475,7 +475,13 @@ fn closed_loop_shards_merge_to_the_single_run() {
             "time_to_first_overlap_s",
         ] {
             assert!(c[m].get(k).is_some(), "closed_loop.{m}.{k}");
-            assert!(c[m]["ci95"][k].is_array(), "closed_loop.{m}.ci95.{k}");
+            // An interval exactly where there is a value (a mean over no scenes has neither).
+            assert_eq!(
+                c[m]["ci95"][k].is_array(),
+                c[m][k].is_number(),
+                "closed_loop.{m}.ci95.{k} beside {}",
+                c[m][k]
+            );
         }
     }
     for k in ["overlap_rate", "offroad_rate", "progress_ratio", "log_divergence_m"] {

@@ -195,7 +195,14 @@ fn eval_killed_and_rerun_gives_the_uninterrupted_report() {
     }
     full_run(&mut run(&cut));
     assert!(kills > 0, "no run was killed");
-    let report = |d: &Path| std::fs::read(d.join("report.json")).expect("report.json");
+    // Byte for byte but for `timings`, which measures the process (peak memory).
+    let report = |d: &Path| {
+        let text = std::fs::read_to_string(d.join("report.json")).expect("report.json");
+        let mut v: serde_json::Value = serde_json::from_str(&text).expect("report parses");
+        let t = v.as_object_mut().and_then(|o| o.remove("timings"));
+        assert!(t.is_some_and(|t| t["vm_hwm_kib"].is_u64()), "timings.vm_hwm_kib in {text}");
+        serde_json::to_vec(&v).expect("json")
+    };
     assert_eq!(report(&cut), report(&full), "resumed report differs from the uninterrupted one");
     let md = |d: &Path| std::fs::read(d.join("report.md")).expect("report.md");
     assert_eq!(md(&cut), md(&full));

@@ -249,8 +249,10 @@ fn accumulator_rates_and_merge() {
         (r.off_route_rate_all.expect("scenes") - 2.0 / 3.0).abs() < 1e-9
             && (r.off_route_rate.expect("scenes") - 2.0 / 3.0).abs() < 1e-9
     );
-    // Every ground truth runs the light, so the relative red-light rate has no denominator: 0.
-    assert_eq!((r.red_light_rate_all, r.red_light_rate), (Some(1.0), Some(0.0)));
+    // Every ground truth runs the light, so the relative red-light rate has no denominator:
+    // no rate (null), not 0, and no interval.
+    assert_eq!((r.red_light_rate_all, r.red_light_rate), (Some(1.0), None));
+    assert!(r.ci("red_light_rate").is_none() && r.ci("red_light_rate_all").is_some());
 }
 
 #[test]
