@@ -19,7 +19,9 @@ if [[ $bin == *.gz ]]; then gunzip -c "$bin" >"$dir/opgp"; chmod +x "$dir/opgp";
 shards=$((large / small))
 # One synthetic set of LARGE scenes in LARGE/SMALL shards of SMALL: the small run reads the
 # first shard, the large run all of them (the same kind of scenes, nested).
-"$bin" synth --out "$dir/data" --scenarios "$large" --shards "$shards" --seed 30 >"$dir/synth.log" 2>&1
+# Kept between runs in one SOAK_DIR (say, once per stage 1).
+last=$(printf '%s/data/synth-%05d-of-%05d.tfrecord' "$dir" $((shards - 1)) "$shards")
+[ -f "$last" ] || "$bin" synth --out "$dir/data" --scenarios "$large" --shards "$shards" --seed 30 >"$dir/synth.log" 2>&1
 run() { # N FILES...: one eval, prints "N scenes: S s, peak KiB"
   local n=$1; shift
   local t0=$SECONDS
