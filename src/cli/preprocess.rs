@@ -160,7 +160,8 @@ pub fn run(args: PreprocessArgs) -> anyhow::Result<()> {
                     bar.set_message(format!("{} scenarios", done + n))
                 })
             })
-            .with_context(|| format!("building {} from {}", dest.display(), file.display()))?;
+            // The shard's own path is in every error below this (named once, not twice).
+            .with_context(|| format!("building the cache shard of {}", file.display()))?;
         scenarios += report.scenarios;
         samples += report.samples;
         if report.resumed {
