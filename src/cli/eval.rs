@@ -49,14 +49,17 @@ pub enum Baseline {
 /// an interrupted shard continues where it stopped.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    /// Training run folder (or checkpoint file) of the network. Without it, `--baseline`.
+    /// Training run folder (or checkpoint file) of the network. Default: the bundled model
+    /// (assets/models/small, found beside the current folder or where the binary was built);
+    /// an error if it is missing, never a silent fallback to a baseline.
     #[arg(long, value_name = "RUN")]
     pub checkpoint: Option<PathBuf>,
-    /// Network-free stage 1 to use when no checkpoint is given.
+    /// Network-free stage 1 instead of a network (`cv`: constant velocity).
     #[arg(long, value_enum, conflicts_with = "checkpoint")]
     pub baseline: Option<Baseline>,
-    /// WOMD TFRecord files or globs (quote globs), or one sample-cache folder from
-    /// `opgp preprocess`. Default: assets/data/val/*.tfrecord plus the real scenario in
+    /// WOMD TFRecord files, globs (quote globs) or folders (a folder means its `*.tfrecord*`
+    /// files, sorted), or one sample-cache folder from `opgp preprocess` (a folder holding
+    /// `*.opgc` shards). Default: assets/data/val/*.tfrecord plus the real scenario in
     /// ../shared/womd when present.
     #[arg(long, num_args = 1.., value_name = "FILES|CACHE")]
     pub data: Vec<String>,
@@ -81,6 +84,11 @@ pub struct EvalArgs {
     /// Scenarios (or cached samples) per batch.
     #[arg(long, default_value_t = 8, value_name = "N")]
     pub batch: usize,
+    /// Accept an input without a single scenario: report it with every rate and mean `null`
+    /// (JSON) or `–` (Markdown) and exit 0. Without it that is an error (exit 1). Scenes
+    /// that were all skipped are reported (with their reasons) either way.
+    #[arg(long)]
+    pub allow_empty: bool,
     /// Ignore this shard's earlier partial result and start over.
     #[arg(long)]
     pub fresh: bool,
@@ -208,7 +216,13 @@ fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
     let data = if data.is_empty() { default_data() } else { data.to_vec() };
     if let [one] = data.as_slice() {
         let p = Path::new(one);
-        if p.is_dir() || p.extension().is_some_and(|e| e == opgp::cache::EXTENSION) {
+        // A folder is a cache when it holds shards (or is empty of TFRecords and has a cache
+        // config); otherwise its TFRecord files are the data (`expand_paths`).
+        let is_cache_dir = p.is_dir()
+            && (!opgp::cache::shard_files(p)?.is_empty()
+                || (opgp::womd::tfrecord::folder_records(p).is_err()
+                    && p.join("features.json").is_file()));
+        if is_cache_dir || p.extension().is_some_and(|e| e == opgp::cache::EXTENSION) {
             let dir = if p.is_dir() { p } else { p.parent().unwrap_or(Path::new(".")) };
             let features = opgp::cache::folder_config(dir)?.unwrap_or_else(FeatureConfig::opgp);
             return Ok(EvalInput::Cache { path: p.to_path_buf(), features });
@@ -216,6 +230,32 @@ fn input_of(data: &[String]) -> anyhow::Result<EvalInput> {
     }
     let files = expand_paths(&data).context("finding the evaluation data")?;
     Ok(EvalInput::TfRecord { files, features: FeatureConfig::opgp() })
+}
+
+/// Whether a run over `scenes` evaluated and `skipped` counted scenes must stop (unless
+/// `--allow-empty`): an input without a single scene. Scenes that were all skipped are a
+/// report of their own (the counted reasons, every rate `null`), with a warning.
+pub fn refuse_empty(
+    data: &[String],
+    scenes: u64,
+    skipped: &std::collections::BTreeMap<String, u64>,
+    allow_empty: bool,
+) -> anyhow::Result<()> {
+    let what = if data.is_empty() { DEFAULT_DATA.to_string() } else { data.join(" ") };
+    if scenes > 0 || allow_empty {
+        return Ok(());
+    }
+    if skipped.is_empty() {
+        bail!(
+            "no scenes in {what}: it holds no scenario records, and a report over zero scenes has no rates (pass --allow-empty to write one anyway, with null rates)"
+        );
+    }
+    let parts: Vec<String> = skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
+    eprintln!(
+        "warning: no scene of {what} could be evaluated ({} skipped): every rate and mean is null",
+        parts.join(", ")
+    );
+    Ok(())
 }
 
 /// Stage 1 from the arguments.
@@ -228,16 +268,17 @@ fn stage1_of(args: &EvalArgs, compute: &Compute) -> anyhow::Result<Box<dyn Stage
                     ckpt.display()
                 );
             }
-            run_folder_of(ckpt)
+            run_folder_of(&super::bundled(ckpt))
         }
         (None, Some(Baseline::Cv)) => return Ok(Box::new(ConstantVelocity)),
         (None, None) => {
-            let bundled = PathBuf::from(BUNDLED_MODEL);
+            // Constant velocity only when asked for: a missing model is an error.
+            let bundled = super::bundled(Path::new(BUNDLED_MODEL));
             if !bundled.join("config.toml").is_file() {
-                eprintln!(
-                    "note: no --checkpoint and no bundled model at {BUNDLED_MODEL}: stage 1 is the constant-velocity baseline"
+                bail!(
+                    "no bundled model at {BUNDLED_MODEL} (nor at {}): give --checkpoint RUN, or --baseline cv for the constant-velocity baseline",
+                    Path::new(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL).display()
                 );
-                return Ok(Box::new(ConstantVelocity));
             }
             bundled
         }
@@ -314,16 +355,17 @@ fn run_compare(
     compute: &Compute,
     device: String,
 ) -> anyhow::Result<()> {
+    let run_of = |p: &Path| run_folder_of(&super::bundled(p));
     let opgp = network_of(
-        &run_folder_of(args.checkpoint.as_deref().unwrap_or(Path::new(BUNDLED_MODEL))),
+        &run_of(args.checkpoint.as_deref().unwrap_or(Path::new(BUNDLED_MODEL))),
         compute,
         &[PlanHeadKind::Modes],
     )
     .context("the OPGP network (--checkpoint)")?;
-    let dim = network_of(&run_folder_of(&args.dim_checkpoint), compute, &[PlanHeadKind::Dim])
+    let dim = network_of(&run_of(&args.dim_checkpoint), compute, &[PlanHeadKind::Dim])
         .context("the DIM baseline (--dim-checkpoint)")?;
     let occupancy_only =
-        network_of(&run_folder_of(&args.occupancy_only_checkpoint), compute, &[PlanHeadKind::None])
+        network_of(&run_of(&args.occupancy_only_checkpoint), compute, &[PlanHeadKind::None])
             .context("the occupancy-only baseline (--occupancy-only-checkpoint)")?;
     let models = CompareModels {
         opgp: opgp.as_ref(),
@@ -342,6 +384,7 @@ fn run_compare(
     let report = compare(input, &models, compute.gpu(), &options, &mut |n| bar.set_position(n))
         .context("comparing the baselines")?;
     bar.finish_and_clear();
+    refuse_empty(&args.data, report.compare.scenes, &report.compare.skipped, args.allow_empty)?;
     let t = &report.compare.timings;
     eprintln!(
         "compared on {} scenes in {:.1} s (features {:.1} s, stage 1 {}, stage 2 and metrics {:.1} s)",
@@ -378,6 +421,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let shard =
         ShardSpec::resolve(args.shard.as_deref(), args.num_shards, |v| std::env::var(v).ok())?;
     let input = input_of(&args.data)?;
+    // One writer per shard of an output folder; taken before anything is written there.
+    let lock_name = if args.compare {
+        "eval-compare".to_string()
+    } else {
+        format!("eval-{}", shard.file_name().trim_end_matches(".json"))
+    };
+    let _lock = opgp::out_lock::lock(&args.out, &lock_name)?;
     let compute = Compute::resolve(args.device).context("choosing the device")?;
     let device = match &compute {
         Compute::Gpu(g) => format!("gpu: {}", g.summary()),
@@ -464,14 +514,16 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         eprintln!("partial result: {}", path.display());
     }
     if shard.count == 1 {
-        // report.json is a pure function of the results (a resumed run writes the same
-        // bytes); the run's timings go beside it.
+        refuse_empty(&args.data, report.scenes, &report.skipped, args.allow_empty)?;
+    } else if report.scenes == 0 {
+        // Other shards may hold the scenes: `opgp merge` refuses an empty total.
+        eprintln!("warning: shard {}/{} evaluated no scenes", shard.index, shard.count);
+    }
+    if shard.count == 1 {
+        // The results and, beside them, the run's `timings` (what a resumed run changes).
         let json = args.out.join("report.json");
-        opgp::atomic_file::write(&json, report.to_json().as_bytes())
+        opgp::atomic_file::write(&json, report.to_json_with_timings(&timings)?.as_bytes())
             .with_context(|| format!("writing {}", json.display()))?;
-        let tj = args.out.join("timings.json");
-        opgp::atomic_file::write(&tj, serde_json::to_string(&timings)?.as_bytes())
-            .with_context(|| format!("writing {}", tj.display()))?;
         let md = args.out.join("report.md");
         opgp::atomic_file::write(&md, report.to_markdown().as_bytes())
             .with_context(|| format!("writing {}", md.display()))?;

@@ -399,7 +399,7 @@ fn accumulator_sums_are_exact_and_paired_counts_hand_derived() {
     for x in [1.0, 2.0, 3.0, 4.0] {
         s.add(x);
     }
-    close(s.mean(), 2.5, 1e-12, "mean");
+    close(s.mean().expect("four values"), 2.5, 1e-12, "mean");
     // Sample sd of 1..4 = √(5/3); t(0.975, 3) = 3.182446305284263.
     let half = 3.182446305284263 * (5.0f64 / 3.0).sqrt() / 2.0;
     let ci = s.ci95();
@@ -475,7 +475,13 @@ fn closed_loop_shards_merge_to_the_single_run() {
             "time_to_first_overlap_s",
         ] {
             assert!(c[m].get(k).is_some(), "closed_loop.{m}.{k}");
-            assert!(c[m]["ci95"][k].is_array(), "closed_loop.{m}.ci95.{k}");
+            // An interval exactly where there is a value (a mean over no scenes has neither).
+            assert_eq!(
+                c[m]["ci95"][k].is_array(),
+                c[m][k].is_number(),
+                "closed_loop.{m}.ci95.{k} beside {}",
+                c[m][k]
+            );
         }
     }
     for k in ["overlap_rate", "offroad_rate", "progress_ratio", "log_divergence_m"] {

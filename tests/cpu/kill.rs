@@ -67,6 +67,9 @@ fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).expect("read dir").map(|e| e.expect("entry")) {
             let p = e.path();
+            if opgp::out_lock::is_lock_file(&p) {
+                continue; // holds the writer's pid: not an output
+            }
             if p.is_dir() {
                 stack.push(p);
             } else {
@@ -192,7 +195,14 @@ fn eval_killed_and_rerun_gives_the_uninterrupted_report() {
     }
     full_run(&mut run(&cut));
     assert!(kills > 0, "no run was killed");
-    let report = |d: &Path| std::fs::read(d.join("report.json")).expect("report.json");
+    // Byte for byte but for `timings`, which measures the process (peak memory).
+    let report = |d: &Path| {
+        let text = std::fs::read_to_string(d.join("report.json")).expect("report.json");
+        let mut v: serde_json::Value = serde_json::from_str(&text).expect("report parses");
+        let t = v.as_object_mut().and_then(|o| o.remove("timings"));
+        assert!(t.is_some_and(|t| t["vm_hwm_kib"].is_u64()), "timings.vm_hwm_kib in {text}");
+        serde_json::to_vec(&v).expect("json")
+    };
     assert_eq!(report(&cut), report(&full), "resumed report differs from the uninterrupted one");
     let md = |d: &Path| std::fs::read(d.join("report.md")).expect("report.md");
     assert_eq!(md(&cut), md(&full));
@@ -282,5 +292,62 @@ fn train_killed_and_resumed_gives_the_uninterrupted_weights() {
         a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()) && a.len() == b.len(),
         "resumed weights differ from the uninterrupted ones"
     );
+    assert_eq!(temporaries(&cut), Vec::<PathBuf>::new());
+}
+
+/// Ctrl-C during `opgp train` (after its first epoch's checkpoint): exit 130 and one line; the
+/// checkpoint of the last finished epoch is what is on disk (saved atomically at the epoch's
+/// end), and `--resume` redoes the interrupted epoch to the uninterrupted run's loss curve and
+/// bit-identical weights.
+#[test]
+fn train_interrupted_by_sigint_resumes_to_the_uninterrupted_weights() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let inputs = synth(&dir.path().join("in"), "10", "1");
+    let cache = dir.path().join("cache");
+    let status = opgp()
+        .arg("preprocess")
+        .arg("--input")
+        .args(&inputs)
+        .arg("--out")
+        .arg(&cache)
+        .status()
+        .expect("preprocess");
+    assert!(status.success());
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
+    let run = |out: &Path| {
+        let mut c = opgp();
+        c.arg("train").arg("--config").arg(&config).arg("--cache").arg(&cache);
+        c.arg("--out").arg(out).args(["--epochs", "4", "--device", "cpu", "--resume"]);
+        c
+    };
+    let (full, cut) = (dir.path().join("full"), dir.path().join("cut"));
+    full_run(&mut run(&full));
+    let child = run(&cut).stderr(Stdio::piped()).spawn().expect("start opgp");
+    let state = cut.join("checkpoint").join("state.json");
+    let t = Instant::now();
+    while !state.exists() && t.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let sent = Command::new("kill").args(["-INT", &child.id().to_string()]).status();
+    assert!(sent.expect("kill").success());
+    let out = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert_eq!(err.lines().filter(|l| l.contains("interrupted by SIGINT")).count(), 1, "{err}");
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).expect("state")).expect("json");
+    let epochs = saved["epochs_done"].as_u64().expect("epochs_done");
+    assert!((1..4).contains(&epochs), "{epochs} epochs saved");
+    full_run(&mut run(&cut));
+    assert_eq!(curve(&cut), curve(&full), "resumed loss curve differs");
+    let _rng = common_rng::rng_lock();
+    let weights = |run: &Path| {
+        let (model, _) = opgp::train::load_run(run, &burn::tensor::Device::ndarray())
+            .expect("final checkpoint loads");
+        flat_weights(&model)
+    };
+    let (a, b) = (weights(&cut), weights(&full));
+    assert!(a.len() > 1000 && a.len() == b.len(), "{} weights", a.len());
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "weights differ");
     assert_eq!(temporaries(&cut), Vec::<PathBuf>::new());
 }

@@ -14,6 +14,7 @@ mod cli;
 mod closed_loop;
 mod compare;
 mod cpu_backends;
+mod edges;
 mod eval;
 mod features;
 mod hostile;
