@@ -87,6 +87,22 @@ fn info_reports_adapters_and_backend() {
     assert!(stdout.contains(&format!("burn fusion + autotune: {want}")), "{stdout}");
 }
 
+/// The median of a bench report's `runs_s`, which must hold `n` timed runs.
+fn median_run(v: &serde_json::Value, n: usize) -> f64 {
+    let mut runs: Vec<f64> =
+        v["runs_s"].as_array().expect("runs").iter().filter_map(|x| x.as_f64()).collect();
+    assert_eq!(runs.len(), n);
+    runs.sort_by(f64::total_cmp);
+    runs[n / 2]
+}
+
+/// `v[key]` is `want`, to float-parsing precision (serde_json's default float parsing may be
+/// one ulp off what was printed).
+fn assert_close(v: &serde_json::Value, key: &str, want: f64) {
+    let got = v[key].as_f64().expect("a number");
+    assert!((got - want).abs() <= 1e-12 * want.abs(), "{key}: {got} vs {want}");
+}
+
 #[test]
 fn bench_forward_reports_one_json_object() {
     let cfg = format!("{}/assets/configs/tiny.toml", env!("CARGO_MANIFEST_DIR"));
@@ -110,17 +126,9 @@ fn bench_forward_reports_one_json_object() {
     assert_eq!(v["device"], "cpu");
     assert_eq!(v["batch"], 2);
     assert_eq!(v["grid"], 128);
-    let mut runs: Vec<f64> =
-        v["runs_s"].as_array().expect("runs").iter().filter_map(|x| x.as_f64()).collect();
-    assert_eq!(runs.len(), 3);
-    runs.sort_by(f64::total_cmp);
-    // serde_json's default float parsing may be one ulp off what was printed.
-    let close = |key: &str, want: f64| {
-        let got = v[key].as_f64().expect("a number");
-        assert!((got - want).abs() <= 1e-12 * want.abs(), "{key}: {got} vs {want}");
-    };
-    close("seconds_per_batch", runs[1]); // the median pass
-    close("samples_per_s", 2.0 / runs[1]);
+    let median = median_run(&v, 3);
+    assert_close(&v, "seconds_per_batch", median);
+    assert_close(&v, "samples_per_s", 2.0 / median);
     let (ok, _, stderr) = opgp(&["bench", "forward", "--batch", "0", "--device", "cpu"]);
     assert!(!ok && stderr.contains("--batch must be at least 1"), "{stderr}");
 }
@@ -167,17 +175,10 @@ fn bench_train_reports_steps_and_samples_per_second() {
         let cores = std::thread::available_parallelism().map(|n| n.get() as u64).unwrap_or(1);
         let want = if name == "flex" { cores.min(2) } else { 1 };
         assert_eq!(replicas, want, "{name}");
-        let mut runs: Vec<f64> =
-            v["runs_s"].as_array().expect("runs").iter().filter_map(|x| x.as_f64()).collect();
-        assert_eq!(runs.len(), 3);
-        runs.sort_by(f64::total_cmp);
-        let close = |key: &str, want: f64| {
-            let got = v[key].as_f64().expect("a number");
-            assert!((got - want).abs() <= 1e-12 * want.abs(), "{key}: {got} vs {want}");
-        };
-        close("seconds_per_step", runs[1]);
-        close("steps_per_s", 1.0 / runs[1]);
-        close("samples_per_s", 2.0 / runs[1]);
+        let median = median_run(&v, 3);
+        assert_close(&v, "seconds_per_step", median);
+        assert_close(&v, "steps_per_s", 1.0 / median);
+        assert_close(&v, "samples_per_s", 2.0 / median);
     }
     let (ok, _, stderr) = run(Some("cuda"));
     assert!(!ok && stderr.contains("expected flex or ndarray"), "{stderr}");
