@@ -170,14 +170,60 @@ pub struct RecordReader<R> {
 
 const CHUNK: usize = 1 << 16;
 
-impl RecordReader<File> {
-    /// Opens a file.
+/// What a TFRecord file is read through: the file itself, or a gzip decoder over it
+/// (TensorFlow's `compression_type="GZIP"`, `*.tfrecord.gz`), as [`RecordReader::open`] finds
+/// from the file's first bytes.
+pub enum FileSource {
+    /// An uncompressed file.
+    Plain(File),
+    /// A gzip-compressed file, every member in turn (as `gunzip` reads them). Offsets in
+    /// errors count decompressed bytes.
+    Gzip(Box<flate2::read::MultiGzDecoder<io::BufReader<File>>>),
+}
+
+impl Read for FileSource {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        match self {
+            Self::Plain(f) => f.read(buf),
+            Self::Gzip(g) => g.read(buf),
+        }
+    }
+}
+
+/// Whether `head` (a file's first bytes) starts a gzip stream rather than a TFRecord: gzip's
+/// magic and deflate method (1f 8b 08), and not a TFRecord header whose length CRC holds (a
+/// first record of a length whose low bytes happen to spell the magic).
+fn is_gzip(head: &[u8]) -> bool {
+    if !head.starts_with(&[0x1f, 0x8b, 0x08]) {
+        return false;
+    }
+    match (head.get(..8), head.get(8..12)) {
+        (Some(len), Some(crc)) => {
+            masked_crc(len) != u32::from_le_bytes([crc[0], crc[1], crc[2], crc[3]])
+        }
+        _ => true,
+    }
+}
+
+impl RecordReader<FileSource> {
+    /// Opens a file, uncompressed or gzip-compressed (told apart by its first bytes, not its
+    /// name).
     pub fn open(path: impl AsRef<Path>, options: ReaderOptions) -> Result<Self, TfRecordError> {
+        use std::io::{Seek, SeekFrom};
         let path = path.as_ref().to_path_buf();
         let io = |source| TfRecordError::Io { path: path.clone(), offset: 0, source };
-        let file = File::open(&path).map_err(io)?;
+        let mut file = File::open(&path).map_err(io)?;
         let total = file.metadata().map_err(io)?.len();
-        Ok(Self::with_len(file, path, Some(total), options))
+        let mut head = Vec::with_capacity(HEADER_BYTES as usize);
+        (&mut file).take(HEADER_BYTES).read_to_end(&mut head).map_err(io)?;
+        file.seek(SeekFrom::Start(0)).map_err(io)?;
+        if is_gzip(&head) {
+            let gz = flate2::read::MultiGzDecoder::new(io::BufReader::new(file));
+            // The decompressed length is unknown: claimed lengths are bounded by
+            // `max_record_bytes` and payloads read as they arrive.
+            return Ok(Self::with_len(FileSource::Gzip(Box::new(gz)), path, None, options));
+        }
+        Ok(Self::with_len(FileSource::Plain(file), path, Some(total), options))
     }
 }
 
@@ -440,7 +486,7 @@ pub struct ScenarioSource {
 /// never a whole shard set.
 pub struct ScenarioStream {
     paths: std::vec::IntoIter<PathBuf>,
-    current: Option<(RecordReader<File>, usize)>,
+    current: Option<(RecordReader<FileSource>, usize)>,
     options: ReaderOptions,
     skipped: Vec<TfRecordError>,
     failed: bool,

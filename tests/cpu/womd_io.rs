@@ -346,3 +346,105 @@ fn a_huge_claimed_length_is_refused_before_allocating() {
         matches!(r.next_record(), Some(Err(TfRecordError::TooLarge { length, .. })) if length == 1 << 40)
     );
 }
+
+/// gzip-compressed bytes of `data` as one member (`flate2`, default level).
+fn gzip(data: &[u8]) -> Vec<u8> {
+    use std::io::Write;
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    e.write_all(data).expect("gzip");
+    e.finish().expect("gzip")
+}
+
+/// Three small scenarios (ids differ) as one uncompressed TFRecord file's bytes.
+fn three_records() -> (Vec<Scenario>, Vec<u8>) {
+    let scenes: Vec<Scenario> = (0..3)
+        .map(|i| Scenario { scenario_id: Some(format!("gz-{i}")), ..small_scenario() })
+        .collect();
+    let mut w = RecordWriter::new(Vec::new());
+    for s in &scenes {
+        w.write_scenario(s).expect("write");
+    }
+    (scenes, w.finish().expect("finish"))
+}
+
+/// TensorFlow's GZIP TFRecords: the same scenarios and record offsets as the uncompressed
+/// file, whether the file is one gzip member or several (as `cat a.gz b.gz` makes), told
+/// apart by the bytes, not the name.
+#[test]
+fn gzip_tfrecords_read_like_the_uncompressed_file() {
+    let (scenes, plain) = three_records();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let offsets = |p: &std::path::Path| -> Vec<(u64, String)> {
+        let mut r = RecordReader::open(p, ReaderOptions::default()).expect("open");
+        std::iter::from_fn(|| r.next_scenario())
+            .map(|x| x.expect("record"))
+            .map(|(o, s)| (o, s.scenario_id().to_string()))
+            .collect()
+    };
+    let plain_path = dir.path().join("a.tfrecord");
+    std::fs::write(&plain_path, &plain).expect("write");
+    let want = offsets(&plain_path);
+    assert_eq!(want.len(), 3);
+    assert_eq!(want[2].1, "gz-2");
+    let one = dir.path().join("one.tfrecord.gz");
+    std::fs::write(&one, gzip(&plain)).expect("write");
+    assert_eq!(offsets(&one), want);
+    // Two members, cut inside the second record: the reader joins them.
+    let cut = want[1].0 as usize + 7;
+    let mut two = gzip(&plain[..cut]);
+    two.extend(gzip(&plain[cut..]));
+    let named_plain = dir.path().join("two.tfrecord"); // no .gz: the bytes decide
+    std::fs::write(&named_plain, two).expect("write");
+    assert_eq!(offsets(&named_plain), want);
+    assert_eq!(
+        read_scenarios(&one, ReaderOptions::default()).expect("read"),
+        scenes,
+        "read_scenarios decodes the gzip file"
+    );
+}
+
+/// A corrupt record inside a gzip file is the same CRC error as in the uncompressed file,
+/// at the same (decompressed) offset; a damaged gzip stream is an I/O error naming the file;
+/// an uncompressed file whose first bytes spell gzip's magic (a first record 559,903 bytes
+/// long, 0x088b1f) is still read as a TFRecord, since its header's CRC holds.
+#[test]
+fn gzip_errors_and_a_tfrecord_that_looks_like_gzip() {
+    let (_, mut plain) = three_records();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let len = plain.len();
+    plain[len - 10] ^= 0x20; // a payload byte of the last record
+    let first_err = |p: &std::path::Path| {
+        let mut r = RecordReader::open(p, ReaderOptions::default()).expect("open");
+        std::iter::from_fn(|| r.next_scenario()).find_map(Result::err).expect("an error")
+    };
+    let (a, b) = (dir.path().join("bad.tfrecord"), dir.path().join("bad.tfrecord.gz"));
+    std::fs::write(&a, &plain).expect("write");
+    std::fs::write(&b, gzip(&plain)).expect("write");
+    match (first_err(&a), first_err(&b)) {
+        (
+            TfRecordError::PayloadCrc { offset: x, .. },
+            TfRecordError::PayloadCrc { offset: y, .. },
+        ) => assert_eq!(x, y),
+        other => panic!("expected two payload CRC errors, got {other:?}"),
+    }
+    let mut broken = gzip(&plain);
+    let n = broken.len();
+    broken.truncate(n / 2);
+    broken.extend_from_slice(&[0xff; 64]);
+    let c = dir.path().join("broken.tfrecord.gz");
+    std::fs::write(&c, broken).expect("write");
+    let msg = first_err(&c).to_string();
+    assert!(msg.contains("broken.tfrecord.gz"), "{msg}");
+    // 0x088b1f = 559,903: the length's first three bytes are 1f 8b 08.
+    let payload = vec![0u8; 0x08_8b1f];
+    let mut w = RecordWriter::new(Vec::new());
+    w.write_record(&payload).expect("write");
+    let bytes = w.finish().expect("finish");
+    assert_eq!(&bytes[..3], &[0x1f, 0x8b, 0x08]);
+    let d = dir.path().join("looks-gzip.tfrecord");
+    std::fs::write(&d, bytes).expect("write");
+    let mut r = RecordReader::open(&d, ReaderOptions::default()).expect("open");
+    let rec = r.next().expect("one record").expect("a valid record");
+    assert_eq!(rec.payload.len(), 0x08_8b1f);
+    assert!(r.next().is_none());
+}
