@@ -37,7 +37,8 @@ pub struct ForwardBenchArgs {
     /// Samples per batch (B).
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
-    /// `cpu` (burn-ndarray) or `gpu` (burn-wgpu, the software adapter too); `auto` takes a
+    /// `cpu` (burn-flex, one part of the batch per core; burn-ndarray with
+    /// `OPGP_CPU_BACKEND=ndarray`) or `gpu` (burn-wgpu, the software adapter too); `auto` takes a
     /// hardware GPU when there is one.
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,

@@ -1,5 +1,6 @@
 //! Stage 1: the OPGP network ([`Opgp`]) on burn 0.22 (modules carry no backend type; the
-//! [`Device`] decides: `Device::ndarray()` on CPU, wgpu on a GPU, `.autodiff()` to train).
+//! [`Device`] decides: `Device::flex()` or `Device::ndarray()` on the CPU, wgpu on a GPU,
+//! `.autodiff()` to train).
 //!
 //! ```text
 //! raster [B,C_vis,H,W] ──► VisualEncoder (pixel MLP, patch embed, Swin-V2 stages) ──► maps s=0..S-1
