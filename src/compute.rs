@@ -183,9 +183,9 @@ impl Compute {
     /// `n` burn devices for data-parallel training ([`crate::train::train_on`]). One is
     /// [`Self::burn_device`]. More on the GPU: burn's own wgpu devices on the first `n`
     /// discrete GPUs in burn's order (an error where fewer exist; `WGPU_ADAPTER_NAME` does not
-    /// apply to them). More on the CPU: `n` handles of the one
-    /// CPU device, whose replicas run in parallel threads on the same cores; that runs
-    /// the strategy (tests use it) but is no faster than one device.
+    /// apply to them). More on the CPU: `n` handles of the one CPU device, whose replicas run
+    /// in parallel threads on its cores (faster than one with flex, whose elementwise kernels
+    /// use one core each: [`Self::parallel_parts`]).
     pub fn burn_devices(
         &self,
         n: usize,

@@ -589,9 +589,8 @@ pub fn batch_gradients_on_device(
     // The whole batch's denominators, from its targets (no gradient flows through them).
     let den = LossDenominators::of(&batch.targets.to_tensors(cfg, main)?, &cfg.loss);
     let den = &den;
-    let per = n.div_ceil(parts);
     let pieces: Vec<HostBatch> =
-        (0..n).step_by(per).map(|a| batch.slice(a..(a + per).min(n))).collect();
+        crate::model::part_ranges(n, parts).into_iter().map(|r| batch.slice(r)).collect();
     let results: Vec<Result<(GradientsParams, Tensor<1>), TrainError>> =
         std::thread::scope(|scope| {
             let handles: Vec<_> = pieces

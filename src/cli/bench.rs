@@ -284,11 +284,9 @@ fn forward(a: ForwardBenchArgs) -> anyhow::Result<()> {
     let (hi, _) = synthetic_batch(&cfg, a.batch, a.seed);
     // On the CPU the batch is cut into parts run in parallel threads, as `opgp eval` runs it
     // (`Compute::parallel_parts`).
-    let parts = compute.parallel_parts().min(a.batch);
-    let per = a.batch.div_ceil(parts);
-    let inputs = (0..a.batch)
-        .step_by(per)
-        .map(|s| hi.slice(s..(s + per).min(a.batch)).to_tensors(&cfg, &device))
+    let inputs = opgp::model::part_ranges(a.batch, compute.parallel_parts())
+        .into_iter()
+        .map(|r| hi.slice(r).to_tensors(&cfg, &device))
         .collect::<Result<Vec<_>, _>>()?;
     let pass = || -> anyhow::Result<f64> {
         let t = Instant::now();

@@ -131,13 +131,14 @@ impl NetworkStage1 {
         samples: &[Sample],
         run: impl Fn(&[Sample]) -> Result<T, EvalError> + Sync,
     ) -> Result<Vec<T>, EvalError> {
-        let parts = if self.transfers.is_some() { 1 } else { self.parts.min(samples.len()) };
-        if parts <= 1 {
+        let parts = if self.transfers.is_some() { 1 } else { self.parts };
+        let ranges = crate::model::part_ranges(samples.len(), parts);
+        if ranges.len() <= 1 {
             return Ok(vec![run(samples)?]);
         }
-        let per = samples.len().div_ceil(parts);
         std::thread::scope(|scope| {
-            let handles: Vec<_> = samples.chunks(per).map(|c| scope.spawn(|| run(c))).collect();
+            let handles: Vec<_> =
+                ranges.into_iter().map(|r| scope.spawn(|| run(&samples[r]))).collect();
             handles
                 .into_iter()
                 .map(|h| {

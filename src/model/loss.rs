@@ -235,17 +235,11 @@ impl LossDenominators {
             None => Tensor::ones([1], &device),
         };
         let valid = targets.ego_future_valid.clone();
-        let plan = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
+        let plan = valid_pairs(valid.clone());
         let keypoints = if cfg.keypoint_steps.is_empty() {
             Tensor::ones([1], &device)
         } else {
-            valid
-                .select(1, keypoint_index(cfg, &device))
-                .sum_dim(1)
-                .sum_dim(0)
-                .reshape([1])
-                .mul_scalar(3.0)
-                .clamp_min(1.0)
+            valid_pairs(valid.select(1, keypoint_index(cfg, &device)))
         };
         Self { occupancy, flow, plan, keypoints, samples: Tensor::full([1], b as f32, &device) }
     }
@@ -260,6 +254,12 @@ impl LossDenominators {
             samples: self.samples.clone().to_device(device),
         }
     }
+}
+
+/// Valid (step, coordinate) pairs of a `[B, S]` validity mask, `[1]`, at least 1: the
+/// denominator of the per-step plan losses.
+fn valid_pairs(valid: Tensor<2>) -> Tensor<1> {
+    valid.sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0)
 }
 
 /// The keypoint steps of `cfg` as an index tensor.
@@ -352,7 +352,7 @@ pub fn gaussian_nll(
     gt: Tensor<3>,
     valid: Tensor<2>,
 ) -> Tensor<1> {
-    let n = valid.clone().sum_dim(1).sum_dim(0).reshape([1]).mul_scalar(3.0).clamp_min(1.0);
+    let n = valid_pairs(valid.clone());
     gaussian_nll_sum(mean, log_scale, gt, valid) / n
 }
 

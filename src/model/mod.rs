@@ -261,6 +261,15 @@ impl Opgp {
     }
 }
 
+/// The contiguous parts a batch of `n` samples is cut into for `parts` workers: equal
+/// lengths `⌈n / parts⌉` but the last, fewer parts where `n` is small, none for `n = 0`.
+/// One split for inference in parts ([`forward_parts`], `eval::NetworkStage1::in_parts`) and
+/// data-parallel training (`train::batch_gradients`).
+pub fn part_ranges(n: usize, parts: usize) -> Vec<std::ops::Range<usize>> {
+    let per = n.div_ceil(parts.clamp(1, n.max(1)));
+    (0..n).step_by(per.max(1)).map(|a| a..(a + per).min(n)).collect()
+}
+
 /// The forward pass of `model` over consecutive parts of one batch, each in a thread of its
 /// own (one part runs in this thread). burn-flex runs its elementwise kernels on one core,
 /// so on the CPU a batch in parts keeps every core busy; each sample's outputs do not depend

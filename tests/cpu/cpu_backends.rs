@@ -265,3 +265,24 @@ fn cpu_backend_names() {
     assert_eq!(Compute::Cpu(CpuBackend::Ndarray).parallel_parts(), 1);
     assert!(Compute::cpu().parallel_parts() >= 1);
 }
+
+/// `model::part_ranges`, against its definition for every small case: contiguous, in order,
+/// covering `0..n` exactly, at most `parts` (and at most `n`) parts, all of one length
+/// `⌈n / parts⌉` but the last, none for an empty batch.
+#[test]
+fn part_ranges_cover_the_batch_in_order() {
+    use opgp::model::part_ranges;
+    assert_eq!(part_ranges(5, 2), vec![0..3, 3..5]);
+    assert_eq!(part_ranges(1, 4), vec![0..1]);
+    assert!(part_ranges(0, 2).is_empty());
+    for n in 0..24 {
+        for parts in 0..7 {
+            let r = part_ranges(n, parts);
+            let flat: Vec<usize> = r.iter().cloned().flatten().collect();
+            assert_eq!(flat, (0..n).collect::<Vec<_>>(), "n {n}, parts {parts}");
+            assert!(r.len() <= parts.max(1) && r.len() <= n, "n {n}, parts {parts}: {r:?}");
+            let per = n.div_ceil(parts.clamp(1, n.max(1)));
+            assert!(r.iter().rev().skip(1).all(|x| x.len() == per), "n {n}, parts {parts}: {r:?}");
+        }
+    }
+}

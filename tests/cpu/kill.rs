@@ -238,11 +238,11 @@ fn curve(run: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-#[test]
-fn train_killed_and_resumed_gives_the_uninterrupted_weights() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let inputs = synth(&dir.path().join("in"), "10", "1");
-    let cache = dir.path().join("cache");
+/// A sample cache of 10 synthetic scenes (seed 1) in `dir/cache`, made by the binary, for the
+/// training tests.
+fn training_cache(dir: &Path) -> PathBuf {
+    let inputs = synth(&dir.join("in"), "10", "1");
+    let cache = dir.join("cache");
     let status = opgp()
         .arg("preprocess")
         .arg("--input")
@@ -252,6 +252,13 @@ fn train_killed_and_resumed_gives_the_uninterrupted_weights() {
         .status()
         .expect("preprocess");
     assert!(status.success());
+    cache
+}
+
+#[test]
+fn train_killed_and_resumed_gives_the_uninterrupted_weights() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cache = training_cache(dir.path());
     let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
     let run = |out: &Path, resume: bool| {
         let mut c = opgp();
@@ -302,17 +309,7 @@ fn train_killed_and_resumed_gives_the_uninterrupted_weights() {
 #[test]
 fn train_interrupted_by_sigint_resumes_to_the_uninterrupted_weights() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let inputs = synth(&dir.path().join("in"), "10", "1");
-    let cache = dir.path().join("cache");
-    let status = opgp()
-        .arg("preprocess")
-        .arg("--input")
-        .args(&inputs)
-        .arg("--out")
-        .arg(&cache)
-        .status()
-        .expect("preprocess");
-    assert!(status.success());
+    let cache = training_cache(dir.path());
     let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/configs/tiny.toml");
     let run = |out: &Path| {
         let mut c = opgp();
